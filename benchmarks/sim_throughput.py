@@ -1,0 +1,133 @@
+"""Throughput of batched peg stepping against raw MuJoCo loops on the same models.
+
+Steps the 81 peg test-grid conditions for 100 control steps (5 physics steps each) with zero or
+random actions and prints control steps per second (rows x steps / wall time, best of
+``--repeats``) for:
+
+- ``task.batch`` (FastMujocoBatch, loop backend): clipping, fault checks, observations, returns;
+- the lead's ``MujocoBatch`` (reference semantics);
+- ``FastMujocoBatch(backend="rollout")``;
+- raw ``mj_step`` loops: 5 calls per control step, and one ``mj_step(m, d, 5)`` call;
+- raw ``mujoco.rollout`` called once per control step (closed-loop style), 1 and 2 threads.
+
+The raw loops set ctrl and step only: no observation, no checks.  The ratio line is
+batch / raw 5-call loop (target >= 0.8).  Run: ``python benchmarks/sim_throughput.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import mujoco
+import numpy as np
+from mujoco import rollout
+
+from clbench.tasks.fast_batch import FastMujocoBatch
+from clbench.tasks.mujoco_sim import MujocoBatch, set_physical_state
+from clbench.tasks.peg import PegTask
+
+
+def best_of(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--actions", choices=("zero", "random"), default="random")
+    ap.add_argument("--scale", type=float, default=10.0, help="random actions ~ U(-scale, scale)")
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+
+    task = PegTask("peg")
+    conds = task.test_conditions()
+    n, T, fs = len(conds), args.steps, task.frame_skip
+    rng = np.random.default_rng(0)
+    acts = np.zeros((T, n, 7)) if args.actions == "zero" else rng.uniform(-args.scale, args.scale, (T, n, 7))
+    work = n * T
+    results: dict[str, float] = {}
+
+    def run_batch(batch) -> None:
+        batch.reset()
+        for k in range(T):
+            batch.step(acts[k])
+
+    fast = task.batch(conds)
+    ref = MujocoBatch(task, conds)
+    fast_ro = FastMujocoBatch(task, conds, backend="rollout")
+    results["task.batch (FastMujocoBatch, loop)"] = best_of(lambda: run_batch(fast), args.repeats)
+    results["MujocoBatch (reference)"] = best_of(lambda: run_batch(ref), args.repeats)
+    results["FastMujocoBatch (rollout backend)"] = best_of(lambda: run_batch(fast_ro), args.repeats)
+
+    models = [task.model_for(c) for c in conds]
+    datas = [mujoco.MjData(m) for m in models]
+    x0 = task.initial_state(conds[0])
+
+    def reset_raw() -> None:
+        for m, d in zip(models, datas):
+            set_physical_state(m, d, x0)
+
+    def raw_calls() -> None:
+        reset_raw()
+        for k in range(T):
+            a = acts[k]
+            for i in range(n):
+                m, d = models[i], datas[i]
+                d.ctrl[:] = a[i]
+                for _ in range(fs):
+                    mujoco.mj_step(m, d)
+
+    def raw_nstep() -> None:
+        reset_raw()
+        for k in range(T):
+            a = acts[k]
+            for i in range(n):
+                m, d = models[i], datas[i]
+                d.ctrl[:] = a[i]
+                mujoco.mj_step(m, d, fs)
+
+    results["raw mj_step loop (5 calls)"] = best_of(raw_calls, args.repeats)
+    results["raw mj_step(m, d, 5)"] = best_of(raw_nstep, args.repeats)
+
+    spec = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    nstate = mujoco.mj_stateSize(models[0], spec)
+    for nthread in (0, 2):
+        pool = rollout.Rollout(nthread=nthread)
+        rdatas = [mujoco.MjData(models[0]) for _ in range(max(1, nthread))]
+        out = np.empty((n, fs, nstate))
+        sens = np.empty((n, fs, models[0].nsensordata))
+        ctrl = np.empty((n, fs, 7))
+
+        def raw_rollout() -> None:
+            reset_raw()
+            x = np.stack([np.concatenate([[0.0], x0]) for _ in range(n)])
+            for k in range(T):
+                ctrl[:] = acts[k][:, None, :]
+                pool.rollout(models, rdatas, x, ctrl, skip_checks=True, nstep=fs, state=out,
+                             sensordata=sens, chunk_size=max(1, n // (4 * max(1, nthread))))
+                x = np.ascontiguousarray(out[:, -1])
+
+        assert nstate == 15, "the raw rollout assumes state = (time, qpos, qvel)"
+        results[f"raw mujoco.rollout, nthread={nthread}"] = best_of(raw_rollout, args.repeats)
+        pool.close()
+    fast_ro.close()
+
+    print(f"peg: {n} conditions x {T} control steps x {fs} substeps, {args.actions} actions, best of {args.repeats}")
+    width = max(map(len, results))
+    for name, t in results.items():
+        print(f"  {name:<{width}}  {work / t:9.0f} steps/s  ({t * 1e3:7.1f} ms per episode)")
+    base = results["raw mj_step loop (5 calls)"]
+    batch = results["task.batch (FastMujocoBatch, loop)"]
+    print(f"ratio task.batch / raw 5-call mj_step loop: {base / batch:.2f} (target >= 0.8)")
+    print(f"ratio task.batch / raw mj_step(m, d, 5):     {results['raw mj_step(m, d, 5)'] / batch:.2f}")
+    print(f"ratio MujocoBatch / raw 5-call mj_step loop: {base / results['MujocoBatch (reference)']:.2f}")
+
+
+if __name__ == "__main__":
+    main()

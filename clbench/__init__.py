@@ -1,0 +1,36 @@
+"""clbench: a reproducible benchmark harness for continual robot learning.
+
+Public API: the ``Task`` and ``Method`` interfaces, the registration decorators, and ``run``.
+Imports are lazy so that ``import clbench`` (and ``clbench --help``) does not load torch.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+__version__ = "0.1.0"
+__all__ = ["Method", "MethodConfig", "Task", "MujocoTask", "register_method", "register_task", "register_sequence", "run", "ClbenchError"]
+
+
+def __getattr__(name: str) -> Any:
+    if name in ("Method", "MethodConfig", "LearnContext", "SequenceSpec"):
+        from clbench.methods import base
+
+        return getattr(base, name)
+    if name in ("Task", "MujocoTask", "Condition", "Outcome", "TaskConfig"):
+        from clbench.tasks import base as tbase
+
+        return getattr(tbase, name)
+    if name in ("register_method", "register_task", "register_sequence"):
+        from clbench import registry
+
+        return getattr(registry, name)
+    if name == "run":
+        from clbench.protocol import run
+
+        return run
+    if name == "ClbenchError":
+        from clbench.errors import ClbenchError
+
+        return ClbenchError
+    raise AttributeError(name)

@@ -1,0 +1,225 @@
+"""The ``clbench`` command line.
+
+User errors print one line on stderr and exit 2, before anything is written; programming
+errors still raise.  Heavy imports (torch, mujoco) happen inside the commands, so ``--help``
+stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+from pathlib import Path
+from typing import Any, NoReturn
+
+from clbench.errors import ClbenchError
+
+EXIT_USER_ERROR = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:  # one line, not usage + message
+        sys.stderr.write(f"clbench: error: {message}\n")
+        raise SystemExit(EXIT_USER_ERROR)
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text, 10)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="clbench", description="Continual robot learning benchmark: one protocol, same tasks.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    run = sub.add_parser("run", help="learn a task sequence with a method and evaluate after each task")
+    run.add_argument("--method", required=True, help="method name (see `clbench list`)")
+    run.add_argument("--seq", required=True, help="sequence name or comma list of tasks, e.g. peg,door")
+    run.add_argument("--seed", type=_seed, default=0)
+    run.add_argument("--out", type=Path, default=Path("runs"), help="output root (default runs/)")
+    run.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a config value: KEY (method), task.KEY, teacher.KEY, protocol.KEY; KEY@TASK for one task")
+    run.add_argument("--task-aware", action="store_true", help="hand methods the true task id instead of inferring it")
+    run.add_argument("--resume", action="store_true", help="continue an interrupted run from its last checkpoint")
+    run.add_argument("--force", action="store_true", help="redo a run whose directory already exists")
+    run.add_argument("--quiet", action="store_true", help="no progress bars")
+    run.add_argument("--record", action=argparse.BooleanOptionalAction, default=True,
+                     help="write recording.rrd and figures/ (default on)")
+
+    sub.add_parser("list", help="list tasks, sequences and methods")
+
+    teacher = sub.add_parser("teacher", help="generate (or load) a task's cached teacher dataset")
+    teacher.add_argument("--task", required=True)
+    teacher.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                         help="teacher.KEY=VALUE or task.KEY=VALUE")
+    board = sub.add_parser("leaderboard", help="publish runs to, show or render leaderboards")
+    bsub = board.add_subparsers(dest="board_command", required=True, parser_class=_Parser)
+    pub = bsub.add_parser("publish", help="add finished runs' rows to their sequence's leaderboard")
+    pub.add_argument("runs", nargs="+", type=Path)
+    pub.add_argument("--dir", type=Path, default=Path("runs/leaderboards"),
+                     help="leaderboard folder (default runs/leaderboards; leaderboards/ is written by `clbench reproduce`)")
+    show = bsub.add_parser("show", help="mean and CIs across seeds")
+    show.add_argument("--seq", default=None, help="only this sequence (comma list or file stem)")
+    show.add_argument("--dir", type=Path, default=Path("leaderboards"))
+    rend = bsub.add_parser("render", help="write index.md and index.html with figures")
+    rend.add_argument("--dir", type=Path, default=Path("leaderboards"))
+
+    view = sub.add_parser("view", help="open a run's recording in the rerun viewer")
+    view.add_argument("run", type=Path)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "run":
+            return _cmd_run(args)
+        if args.command == "list":
+            return _cmd_list()
+        if args.command == "teacher":
+            return _cmd_teacher(args)
+        if args.command == "leaderboard":
+            return _cmd_leaderboard(args)
+        if args.command == "view":
+            return _cmd_view(args)
+    except ClbenchError as exc:
+        sys.stderr.write(f"clbench: error: {exc}\n")
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        sys.stderr.write("clbench: interrupted\n")
+        return 130
+    return 1
+
+
+def _one_line_warnings() -> None:
+    def show(message: Any, category: Any, filename: str, lineno: int, file: Any = None, line: Any = None) -> None:
+        sys.stderr.write(f"clbench: warning: {message}\n")
+
+    warnings.showwarning = show
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from clbench.protocol import RunRequest, execute, resolve
+
+    _one_line_warnings()
+    req = RunRequest(
+        method=args.method, seq=args.seq, seed=args.seed, out=args.out, overrides=args.overrides,
+        task_aware=args.task_aware, resume=args.resume, force=args.force, record=args.record,
+    )
+    run = resolve(req)
+    from clbench.ui import RichReporter, print_summary
+
+    reporter = RichReporter(enabled=not args.quiet)
+    try:
+        with reporter:
+            result = execute(run, reporter)
+    except KeyboardInterrupt:
+        sys.stderr.write(
+            f"clbench: interrupted; finished tasks are checkpointed. Resume with:\n"
+            f"  clbench run --method {args.method} --seq {args.seq} --seed {args.seed} --out {args.out}"
+            + "".join(f" --set {o}" for o in args.overrides) + " --resume\n"
+        )
+        return 130
+    print_summary(result)
+    return 0
+
+
+def _cmd_list() -> int:
+    from clbench.registry import METHODS, SEQUENCES, TASKS
+
+    for title, registry in (("tasks", TASKS), ("sequences", SEQUENCES), ("methods", METHODS)):
+        print(f"{title}:")
+        for entry in registry.entries():
+            if entry.broken:
+                print(f"  {entry.name:<16} broken: {entry.broken} [{entry.source}]")
+            else:
+                extra = f" -> {','.join(entry.value)}" if title == "sequences" else ""
+                source = "" if entry.source == "clbench" else f" [{entry.source}]"
+                print(f"  {entry.name:<16} {entry.description}{extra}{source}")
+    return 0
+
+
+def _cmd_teacher(args: argparse.Namespace) -> int:
+    from clbench import config as cfg
+    from clbench.protocol import teacher_dataset
+    from clbench.registry import TASKS, make_task
+
+    _one_line_warnings()
+    overrides = cfg.parse_overrides(args.overrides)
+    for ov in overrides:
+        if ov.namespace not in ("task", "teacher") or ov.task is not None:
+            raise ClbenchError(f"clbench teacher takes task.KEY=VALUE and teacher.KEY=VALUE, got {ov.key!r}")
+    task_cls = TASKS.get(args.task)
+    task = make_task(args.task, cfg.apply(task_cls.Config(), overrides, "task", None, f"task {args.task}"))
+    if "teacher_data" not in task.provides:
+        raise ClbenchError(f"task {args.task!r} has no teacher")
+    teacher = cfg.apply(task.teacher_config(), overrides, "teacher", None, f"teacher of {args.task}")
+    dataset = teacher_dataset(task, teacher)
+    meta = dataset.metadata
+    print(f"{args.task}: {dataset.n_pairs} pairs, key {meta.get('key')}")
+    for k in ("success_per_condition", "nominal_success_per_condition", "algorithm"):
+        if k in meta:
+            print(f"  {k}: {meta[k]}")
+    return 0
+
+
+def _cmd_leaderboard(args: argparse.Namespace) -> int:
+    import json
+
+    from clbench import leaderboard as lb
+
+    if args.board_command == "publish":
+        by_board: dict[str, list[Path]] = {}
+        for run_dir in args.runs:
+            row = lb.row_from_run(run_dir)
+            by_board.setdefault(lb.leaderboard_name(row["sequence"].split(",")), []).append(run_dir)
+        for name, dirs in by_board.items():
+            added = lb.publish(dirs, args.dir / name)
+            print(f"{args.dir / name}: {added} new row(s), {len(dirs) - added} already present")
+        return 0
+    if args.board_command == "show":
+        found = lb.boards(args.dir)
+        if args.seq:
+            stem = args.seq.replace(",", "-").replace("@", "_")
+            if stem not in found:
+                raise ClbenchError(f"no leaderboard for {args.seq!r} in {args.dir} (have: {', '.join(found) or 'none'})")
+            found = {stem: found[stem]}
+        if not found:
+            raise ClbenchError(f"no leaderboard CSVs in {args.dir}")
+        for stem, frame in found.items():
+            print(f"## {stem}\n")
+            print(lb.render_markdown(frame) if len(frame) else "(empty)\n")
+        return 0
+    md, page = lb.render(args.dir)
+    print(f"wrote {md} and {page}")
+    return 0
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    import os
+    import shutil
+    import subprocess
+
+    rrd = args.run / "recording.rrd" if args.run.is_dir() else args.run
+    if not rrd.exists():
+        raise ClbenchError(f"no recording at {rrd} (run with --record)")
+    has_display = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    viewer = shutil.which("rerun")
+    if has_display and viewer:
+        subprocess.Popen([viewer, str(rrd)])
+        print(f"opened {rrd} in the rerun viewer")
+    else:
+        print(f"no display here; copy {rrd} to a machine with one and run: rerun {rrd.name}")
+        print("(or: pip install rerun-sdk==0.41.0, then `rerun recording.rrd`)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,148 @@
+"""``--set`` overrides validated against configuration dataclasses.
+
+Keys are namespaced by what they configure: a bare key (``epochs``) belongs to the method,
+``task.KEY`` to the tasks, ``teacher.KEY`` to the teachers and ``protocol.KEY`` to the loop.
+``KEY@TASK=VALUE`` restricts a value to one task of the sequence (``epochs@door=150``).  Values
+are parsed by the field's type and checked against the field's ``min`` / ``max`` / ``gt``
+metadata, so a typo or a nonsensical value is caught before anything is written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+from clbench.errors import ClbenchError, did_you_mean
+
+NAMESPACES = ("task", "teacher", "protocol")
+
+
+@dataclass(frozen=True)
+class ProtocolConfig:
+    """Settings of the evaluation loop itself (``--set protocol.KEY=``)."""
+
+    probe_rollouts: int = field(default=5, metadata={"min": 1, "help": "zero-action probe rollouts per evaluated task"})
+    probe_steps: int = field(default=10, metadata={"min": 1, "help": "steps of each probe rollout"})
+    eval_limit: int = field(default=0, metadata={"min": 0, "help": "evaluate only the first N test conditions (0 = all)"})
+
+
+@dataclass(frozen=True)
+class Override:
+    namespace: str  # "method", "task", "teacher", "protocol"
+    key: str
+    task: str | None  # restricted to one task, or None for all
+    raw: str
+
+
+def parse_overrides(items: Iterable[str]) -> list[Override]:
+    out = []
+    for item in items:
+        if "=" not in item:
+            raise ClbenchError(f"--set {item!r} is not KEY=VALUE")
+        lhs, raw = item.split("=", 1)
+        lhs = lhs.strip()
+        if not lhs:
+            raise ClbenchError(f"--set {item!r} has an empty key")
+        key, _, task = lhs.partition("@")
+        namespace = "method"
+        if "." in key:
+            namespace, _, key = key.partition(".")
+            if namespace not in NAMESPACES:
+                raise ClbenchError(
+                    f"--set {item!r}: unknown namespace {namespace!r} (use KEY, task.KEY, teacher.KEY or protocol.KEY)"
+                )
+        if not key or (task == "" and "@" in lhs):
+            raise ClbenchError(f"--set {item!r} is malformed")
+        out.append(Override(namespace, key, task or None, raw.strip()))
+    return out
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def coerce(cls: type, key: str, raw: str, where: str) -> Any:
+    """Parse ``raw`` as the type of field ``key`` of dataclass ``cls`` and check its range."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    if key not in fields:
+        raise ClbenchError(f"unknown {where} key {key!r}{did_you_mean(key, fields)}; known: {', '.join(sorted(fields)) or 'none'}")
+    typ = _hints(cls)[key]
+    try:
+        value = _parse(typ, raw)
+    except (ValueError, TypeError):
+        raise ClbenchError(f"{where} key {key!r} wants {_type_name(typ)}, got {raw!r}") from None
+    meta = fields[key].metadata
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if "min" in meta and value < meta["min"]:
+            raise ClbenchError(f"{where} key {key!r} must be >= {meta['min']}, got {raw}")
+        if "max" in meta and value > meta["max"]:
+            raise ClbenchError(f"{where} key {key!r} must be <= {meta['max']}, got {raw}")
+        if "gt" in meta and not value > meta["gt"]:
+            raise ClbenchError(f"{where} key {key!r} must be > {meta['gt']}, got {raw}")
+    if "choices" in meta and value not in meta["choices"]:
+        raise ClbenchError(f"{where} key {key!r} must be one of {', '.join(map(str, meta['choices']))}, got {raw!r}")
+    return value
+
+
+def _type_name(typ: Any) -> str:
+    return getattr(typ, "__name__", str(typ))
+
+
+def _parse(typ: Any, raw: str) -> Any:
+    origin = typing.get_origin(typ)
+    if typ is bool:
+        low = raw.lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(raw)
+    if typ is int:
+        return int(raw, 10)
+    if typ is float:
+        value = float(raw)
+        if not math.isfinite(value):
+            raise ValueError(raw)
+        return value
+    if typ is str:
+        return raw
+    if origin is tuple:
+        (inner, *rest) = typing.get_args(typ)
+        parts = [p for p in raw.replace(" ", "").split(",") if p]
+        return tuple(_parse(inner, p) for p in parts)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        args = [a for a in typing.get_args(typ) if a is not type(None)]
+        if raw.lower() == "none" and len(args) < len(typing.get_args(typ)):
+            return None
+        return _parse(args[0], raw)
+    raise TypeError(f"unsupported config type {typ}")
+
+
+def apply(config: Any, overrides: list[Override], namespace: str, task: str | None, where: str) -> Any:
+    """``config`` with the overrides of ``namespace`` that apply to ``task``.
+
+    Global values are applied before per-task ones, so ``epochs=5 epochs@door=9`` gives the
+    door 9 whatever the order on the command line.
+    """
+    changes: dict[str, Any] = {}
+    for scope in (None, task):
+        for ov in overrides:
+            if ov.namespace == namespace and ov.task == scope and (scope is None or task is not None):
+                changes[ov.key] = coerce(type(config), ov.key, ov.raw, where)
+    return dataclasses.replace(config, **changes) if changes else config
+
+
+def check_scopes(overrides: list[Override], tasks: list[str]) -> None:
+    for ov in overrides:
+        if ov.task is not None and ov.task not in tasks:
+            raise ClbenchError(
+                f"--set {ov.key}@{ov.task}: {ov.task!r} is not a task of this sequence{did_you_mean(ov.task, tasks)}"
+            )
+
+
+def to_jsonable(config: Any) -> dict[str, Any]:
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(config).items()}

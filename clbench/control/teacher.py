@@ -1,0 +1,281 @@
+"""Teacher data: iLQR solutions of a task's training conditions, sampled with noise.
+
+``generate(task, config, seed)`` works for any ``MujocoTask``.  Per training condition it
+1. solves the condition with control-limited iLQR (``clbench.control.ilqr``) from several
+   initial guesses (zero, +-10 % of the control range, ``ilqr_random_restarts`` smooth random
+   ones) and keeps the lowest-cost solution;
+2. replays the nominal closed loop without noise through ``task.batch`` (the evaluation's own
+   stepping and ``task.judge``): the *nominal* success;
+3. samples ``trajectories_per_condition`` noisy closed-loop rollouts, again through
+   ``task.batch``: u = clip(u_t + K_t (x - x_t)) + noise_t, where x is the physical state of the
+   row.  The label stored for each visited observation is the noise-free feedback action
+   clip(u_t + K_t (x - x_t)); the batch clips the applied (noisy) action to the ctrlrange.
+   Each trajectory is judged by the batch (``task.judge`` plus the fault test): the *teacher*
+   success.
+
+Noise: noise_t = noise_std * scale * eps_t, where eps is unit-variance Gaussian noise smoothed
+over time with a Gaussian kernel of ``noise_smoothing`` control steps (renormalised, the GPS
+agents' scheme) and ``scale`` is per control dimension: ``task.teacher_noise_scale(condition)``
+if the task has it, otherwise half the ctrlrange width (the torque limit for a symmetric
+range).  So noise_std is *relative to the torque limit* by default.
+
+Determinism: everything random comes from ``np.random.SeedSequence(seed)``, spawned once per
+condition and split into the initial-guess and the noise streams; MuJoCo is deterministic, so
+one seed gives identical arrays.
+
+Optional task hooks (looked up with ``getattr``; a task defines only what it needs):
+- ``teacher_noise_scale(condition) -> np.ndarray (nu,)``: absolute noise std per control for
+  noise_std = 1 (e.g. per-joint torque scales for an arm).
+- ``teacher_initial_controls(condition, rng) -> list[np.ndarray (T, nu)]``: initial guesses,
+  replacing the default list.
+- ``teacher_stages(condition) -> list[dict]``: a staged solve, run in order, each stage warm
+  started from the previous stage's controls.  Keys (all optional): ``cost`` (callable
+  ``(states, controls) -> CostExpansion``; None = the task's own ``cost_expansion``),
+  ``model`` (an ``MjModel`` variant, e.g. contact-free; None = ``task.model_for``),
+  ``max_iter`` (int), ``ilqr`` (dict of ``ILQRConfig`` overrides), ``name`` (str).  The last
+  stage must be the task's own cost and model (the reported cost history is the stages'
+  histories concatenated); restarts run the whole chain.
+- ``teacher_gain_model(condition) -> MjModel``: the model linearised for the feedback gains
+  (e.g. contact-free, so contact stiffness does not blow the gains up); default: the task's.
+
+``TeacherDataset.metadata`` holds: algorithm, seed, config, task fingerprint, and per condition
+(list ``conditions``) the iLQR iterations, cost per iteration, restart costs, nominal success
+and score, noisy success rate and scores, wall time, ms per iteration; plus the summaries
+``teacher_success`` / ``nominal_success`` (means over conditions) and their per-condition lists.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from clbench.control.ilqr import (
+    Dynamics,
+    ILQRConfig,
+    ILQRResult,
+    feedback_gains,
+    ilqr,
+    initial_guesses,
+    smooth_noise,
+)
+from clbench.data import TeacherDataset, dataset_key, get_or_create
+from clbench.errors import ClbenchError
+from clbench.tasks.base import Condition, MujocoTask
+from clbench.tasks.mujoco_sim import physical_state
+
+TEACHER_VERSION = 1  # bump when generate() changes what it produces
+
+
+@dataclass(frozen=True)
+class TeacherConfig:
+    algo: str = "ilqr"
+    trajectories_per_condition: int = 10
+    noise_std: float = 0.1  # relative to the noise scale (default: the torque limit)
+    noise_smoothing: float = 2.0  # Gaussian kernel sigma, control steps (0 = white)
+    ilqr_iterations: int = 100  # per stage and initial guess
+    ilqr_random_restarts: int = 2  # smooth random guesses beside zero and +-10 %
+    ilqr_tol: float = 1e-6
+    constrained_gains: bool = True  # gains zero on controls saturated in the nominal
+
+    def ilqr_config(self, **overrides: Any) -> ILQRConfig:
+        base = ILQRConfig(
+            max_iter=self.ilqr_iterations, tol=self.ilqr_tol, constrained_gains=self.constrained_gains
+        )
+        return dataclasses.replace(base, **overrides) if overrides else base
+
+
+def _solve_chain(
+    task: MujocoTask, condition: Condition, u0: np.ndarray, stages: list[dict[str, Any]], config: TeacherConfig
+) -> tuple[ILQRResult, list[float], int, float]:
+    """Run the stages from u0; (final result, concatenated cost history, iterations, time)."""
+    u = u0
+    history: list[float] = []
+    iterations = 0
+    wall = 0.0
+    result = None
+    for stage in stages:
+        overrides = dict(stage.get("ilqr", {}))
+        if stage.get("max_iter") is not None:
+            overrides["max_iter"] = int(stage["max_iter"])
+        cfg = config.ilqr_config(**overrides)
+        result = ilqr(task, condition, u, cfg, model=stage.get("model"), cost=stage.get("cost"))
+        history.extend(result.cost_history)
+        iterations += result.iterations
+        wall += result.wall_time
+        u = result.controls
+    assert result is not None
+    return result, history, iterations, wall
+
+
+def solve_condition(
+    task: MujocoTask, condition: Condition, config: TeacherConfig, rng: np.random.Generator
+) -> dict[str, Any]:
+    """iLQR on one condition from every initial guess; the best solution and its record."""
+    model = task.model_for(condition)
+    dyn = Dynamics(model, task.frame_skip)
+    hook = getattr(task, "teacher_initial_controls", None)
+    if hook is not None:
+        guesses = [np.asarray(g, dtype=np.float64) for g in hook(condition, rng)]
+    else:
+        guesses = initial_guesses(task.horizon, dyn.lo, dyn.hi, rng, config.ilqr_random_restarts)
+    stages_hook = getattr(task, "teacher_stages", None)
+    stages = list(stages_hook(condition)) if stages_hook is not None else [{}]
+    runs = [_solve_chain(task, condition, g, stages, config) for g in guesses]
+    best_i = int(np.argmin([r[0].cost for r in runs]))
+    best, history, iterations, ilqr_time = runs[best_i]
+    K = best.K
+    gain_hook = getattr(task, "teacher_gain_model", None)
+    if gain_hook is not None:
+        K, _ = feedback_gains(
+            task, condition, best.states, best.controls, model=gain_hook(condition),
+            constrained=config.constrained_gains, config=config.ilqr_config(),
+        )
+    total_iters = sum(r[2] for r in runs)
+    total_time = sum(r[3] for r in runs)
+    return {
+        "result": best,
+        "K": K,
+        "record": {
+            "iterations": iterations,
+            "cost_history": [float(c) for c in history],
+            "final_cost": float(best.cost),
+            "converged": bool(best.converged),
+            "stop_reason": best.reason,
+            "restart_costs": [float(r[0].cost) for r in runs],
+            "restart_chosen": best_i,
+            "ilqr_iterations_all_restarts": int(total_iters),
+            "ilqr_ms_per_iter": 1e3 * total_time / max(total_iters, 1),
+            "ilqr_time_s": float(total_time),
+            "saturated_fraction": float(
+                np.mean((best.controls <= dyn.lo + 1e-9) | (best.controls >= dyn.hi - 1e-9))
+            ),
+        },
+    }
+
+
+def noise_scale(task: MujocoTask, condition: Condition, model: mujoco.MjModel) -> np.ndarray:
+    hook = getattr(task, "teacher_noise_scale", None)
+    if hook is not None:
+        return np.asarray(hook(condition), dtype=np.float64).reshape(model.nu)
+    lo, hi = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
+    return np.where(model.actuator_ctrllimited.astype(bool), 0.5 * (hi - lo), 1.0)
+
+
+def closed_loop(
+    task: MujocoTask,
+    condition: Condition | list[Condition],
+    states: np.ndarray,
+    controls: np.ndarray,
+    K: np.ndarray,
+    noise: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, Any, np.ndarray]:
+    """Rollouts of u = clip(u_t + K_t (x - x_t)) + noise[:, t] through ``task.batch``.
+
+    ``condition`` is one condition for every row or a list of n (other starts around the same
+    nominal, e.g. the test set).  Returns (observations (n, T, obs), labels (n, T, nu), outcome, physical states (n, T+1, nx)).
+    """
+    n, n_t = noise.shape[0], controls.shape[0]
+    rows = list(condition) if isinstance(condition, list) else [condition] * n
+    batch = task.batch(rows)
+    lo = batch.models[0].actuator_ctrlrange[:, 0]
+    hi = batch.models[0].actuator_ctrlrange[:, 1]
+    obs = batch.reset()
+    obs_out = np.empty((n, n_t, obs.shape[1]))
+    labels = np.empty((n, n_t, controls.shape[1]))
+    xs = np.empty((n, n_t + 1, states.shape[1]))
+    for i in range(n):
+        xs[i, 0] = physical_state(batch.models[i], batch.datas[i])
+    for t in range(n_t):
+        dx = xs[:, t] - states[t]
+        u = np.clip(controls[t] + dx @ K[t].T, lo, hi)
+        obs_out[:, t] = obs
+        labels[:, t] = u
+        obs = batch.step(u + noise[:, t])
+        for i in range(n):
+            xs[i, t + 1] = physical_state(batch.models[i], batch.datas[i])
+    return obs_out, labels, batch.outcome(), xs
+
+
+def generate(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherDataset:
+    """Teacher dataset of ``task`` (all its training conditions) for this config and seed."""
+    if config.algo != "ilqr":
+        raise ClbenchError(f"teacher algo {config.algo!r} is not available (known: 'ilqr')")
+    if config.trajectories_per_condition < 1:
+        raise ClbenchError("teacher trajectories_per_condition must be >= 1")
+    t_all = time.perf_counter()
+    conditions = task.train_conditions()
+    streams = np.random.SeedSequence(seed).spawn(len(conditions))
+    all_obs, all_act, all_cond, all_succ = [], [], [], []
+    records = []
+    n = config.trajectories_per_condition
+    for ci, (cond, ss) in enumerate(zip(conditions, streams)):
+        t0 = time.perf_counter()
+        guess_ss, noise_ss = ss.spawn(2)
+        solved = solve_condition(task, cond, config, np.random.default_rng(guess_ss))
+        res: ILQRResult = solved["result"]
+        K = solved["K"]
+        model = task.model_for(cond)
+        # noise-free nominal through the evaluation stepping
+        nu = res.controls.shape[1]
+        _, _, nom_out, nom_x = closed_loop(task, cond, res.states, res.controls, K, np.zeros((1, task.horizon, nu)))
+        # noisy samples
+        eps = smooth_noise(np.random.default_rng(noise_ss), (n, task.horizon, nu), config.noise_smoothing)
+        noise = config.noise_std * noise_scale(task, cond, model) * eps
+        obs, labels, out, _ = closed_loop(task, cond, res.states, res.controls, K, noise)
+        all_obs.append(obs)
+        all_act.append(labels)
+        all_cond.append(np.full(n, ci, dtype=np.int64))
+        all_succ.append(out.success.astype(bool))
+        rec = dict(solved["record"])
+        rec.update(
+            {
+                "condition": {k: float(v) for k, v in cond.params.items()},
+                "nominal_success": bool(nom_out.success[0]),
+                "nominal_score": float(nom_out.score[0]),
+                "nominal_replay_error": float(np.max(np.abs(nom_x[0] - res.states))),
+                "noisy_success_rate": float(np.mean(out.success)),
+                "noisy_scores": [float(s) for s in out.score],
+                "noisy_failures": [f for f in out.failure],
+                "wall_time_s": time.perf_counter() - t0,
+            }
+        )
+        records.append(rec)
+    metadata = {
+        "algorithm": config.algo,
+        "teacher_version": TEACHER_VERSION,
+        "seed": int(seed),
+        "config": dataclasses.asdict(config),
+        "task": task.fingerprint(),
+        "conditions": records,
+        "iterations": [r["iterations"] for r in records],
+        "cost_per_iteration": [r["cost_history"] for r in records],
+        "success_rate_per_condition": [r["noisy_success_rate"] for r in records],
+        "nominal_success_per_condition": [r["nominal_success"] for r in records],
+        "wall_time_per_condition_s": [r["wall_time_s"] for r in records],
+        "teacher_success": float(np.mean([r["noisy_success_rate"] for r in records])),
+        "nominal_success": float(np.mean([r["nominal_success"] for r in records])),
+        "wall_time_s": time.perf_counter() - t_all,
+    }
+    return TeacherDataset(
+        states=np.concatenate(all_obs),
+        actions=np.concatenate(all_act),
+        condition=np.concatenate(all_cond),
+        success=np.concatenate(all_succ),
+        metadata=metadata,
+    )
+
+
+def teacher_key(task: MujocoTask, config: TeacherConfig, seed: int) -> str:
+    """The cache key of ``generate(task, config, seed)`` (see ``clbench.data.dataset_key``)."""
+    spec = {"config": dataclasses.asdict(config), "seed": int(seed), "version": TEACHER_VERSION}
+    return dataset_key(task.fingerprint(), spec)
+
+
+def get_or_generate(task: MujocoTask, config: TeacherConfig, seed: int) -> tuple[TeacherDataset, bool]:
+    """The cached dataset or a freshly generated (and stored) one; (dataset, cache hit)."""
+    return get_or_create(teacher_key(task, config, seed), task.name, lambda: generate(task, config, seed))

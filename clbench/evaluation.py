@@ -1,0 +1,74 @@
+"""Batched closed-loop evaluation: every test condition of a task advances in lockstep.
+
+One ``method.act`` call per control step serves the whole test set, so the cost of a grid is
+the simulation plus T batched forwards, not N*T single forwards.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from clbench.methods.base import Method, pad_to
+from clbench.tasks.base import Condition, Outcome, Task
+
+
+@dataclass
+class Evaluation:
+    conditions: list[Condition]
+    outcome: Outcome
+
+    @property
+    def success_rate(self) -> float:
+        return float(np.mean(self.outcome.success)) if len(self.conditions) else 0.0
+
+
+def rollout(
+    method: Method,
+    task: Task,
+    task_id: int,
+    conditions: list[Condition],
+    state_dim: int,
+    on_step: Callable[[Any, int], None] | None = None,
+) -> Evaluation:
+    """Run ``method`` closed loop on ``conditions`` of ``task`` with head/id ``task_id``.
+
+    ``on_step(sim, t)`` is called after the reset (t = 0) and after every step, for recorders.
+    """
+    sim = task.batch(conditions)
+    obs = sim.reset()
+    if on_step is not None:
+        on_step(sim, 0)
+    for t in range(task.horizon):
+        action = np.asarray(method.act(pad_to(obs, state_dim), task_id), dtype=np.float64)
+        if action.ndim != 2 or action.shape[0] != sim.n or action.shape[1] < task.action_dim:
+            raise RuntimeError(
+                f"{type(method).__name__}.act returned shape {action.shape}, expected ({sim.n}, >= {task.action_dim})"
+            )
+        action = action[:, : task.action_dim]
+        bad = ~np.all(np.isfinite(action), axis=1)
+        if bad.any():
+            sim.mark_failure(np.flatnonzero(bad), "nan_action")
+            action = np.where(bad[:, None], 0.0, action)
+        obs = sim.step(action)
+        if on_step is not None:
+            on_step(sim, t + 1)
+    return Evaluation(list(conditions), sim.outcome())
+
+
+def probe(task: Task, n_rollouts: int, n_steps: int, state_dim: int) -> np.ndarray:
+    """Policy-free probe: zero-action rollouts from the first test conditions.
+
+    The same for every method, so task inference is compared on equal terms.  Returns padded
+    observations of shape (rollouts, steps + 1, state_dim).
+    """
+    conditions = task.test_conditions()[:n_rollouts]
+    sim = task.batch(conditions)
+    frames = [sim.reset()]
+    zero = np.zeros((sim.n, task.action_dim))
+    for _ in range(n_steps):
+        frames.append(sim.step(zero))
+    return pad_to(np.stack(frames, axis=1), state_dim)

@@ -1,0 +1,261 @@
+"""Leaderboards: one CSV row per run, aggregated across seeds only when shown.
+
+A row is computed from a run dir alone (metrics.json, config.json, versions.json,
+timing.json), so anyone can publish their own runs.  ``publish`` holds a file lock while it
+reads, merges (de-duplicated by run id and config hash) and atomically rewrites the CSV, so
+concurrent publishers never lose each other's rows or leave a torn file.  ``aggregate`` gives
+the mean with a bootstrap CI and rliable's interquartile mean with stratified-bootstrap CIs,
+both with fixed random states so published numbers regenerate exactly.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from filelock import FileLock
+
+from clbench import metrics, runs
+from clbench.atomic import atomic_write_bytes
+from clbench.errors import ClbenchError
+
+SCHEMA_VERSION = 1
+# column -> meaning (the README's schema table is generated from this)
+COLUMNS: dict[str, str] = {
+    "sequence": "task names joined by commas, in learning order",
+    "method": "method name",
+    "setting": "continual, or 'upper_bound' for batch reference methods (not continual)",
+    "task_aware": "True if the true task id was handed to the method",
+    "seed": "run seed",
+    "average_success": "mean success over all tasks after the last task",
+    "forgetting": "mean of R[after j][j] - R[after last][j] over j < T-1",
+    "max_forgetting": "mean of max_i R[after i][j] - R[after last][j] over j < T-1",
+    "bwt": "backward transfer, -forgetting (GEM form)",
+    "forward_transfer": "mean of R[after j-1][j] - R[init][j] over j >= 1 (GEM form)",
+    "task_id_accuracy": "fraction of correct task inferences (empty if the method infers none)",
+    "final_success": "JSON object task -> success after the last task",
+    "wall_time_s": "learning plus evaluation time of the run, seconds",
+    "clbench": "clbench version",
+    "mujoco": "mujoco version",
+    "torch": "torch version",
+    "numpy": "numpy version",
+    "metaworld": "metaworld version (empty if absent)",
+    "robosuite": "robosuite version (empty if absent)",
+    "git_commit": "commit of the clbench checkout that made the run",
+    "config_hash": "hash of the resolved configuration (seed excluded)",
+    "run_id": "sequence/method/seed<k>-<config_hash>",
+    "schema": "leaderboard schema version",
+}
+AGGREGATED = ("average_success", "forgetting", "bwt", "forward_transfer", "task_id_accuracy")
+
+
+def leaderboard_name(tasks: list[str]) -> str:
+    return runs.sequence_slug(tasks) + ".csv"
+
+
+def row_from_run(path: Path) -> dict[str, Any]:
+    """The leaderboard row of one finished run dir."""
+    path = Path(path)
+    if not runs.is_run_dir(path):
+        raise ClbenchError(f"{path} is not a clbench run directory")
+    if not runs.is_finished(path):
+        raise ClbenchError(f"{path} is not finished (no metrics.json); resume it first")
+    m = json.loads((path / runs.METRICS).read_text())
+    v = json.loads((path / "versions.json").read_text())
+    timing_path = path / "timing.json"
+    wall = 0.0
+    if timing_path.exists():
+        wall = float(sum(p["seconds"] for p in json.loads(timing_path.read_text())["phases"]))
+    tasks = list(m["sequence"])
+    row = {
+        "sequence": ",".join(tasks),
+        "method": m["method"],
+        "setting": "upper_bound" if m.get("upper_bound") else "continual",
+        "task_aware": bool(m.get("task_aware", False)),
+        "seed": int(m["seed"]),
+        "average_success": m["average_success"],
+        "forgetting": m["forgetting"],
+        "max_forgetting": m["max_forgetting"],
+        "bwt": m["bwt"],
+        "forward_transfer": m["forward_transfer"],
+        "task_id_accuracy": m.get("task_id_accuracy"),
+        "final_success": json.dumps(dict(zip(tasks, m["final_success_per_task"])), sort_keys=True),
+        "wall_time_s": round(wall, 3),
+        "clbench": v.get("clbench"),
+        "mujoco": v.get("mujoco"),
+        "torch": v.get("torch"),
+        "numpy": v.get("numpy"),
+        "metaworld": v.get("metaworld"),
+        "robosuite": v.get("robosuite"),
+        "git_commit": v.get("git_commit"),
+        "config_hash": m["config_hash"],
+        "run_id": f"{runs.sequence_slug(tasks)}/{m['method']}/seed{m['seed']}-{m['config_hash']}",
+        "schema": SCHEMA_VERSION,
+    }
+    return row
+
+
+def read(path: Path) -> pd.DataFrame:
+    """A leaderboard CSV, checked against the schema (an empty frame if the file is absent)."""
+    path = Path(path)
+    if not path.exists():
+        return pd.DataFrame(columns=list(COLUMNS))
+    try:
+        frame = pd.read_csv(path, dtype={"git_commit": str, "config_hash": str, "run_id": str})
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise ClbenchError(f"{path} is not a readable leaderboard CSV ({type(exc).__name__})") from None
+    missing = [c for c in COLUMNS if c not in frame.columns]
+    extra = [c for c in frame.columns if c not in COLUMNS]
+    if missing or extra:
+        what = f"missing {', '.join(missing)}" if missing else f"unexpected {', '.join(extra)}"
+        raise ClbenchError(f"{path} does not have the leaderboard schema v{SCHEMA_VERSION} ({what})")
+    return frame[list(COLUMNS)]
+
+
+def _to_csv(frame: pd.DataFrame) -> bytes:
+    buf = io.StringIO()
+    frame.to_csv(buf, index=False, float_format="%.10g", lineterminator="\n")
+    return buf.getvalue().encode()
+
+
+def publish(run_dirs: Iterable[Path], path: Path) -> int:
+    """Add the runs' rows to the leaderboard at ``path``; returns how many rows were new."""
+    new_rows = [row_from_run(Path(d)) for d in run_dirs]  # validate all before locking
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(path) + ".lock", timeout=120):
+        frame = read(path)
+        seen = set(zip(frame["run_id"].astype(str), frame["config_hash"].astype(str)))
+        added = []
+        for row in new_rows:
+            key = (row["run_id"], row["config_hash"])
+            if key not in seen:
+                seen.add(key)
+                added.append(row)
+        if added:
+            frame = pd.concat([frame, pd.DataFrame(added, columns=list(COLUMNS))], ignore_index=True)
+            frame = frame.sort_values(["sequence", "method", "config_hash", "seed"], kind="stable")
+            atomic_write_bytes(path, _to_csv(frame))
+    return len(added)
+
+
+def aggregate(frame: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
+    """Per (sequence, method, setting, config): mean + 90 % bootstrap CI and IQM + stratified CI."""
+    from rliable import library as rly
+    from rliable import metrics as rmetrics
+
+    out = []
+    keys = ["sequence", "method", "setting", "task_aware", "config_hash"]
+    for group, rows in frame.groupby(keys, sort=True, dropna=False):
+        rec: dict[str, Any] = dict(zip(keys, group))
+        rec["seeds"] = int(len(rows))
+        for col in AGGREGATED:
+            values = pd.to_numeric(rows[col], errors="coerce").dropna().to_numpy(float)
+            if values.size == 0:
+                rec.update({col: np.nan, f"{col}_lo": np.nan, f"{col}_hi": np.nan, f"{col}_iqm": np.nan})
+                continue
+            mean, lo, hi = metrics.bootstrap_ci(values, seed=seed)
+            rec.update({col: mean, f"{col}_lo": lo, f"{col}_hi": hi})
+            if col == "average_success":
+                per_task = np.array([list(json.loads(s).values()) for s in rows["final_success"]], float)
+                point, ci = rly.get_interval_estimates(
+                    {"m": per_task}, lambda x: np.array([rmetrics.aggregate_iqm(x)]),
+                    reps=2000, confidence_interval_size=0.90, random_state=np.random.RandomState(seed),
+                )
+                rec.update(iqm=float(point["m"][0]), iqm_lo=float(ci["m"][0][0]), iqm_hi=float(ci["m"][1][0]))
+        out.append(rec)
+    return pd.DataFrame(out)
+
+
+def render_markdown(frame: pd.DataFrame) -> str:
+    """A markdown table of ``aggregate`` output."""
+    agg = aggregate(frame)
+    lines = [
+        "| sequence | method | setting | seeds | average success (90 % CI) | IQM (90 % CI) | forgetting | BWT | FWT | task-ID acc. |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for _, r in agg.iterrows():
+        tid = "" if pd.isna(r["task_id_accuracy"]) else f"{r['task_id_accuracy']:.3f}"
+        lines.append(
+            f"| {r['sequence']} | {r['method']} | {r['setting']}{' (task-aware)' if r['task_aware'] else ''} | {r['seeds']} "
+            f"| {r['average_success']:.3f} [{r['average_success_lo']:.3f}, {r['average_success_hi']:.3f}] "
+            f"| {r['iqm']:.3f} [{r['iqm_lo']:.3f}, {r['iqm_hi']:.3f}] "
+            f"| {r['forgetting']:.3f} | {r['bwt']:.3f} | {r['forward_transfer']:.3f} | {tid} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def boards(directory: Path) -> dict[str, pd.DataFrame]:
+    """Every leaderboard CSV in ``directory``, by file stem."""
+    directory = Path(directory)
+    return {p.stem: read(p) for p in sorted(directory.glob("*.csv"))}
+
+
+def _bar_figure(agg: pd.DataFrame, title: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from clbench.figures import _save
+
+    labels = [f"{m}{' (UB)' if s == 'upper_bound' else ''}" for m, s in zip(agg["method"], agg["setting"])]
+    mean = agg["average_success"].to_numpy(float)
+    err = np.vstack([mean - agg["average_success_lo"].to_numpy(float), agg["average_success_hi"].to_numpy(float) - mean])
+    fig, ax = plt.subplots(figsize=(1.5 + 0.9 * len(labels), 3.2))
+    ax.bar(range(len(labels)), mean, yerr=err, capsize=4, color="tab:blue")
+    ax.scatter(range(len(labels)), agg["iqm"].to_numpy(float), color="black", marker="D", zorder=3, label="IQM")
+    ax.set_xticks(range(len(labels)), labels, rotation=20, ha="right")
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("average success")
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def render(directory: Path) -> tuple[Path, Path]:
+    """``index.md`` and ``index.html`` (with one figure per sequence) for a leaderboard dir."""
+    import html
+
+    from clbench.atomic import atomic_write_text
+
+    directory = Path(directory)
+    found = boards(directory)
+    if not found:
+        raise ClbenchError(f"no leaderboard CSVs in {directory}")
+    md = ["# clbench leaderboards", "", "Mean with a 90 % bootstrap CI and rliable's IQM with a stratified-bootstrap 90 % CI, across seeds (fixed random state 0). UB = batch upper bound, not a continual method.", ""]
+    body = []
+    for stem, frame in found.items():
+        if frame.empty:
+            continue
+        agg = aggregate(frame)
+        fig = directory / "figures" / f"{stem}.png"
+        _bar_figure(agg, stem, fig)
+        table = render_markdown(frame)
+        md += [f"## {stem}", "", f"![{stem}](figures/{stem}.png)", "", table]
+        rows = "".join(
+            "<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in line.strip("|").split("|")) + "</tr>"
+            for line in table.splitlines()[2:]
+        )
+        head = "".join(f"<th>{html.escape(c.strip())}</th>" for c in table.splitlines()[0].strip("|").split("|"))
+        body.append(
+            f"<section><h2>{html.escape(stem)}</h2><img src='figures/{stem}.png' alt='{html.escape(stem)}'>"
+            f"<table class='board'><thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table></section>"
+        )
+    md_path, html_path = directory / "index.md", directory / "index.html"
+    atomic_write_text(md_path, "\n".join(md))
+    page = (
+        "<!doctype html><html><head><meta charset='utf-8'><title>clbench leaderboards</title>"
+        "<style>body{font-family:sans-serif;margin:2em}table{border-collapse:collapse}"
+        "td,th{border:1px solid #999;padding:4px 8px}img{max-width:600px;display:block}</style></head>"
+        f"<body><h1>clbench leaderboards</h1>{''.join(body)}</body></html>"
+    )
+    atomic_write_text(html_path, page)
+    return md_path, html_path

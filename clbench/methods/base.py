@@ -1,0 +1,107 @@
+"""The Method interface every continual-learning method implements.
+
+The protocol calls ``learn`` once per task, in order, then ``act`` on batches of (zero-padded)
+observations for every task of the sequence.  A method that needs the task identity at test
+time implements ``infer_task``; the protocol hands it a policy-free probe and records how often
+it is right.  ``state_dict`` must capture everything needed to resume after a task.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+from clbench.tasks.base import Task
+
+
+@dataclass(frozen=True)
+class MethodConfig:
+    """Base for method configuration dataclasses (every field settable with ``--set``).
+
+    Field metadata may carry ``min`` / ``max`` (inclusive) or ``gt`` (exclusive lower bound)
+    and ``help``; ``clbench.config`` validates ``--set`` values against them.
+    """
+
+
+@dataclass(frozen=True)
+class SequenceSpec:
+    """What a method is told about the sequence when it is built."""
+
+    tasks: tuple[str, ...]
+    state_dim: int  # the largest state dim: observations arrive zero-padded to it
+    action_dim: int  # the largest action dim: a task uses the first ``action_dims[i]`` outputs
+    state_dims: tuple[int, ...]
+    action_dims: tuple[int, ...]
+
+
+@dataclass
+class LearnContext:
+    """What ``Method.learn`` gets for one task."""
+
+    task: Task
+    task_index: int
+    config: Any  # the method's config resolved for this task (``key@task=`` applied)
+    seed: int
+    rng: np.random.Generator
+    spec: SequenceSpec
+    teacher_data: Callable[[], Any]  # -> TeacherDataset (unpadded); generated or cached on demand
+    log: Callable[[str, float, int], None]  # (name, value, step): losses, curves
+    progress: Callable[[int, int], None]  # (done, total) for the progress bar
+
+    def pad_states(self, states: np.ndarray) -> np.ndarray:
+        """Zero-pad states at the end to the sequence's largest state dim."""
+        return pad_to(states, self.spec.state_dim)
+
+    def pad_actions(self, actions: np.ndarray) -> np.ndarray:
+        return pad_to(actions, self.spec.action_dim)
+
+
+def pad_to(x: np.ndarray, dim: int) -> np.ndarray:
+    if x.shape[-1] == dim:
+        return x
+    if x.shape[-1] > dim:
+        raise ValueError(f"cannot pad dim {x.shape[-1]} down to {dim}")
+    pad = [(0, 0)] * (x.ndim - 1) + [(0, dim - x.shape[-1])]
+    return np.pad(x, pad)
+
+
+class Method(ABC):
+    """A continual-learning method.
+
+    ``needs`` declares what the method requires of a task (``teacher_data``, ``env``,
+    ``cost``) so impossible pairs fail with an error naming the need.
+    """
+
+    name: ClassVar[str] = ""
+    description: ClassVar[str] = ""
+    Config: ClassVar[type] = MethodConfig
+    needs: ClassVar[frozenset[str]] = frozenset({"teacher_data"})
+    upper_bound: ClassVar[bool] = False  # True for batch (non-continual) reference methods
+
+    def __init__(self, config: Any, spec: SequenceSpec, seed: int) -> None:
+        self.config = config
+        self.spec = spec
+        self.seed = seed
+
+    @abstractmethod
+    def learn(self, ctx: LearnContext) -> None:
+        """Learn one task; called once per task, in sequence order."""
+
+    @abstractmethod
+    def act(self, obs: np.ndarray, task_id: int) -> np.ndarray:
+        """Actions (n, spec.action_dim) for padded observations (n, spec.state_dim)."""
+
+    def infer_task(self, probe: np.ndarray, candidates: list[int]) -> int | None:
+        """Task id from a probe (rollouts, steps, state_dim), or None if the method can't tell."""
+        return None
+
+    @abstractmethod
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to restore the method after a task (tensors, numbers, lists)."""
+
+    @abstractmethod
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...

@@ -1,0 +1,154 @@
+"""The base learner on teacher data: one network trained on each task's pairs in turn.
+
+Continual-learning baselines differ from it only in small hooks, so each stays a page long:
+``start_task`` before training, ``penalty`` added to the loss of every minibatch, ``end_task``
+after training (EWC computes its Fisher there, IMM merges there).  Finetune is this class with
+no hooks at all.
+
+Inputs and targets are standardised with statistics accumulated over every task seen so far
+(counts, sums and squared sums only — no data is kept), because joint velocities, positions
+and torques differ by orders of magnitude and an unscaled MSE would fit the torques alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from clbench.methods.base import LearnContext, Method, MethodConfig, SequenceSpec
+from clbench.methods.nets import mlp
+
+
+@dataclass(frozen=True)
+class LearnerConfig(MethodConfig):
+    hidden: tuple[int, ...] = field(default=(64, 100, 64, 32), metadata={"help": "hidden layer sizes (the PGPL paper's baselines)"})
+    lr: float = field(default=1e-3, metadata={"gt": 0.0, "help": "Adam learning rate"})
+    batch_size: int = field(default=25, metadata={"min": 1, "help": "minibatch size"})
+    epochs: int = field(default=100, metadata={"min": 1, "help": "passes over the task's teacher pairs"})
+    weight_decay: float = field(default=0.0, metadata={"min": 0.0, "help": "Adam weight decay"})
+    normalize: bool = field(default=True, metadata={"help": "standardise inputs and targets"})
+
+
+class RunningMoments(nn.Module):
+    """Mean and std from accumulated count, sum and squared sum (buffers, so they checkpoint)."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("total", torch.zeros(dim, dtype=torch.float64))
+        self.register_buffer("squares", torch.zeros(dim, dtype=torch.float64))
+
+    def update(self, x: np.ndarray) -> None:
+        x64 = torch.as_tensor(x, dtype=torch.float64)
+        self.count += x64.shape[0]
+        self.total += x64.sum(0)
+        self.squares += (x64**2).sum(0)
+
+    def mean_std(self) -> tuple[torch.Tensor, torch.Tensor]:
+        if float(self.count) == 0:
+            return torch.zeros_like(self.total).float(), torch.ones_like(self.total).float()
+        mean = self.total / self.count
+        var = (self.squares / self.count - mean**2).clamp_min(0.0)
+        std = torch.sqrt(var)
+        std = torch.where(std > 1e-6, std, torch.ones_like(std))  # padded/constant dims stay as they are
+        return mean.float(), std.float()
+
+
+class TeacherLearner(Method):
+    """Behaviour cloning of each task's teacher pairs into one shared network."""
+
+    Config = LearnerConfig
+    needs = frozenset({"teacher_data"})
+
+    def __init__(self, config: LearnerConfig, spec: SequenceSpec, seed: int) -> None:
+        super().__init__(config, spec, seed)
+        self.net = mlp([spec.state_dim, *config.hidden, spec.action_dim])
+        self.x_stats = RunningMoments(spec.state_dim)
+        self.y_stats = RunningMoments(spec.action_dim)
+        self.tasks_learned = 0
+
+    # -- hooks for CL variants ---------------------------------------------------------------
+    def start_task(self, ctx: LearnContext, x: torch.Tensor, y: torch.Tensor) -> None:
+        """Before training on a task (normalised inputs/targets given)."""
+
+    def penalty(self) -> torch.Tensor | None:
+        """Extra loss term added to every minibatch (None for none)."""
+        return None
+
+    def end_task(self, ctx: LearnContext, x: torch.Tensor, y: torch.Tensor) -> None:
+        """After training on a task."""
+
+    # -- the shared training loop -------------------------------------------------------------
+    def task_pairs(self, ctx: LearnContext) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Padded (states, actions) and a per-pair mask of the task's real action dims."""
+        dataset = ctx.teacher_data()
+        states, actions = dataset.pairs()
+        x = ctx.pad_states(states.astype(np.float64))
+        y = ctx.pad_actions(actions.astype(np.float64))
+        mask = np.zeros(ctx.spec.action_dim)
+        mask[: actions.shape[-1]] = 1.0
+        return x, y, mask
+
+    def _normalized(self, x: np.ndarray, y: np.ndarray, mask: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        cfg: LearnerConfig = self.config
+        if cfg.normalize:
+            self.x_stats.update(x)
+            self.y_stats.update(y)
+        xm, xs = self.x_stats.mean_std()
+        ym, ys = self.y_stats.mean_std()
+        xt = (torch.as_tensor(x, dtype=torch.float32) - xm) / xs
+        yt = (torch.as_tensor(y, dtype=torch.float32) - ym) / ys
+        return xt, yt
+
+    def learn(self, ctx: LearnContext) -> None:
+        cfg: LearnerConfig = ctx.config
+        x, y, mask = self.task_pairs(ctx)
+        xt, yt = self._normalized(x, y, mask)
+        mask_t = torch.as_tensor(mask, dtype=torch.float32)
+        self.start_task(ctx, xt, yt)
+        opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        n = xt.shape[0]
+        gen = torch.Generator().manual_seed(int(ctx.rng.integers(2**31)))
+        steps_per_epoch = (n + cfg.batch_size - 1) // cfg.batch_size
+        for epoch in range(cfg.epochs):
+            order = torch.randperm(n, generator=gen)
+            total = 0.0
+            for b in range(steps_per_epoch):
+                idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
+                pred = self.net(xt[idx])
+                loss = (((pred - yt[idx]) ** 2) * mask_t).sum(1).mean() / mask_t.sum()
+                extra = self.penalty()
+                full = loss + extra if extra is not None else loss
+                opt.zero_grad()
+                full.backward()
+                opt.step()
+                total += float(loss.detach())
+            ctx.log("train/policy_loss", total / steps_per_epoch, epoch)
+            ctx.progress(epoch + 1, cfg.epochs)
+        self.end_task(ctx, xt, yt)
+        self.tasks_learned += 1
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, task_id: int) -> np.ndarray:
+        xm, xs = self.x_stats.mean_std()
+        ym, ys = self.y_stats.mean_std()
+        x = (torch.as_tensor(obs, dtype=torch.float32) - xm) / xs
+        return (self.net(x) * ys + ym).double().numpy()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "net": self.net.state_dict(),
+            "x_stats": self.x_stats.state_dict(),
+            "y_stats": self.y_stats.state_dict(),
+            "tasks_learned": self.tasks_learned,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.net.load_state_dict(state["net"])
+        self.x_stats.load_state_dict(state["x_stats"])
+        self.y_stats.load_state_dict(state["y_stats"])
+        self.tasks_learned = int(state["tasks_learned"])

@@ -1,0 +1,146 @@
+"""Continual-learning metrics as pure functions of the success matrix (numpy only).
+
+R has one row per evaluation point — row 0 is ``init`` (before any training) and row i+1 is
+"after learning task i" — and one column per task.  Keeping the init row inside R means forward
+transfer needs no side channel.  Conventions follow design.md §4 and are echoed in
+``conventions()`` so every metrics.json says which ones it used.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _check(R: np.ndarray) -> np.ndarray:
+    R = np.asarray(R, dtype=float)
+    if R.ndim != 2 or R.shape[0] != R.shape[1] + 1:
+        raise ValueError(f"R must have shape (T+1, T) with the init row first, got {R.shape}")
+    return R
+
+
+def after(R: np.ndarray, i: int) -> np.ndarray:
+    """Row "after learning task i" (0-based task index)."""
+    return _check(R)[i + 1]
+
+
+def average_success(R: np.ndarray) -> float:
+    """A = mean_j R[after T-1][j]."""
+    R = _check(R)
+    return float(np.mean(R[-1]))
+
+
+def forgetting_per_task(R: np.ndarray) -> np.ndarray:
+    """F_j = R[after j][j] - R[after T-1][j] for j < T-1 (after-learning reference)."""
+    R = _check(R)
+    T = R.shape[1]
+    return np.array([R[j + 1, j] - R[-1, j] for j in range(T - 1)])
+
+
+def forgetting(R: np.ndarray) -> float:
+    """Mean after-learning forgetting over j < T-1; 0 for a single task (nothing to forget)."""
+    f = forgetting_per_task(R)
+    return float(np.mean(f)) if f.size else 0.0
+
+
+def max_forgetting_per_task(R: np.ndarray) -> np.ndarray:
+    """max_{i<T-1} R[after i][j] - R[after T-1][j] for j < T-1 (rows from after task j on)."""
+    R = _check(R)
+    T = R.shape[1]
+    return np.array([np.max(R[j + 1 : T, j]) - R[-1, j] for j in range(T - 1)])
+
+
+def max_forgetting(R: np.ndarray) -> float:
+    f = max_forgetting_per_task(R)
+    return float(np.mean(f)) if f.size else 0.0
+
+
+def backward_transfer(R: np.ndarray) -> float:
+    """BWT = -mean_{j<T-1} F_j (GEM form): negative when tasks are forgotten."""
+    return 0.0 - forgetting(R) + 0.0  # + 0.0 turns -0.0 into 0.0
+
+
+def forward_transfer_per_task(R: np.ndarray) -> np.ndarray:
+    """GEM forward transfer R[after j-1][j] - R[init][j] for j >= 1."""
+    R = _check(R)
+    T = R.shape[1]
+    return np.array([R[j, j] - R[0, j] for j in range(1, T)])
+
+
+def forward_transfer(R: np.ndarray) -> float:
+    f = forward_transfer_per_task(R)
+    return float(np.mean(f)) if f.size else 0.0
+
+
+def normalized_forward_transfer(auc_cl: np.ndarray, auc_ref: np.ndarray) -> float:
+    """Continual World's form: mean_j (AUC_cl - AUC_ref) / (1 - AUC_ref); needs reference runs."""
+    auc_cl, auc_ref = np.asarray(auc_cl, float), np.asarray(auc_ref, float)
+    denom = 1.0 - auc_ref
+    ft = np.where(denom > 0, (auc_cl - auc_ref) / np.where(denom > 0, denom, 1.0), 0.0)
+    return float(np.mean(ft))
+
+
+def confusion_matrix(true_ids: np.ndarray, inferred_ids: np.ndarray, n_tasks: int) -> np.ndarray:
+    """C[t][p] = how often true task t was inferred as p; an unknown inference (-1) is dropped."""
+    C = np.zeros((n_tasks, n_tasks), dtype=int)
+    for t, p in zip(np.asarray(true_ids, int), np.asarray(inferred_ids, int)):
+        if 0 <= p < n_tasks:
+            C[t, p] += 1
+    return C
+
+
+def task_id_accuracy(true_ids: np.ndarray, inferred_ids: np.ndarray) -> float:
+    """Fraction of evaluations whose inferred id equals the true one (NaN when there are none)."""
+    true_ids, inferred_ids = np.asarray(true_ids, int), np.asarray(inferred_ids, int)
+    if true_ids.size == 0:
+        return float("nan")
+    return float(np.mean(true_ids == inferred_ids))
+
+
+def bootstrap_ci(
+    values: np.ndarray, level: float = 0.90, n_boot: int = 10_000, seed: int = 0
+) -> tuple[float, float, float]:
+    """(mean, low, high): percentile bootstrap CI of the mean across seeds, fixed random state."""
+    values = np.asarray(values, float)
+    if values.size == 0:
+        raise ValueError("no values to aggregate")
+    mean = float(np.mean(values))
+    if values.size == 1:
+        return mean, mean, mean
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, values.size, size=(n_boot, values.size))
+    means = values[idx].mean(axis=1)
+    alpha = (1.0 - level) / 2.0
+    return mean, float(np.quantile(means, alpha)), float(np.quantile(means, 1.0 - alpha))
+
+
+def conventions() -> dict[str, str]:
+    return {
+        "R": "rows: init, then after learning each task; columns: evaluated task; success rate over the test set",
+        "forgetting": "R[after j][j] - R[after last][j], mean over j < T-1 (after-learning reference)",
+        "max_forgetting": "max_{i<T-1} R[after i][j] - R[after last][j], mean over j < T-1",
+        "bwt": "-forgetting (GEM form)",
+        "forward_transfer": "R[after j-1][j] - R[init][j], mean over j >= 1 (GEM form)",
+        "task_id_accuracy": "over evaluated pairs (after i, task j <= i) of task-agnostic runs",
+        "ci": "percentile bootstrap of the mean across seeds, 90 %, 10000 resamples, seed 0",
+    }
+
+
+def summarize(R: np.ndarray, true_ids: np.ndarray | None = None, inferred: np.ndarray | None = None) -> dict:
+    """All single-run metrics of section 4 as plain floats (for metrics.json)."""
+    R = _check(R)
+    out = {
+        "average_success": average_success(R),
+        "forgetting": forgetting(R),
+        "forgetting_per_task": forgetting_per_task(R).tolist(),
+        "max_forgetting": max_forgetting(R),
+        "bwt": backward_transfer(R),
+        "forward_transfer": forward_transfer(R),
+        "forward_transfer_per_task": forward_transfer_per_task(R).tolist(),
+        "final_success_per_task": R[-1].tolist(),
+    }
+    if true_ids is not None and inferred is not None and len(true_ids):
+        out["task_id_accuracy"] = task_id_accuracy(true_ids, inferred)
+        out["task_id_confusion"] = confusion_matrix(true_ids, inferred, R.shape[1]).tolist()
+    else:
+        out["task_id_accuracy"] = None
+    return out

@@ -1,0 +1,117 @@
+"""Run directories: where a run lives, what makes a folder one of ours, and the files in it.
+
+A run dir is ``<out>/<sequence>/<method>/seed<k>-<confighash>/``.  ``config.json`` (with
+``"clbench_run": true``) is written first, so a folder without it is not ours and is never
+written into.  ``metrics.json`` is written last, so its presence means the run finished.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import platform
+import subprocess
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+from clbench.atomic import atomic_write_bytes, atomic_write_text
+from clbench.errors import ClbenchError
+
+CONFIG = "config.json"
+METRICS = "metrics.json"
+CHECKPOINTS = "checkpoints"
+
+_VERSIONED = ("clbench", "mujoco", "torch", "numpy", "gymnasium", "pandas", "metaworld", "robosuite", "rerun-sdk", "stable-baselines3")
+
+
+def sequence_slug(tasks: list[str]) -> str:
+    """Folder and leaderboard name of a sequence: commas become dashes, '@' stays readable."""
+    return "-".join(tasks).replace("@", "_")
+
+
+def run_dir(out: Path, sequence: str, method: str, seed: int, config_hash: str) -> Path:
+    return out / sequence / method / f"seed{seed}-{config_hash}"
+
+
+def check_writable(out: Path) -> None:
+    """Refuse an ``--out`` we could not write to, before anything is created."""
+    probe = out
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        raise ClbenchError(f"--out {out} is not a directory ({probe} is a file)")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise ClbenchError(f"--out {out} is not writable")
+
+
+def is_run_dir(path: Path) -> bool:
+    try:
+        return bool(json.loads((path / CONFIG).read_text()).get("clbench_run"))
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def is_finished(path: Path) -> bool:
+    return (path / METRICS).exists()
+
+
+def prepare(path: Path, *, resume: bool, force: bool) -> None:
+    """Check that the run may go into ``path``; raises before touching anything."""
+    if not path.exists():
+        return
+    if not path.is_dir() or (any(path.iterdir()) and not is_run_dir(path)):
+        raise ClbenchError(f"{path} exists and is not a clbench run directory; refusing to write into it")
+    if force or resume:
+        return
+    if is_finished(path):
+        raise ClbenchError(f"{path} holds a finished run; pass --resume to reuse it or --force to redo it")
+    if is_run_dir(path):
+        raise ClbenchError(f"{path} holds an unfinished run; pass --resume to continue it or --force to restart it")
+
+
+def clear(path: Path) -> None:
+    """Remove a previous run's outputs (``--force``), keeping the folder."""
+    import shutil
+
+    for child in path.iterdir():
+        if child.is_dir():
+            shutil.rmtree(child)
+        else:
+            child.unlink()
+
+
+def write_json(path: Path, obj: Any) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def write_frame(path: Path, frame: Any) -> None:
+    """A pandas DataFrame as CSV, atomically, with a fixed float format for byte stability."""
+    buf = io.StringIO()
+    frame.to_csv(buf, index=False, float_format="%.10g", lineterminator="\n")
+    atomic_write_bytes(path, buf.getvalue().encode())
+
+
+def versions() -> dict[str, Any]:
+    out: dict[str, Any] = {"python": platform.python_version()}
+    for name in _VERSIONED:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    out["git_commit"] = git_commit()
+    return out
+
+
+def git_commit() -> str | None:
+    here = Path(__file__).resolve().parent
+    try:
+        res = subprocess.run(
+            ["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=False
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return res.stdout.strip() or None if res.returncode == 0 else None

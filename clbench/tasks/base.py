@@ -1,0 +1,187 @@
+"""The Task interface: what every task family gives the protocol, the teachers and the methods.
+
+A task has one or more *training conditions* (where teacher data comes from) and a fixed *test
+set* of conditions (where it is evaluated).  Evaluation never goes through per-episode
+Gymnasium objects: it asks the task for a ``BatchSim`` that advances every test condition in
+lockstep, so one policy forward serves the whole grid at each control step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One variant of a task: named parameters (base offset, start angle, ...)."""
+
+    params: Mapping[str, float]
+
+    def as_columns(self) -> dict[str, float]:
+        """The parameters as ``cond_<name>`` columns for grids.csv."""
+        return {f"cond_{k}": float(v) for k, v in self.params.items()}
+
+
+@dataclass
+class Outcome:
+    """Per-episode results of a batch of rollouts, one entry per condition.
+
+    ``score`` is the task's own continuous measure (final distance, final angle, ...), so grids
+    show *how far* a failure was, not only that it failed.  ``failure`` is '' or a reason
+    (``nan_action``, ``unstable_sim``) that made the episode a failure regardless of success.
+    """
+
+    success: np.ndarray  # (n,) bool
+    score: np.ndarray  # (n,) float
+    ret: np.ndarray  # (n,) float, sum of rewards (= -cost)
+    failure: list[str]
+    extras: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+class BatchSim(Protocol):
+    """N conditions of one task stepped together, with faults detected per row."""
+
+    n: int
+
+    def reset(self) -> np.ndarray:
+        """Initial observations, shape (n, state_dim)."""
+
+    def step(self, action: np.ndarray) -> np.ndarray:
+        """Apply (n, action_dim) actions for one control step; return (n, state_dim)."""
+
+    def mark_failure(self, rows: np.ndarray, reason: str) -> None:
+        """Record that these rows failed for ``reason`` (the first reason sticks)."""
+
+    def outcome(self) -> Outcome:
+        """Results after the episode (or as far as it went)."""
+
+
+@dataclass
+class CostExpansion:
+    """Second-order expansion of a trajectory cost over the physical state x = (qpos, qvel).
+
+    Shapes for a horizon T with states x_0..x_T and controls u_0..u_{T-1}: l (T+1,),
+    lx (T+1, nx), lxx (T+1, nx, nx), lu (T, nu), luu (T, nu, nu), lux (T, nu, nx).
+    The last state carries the final cost; controls at T do not exist.
+    """
+
+    l: np.ndarray
+    lx: np.ndarray
+    lxx: np.ndarray
+    lu: np.ndarray
+    luu: np.ndarray
+    lux: np.ndarray
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """Base for per-family task configuration dataclasses (settable with ``--set task.KEY=``)."""
+
+
+class Task(ABC):
+    """A task: dims, conditions, simulation and success test.
+
+    Subclasses set the class attributes and implement the abstract methods.  ``name`` is the
+    registry name (``pendulum@0``, ``peg``) and must be stable: caches and run dirs key on it.
+    """
+
+    family: ClassVar[str]
+    description: ClassVar[str]
+    Config: ClassVar[type[TaskConfig]] = TaskConfig
+    # What the task offers methods: "env" (a Gymnasium env), "cost" (derivatives for
+    # trajectory optimisation), "teacher_data" (a teacher that makes a dataset).
+    provides: ClassVar[frozenset[str]] = frozenset({"env"})
+
+    def __init__(self, name: str, config: TaskConfig | None = None) -> None:
+        self.name = name
+        self.config = config if config is not None else self.Config()
+
+    # -- dimensions and conditions -------------------------------------------------------
+    @property
+    @abstractmethod
+    def state_dim(self) -> int: ...
+
+    @property
+    @abstractmethod
+    def action_dim(self) -> int: ...
+
+    @property
+    @abstractmethod
+    def horizon(self) -> int: ...
+
+    @abstractmethod
+    def train_conditions(self) -> list[Condition]: ...
+
+    @abstractmethod
+    def test_conditions(self) -> list[Condition]: ...
+
+    def validation_conditions(self) -> list[Condition]:
+        """Conditions for hyper-parameter selection, disjoint from every test set."""
+        return []
+
+    # -- simulation ------------------------------------------------------------------------
+    @abstractmethod
+    def batch(self, conditions: list[Condition]) -> BatchSim:
+        """A batched simulation of these conditions, ready for ``reset``."""
+
+    @abstractmethod
+    def make_env(self, condition: Condition | None = None) -> Any:
+        """A Gymnasium env for one condition (the first training condition by default)."""
+
+    # -- identity --------------------------------------------------------------------------
+    def fingerprint(self) -> dict[str, Any]:
+        """Everything that defines the task's data: cache keys and run configs hash this."""
+        return {"name": self.name, "family": self.family, "config": dataclasses.asdict(self.config)}
+
+
+class MujocoTask(Task):
+    """A task simulated by MuJoCo, which trajectory optimisers (iLQR, GPS) can work on.
+
+    The physical state is (qpos, qvel) of the model; the observation may add site positions
+    and their finite-difference velocities.  Controllers in ``clbench.control`` need only the
+    methods below.
+    """
+
+    frame_skip: ClassVar[int] = 5
+    provides: ClassVar[frozenset[str]] = frozenset({"env", "cost", "teacher_data"})
+
+    def teacher_config(self) -> Any:
+        """The teacher configuration this task's data is made with (override per family)."""
+        from clbench.control.teacher import TeacherConfig
+
+        return TeacherConfig()
+
+    @abstractmethod
+    def model_for(self, condition: Condition) -> Any:
+        """An ``mujoco.MjModel`` for this condition (each condition may be its own variant)."""
+
+    @abstractmethod
+    def initial_state(self, condition: Condition) -> np.ndarray:
+        """Physical initial state x0 = concat(qpos, qvel) for this condition."""
+
+    @abstractmethod
+    def observe(self, model: Any, data: Any, prev_obs: np.ndarray | None) -> np.ndarray:
+        """The observation at ``data`` (``prev_obs`` is None at t = 0, for FD velocities)."""
+
+    @abstractmethod
+    def cost_expansion(
+        self, condition: Condition, states: np.ndarray, controls: np.ndarray
+    ) -> CostExpansion:
+        """Quadratic expansion of the cost around a (T+1, nx) / (T, nu) trajectory."""
+
+    @abstractmethod
+    def judge(self, condition: Condition, obs: np.ndarray) -> tuple[bool, float, dict[str, float]]:
+        """Success, score and extras from one episode's observations, shape (T+1, state_dim)."""
+
+    def step_cost(self, condition: Condition, obs: np.ndarray, action: np.ndarray) -> float:
+        """Running cost of the control step that applied ``action`` and led to ``obs``.
+
+        Returns are minus its sum, so every method is scored by the same number.
+        """
+        return 0.5 * float(np.sum(action**2))

@@ -1,0 +1,319 @@
+"""Door opening: a 6-motor arm hooks a door handle and pulls the door open (PGPL's 38-D task).
+
+Model (``assets/door.xml``, written for clbench): the PR2-like arm of the peg task without the
+forearm roll joint (6 hinges, 6 motors of +-100 N m, gravity 0, Euler, timestep 0.01, 5
+substeps per control step, T = 100), an L-shaped hook (finger 0.15 m plus tip 0.15 m down),
+and a door on a z hinge (range [-2, 0], damping 5; negative angles swing the door toward the
+robot).  The public door geometry makes pulling ill-posed, so the door follows the redesign
+of the feasibility study: a 4.8 kg door, a bar handle on two posts with a 0.10 m gap for the
+hook tip, friction (condim 3) on hook and bar, and target sites 0.03 m past the bar axis on the
+robot side, so the hook behind the bar can only approach them by pulling.  The arm base is
+yawed 45 degrees (see the XML) so that the paper's start pose does not reach through the door.
+
+State (38) = 7 qpos (6 arm joints, door hinge) + 7 qvel + world positions of the sites
+``link_top``, ``link_bottom`` (hook tip, top and bottom), ``above_handle``, ``handle`` (12) +
+their finite-difference velocities (cur - prev) / 0.05 (12, zero at t = 0).  Action: 6 torques.
+Start: qpos (0, 0.5, 0, -0.6, -0.2, 0, door 0), qvel 0.
+
+Conditions move the arm base by (x, y): training at the corners of the 0.1 m square
+(0, 0), (0, 0.1), (0.1, 0), (0.1, 0.1) as in the PGPL / GPS door setup (the square is
+[0, 0.1]^2, not centred); test set 11 x 11 = 121 offsets uniform on that square (spacing
+0.01); validation offsets are odd multiples of 0.005, so never on the test grid.
+
+Success: door angle <= ``success_angle`` (-0.8 rad) at each of the last ``hold_steps`` (10)
+observations.  The cost's target is ``target_angle`` = -1.0 (the GPS door cost's): aiming past
+the threshold gives margin, while a threshold of -1.0 would fail nominals that open the door
+steadily to -0.85 (the feasibility study's solutions settled at -0.84 to -1.01).  ``judge``'s
+score is the *largest* (least open) angle over those last steps, so success <=> score <=
+success_angle; extras: ``max_open`` (most negative angle of the episode), ``final_angle``.
+
+Cost over the physical state x = (qpos, qvel), states x_0..x_T, controls u_0..u_{T-1}:
+  torque    0.5 sum_j wu_j u_j^2 with wu = torque_weight * 5e-5 / PR2_GAINS (6 gains; the
+            default torque_weight 10 is the GPS door's 0.1 times 100, which stops slamming);
+  door      door_weight * 0.5 * (t / T)^2 * (angle - target_angle)^2 (quadratic ramp);
+  waypoints waypoint_weight * (0.5 |d|^2 + 0.1 sqrt(1e-5 + |d|^2)) with
+            d = link_bottom - above_handle for t < reach_steps (25), and
+            d = [link_top - above_handle; link_bottom - handle] afterwards.
+Site derivatives go through ``mj_jacSite`` (Gauss-Newton: no second derivatives of the
+kinematics), so lx is exact and lxx is positive semi-definite.  ``step_cost`` (whose negative
+sum is every method's return) is the time-invariant version computed from the observation:
+torque + unramped door term + second-phase waypoint term.
+
+Hooks for teachers (``clbench.control``):
+  ``model_for(cond, contacts=False)``  a variant with contacts disabled;
+  ``solve_stages(cond)``  the staged solve that worked in the feasibility study: a contact-free
+        reach with the door term off, then the full cost with contacts; each ``SolveStage``
+        carries its model, its cost function (states, controls) -> CostExpansion and an
+        iteration budget; the teacher warm-starts each stage with the previous controls;
+  ``teacher_noise_scale()``  per-joint factors for exploration noise (torque units per unit
+        noise level), proportional to the PR2 gains so the heavy shoulder gets the most.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from clbench.errors import ClbenchError
+from clbench.registry import register_task
+from clbench.tasks.base import Condition, CostExpansion, MujocoTask, TaskConfig
+from clbench.tasks.mujoco_sim import MujocoBatch, MujocoConditionEnv
+
+ASSET = Path(__file__).parent / "assets" / "door.xml"
+ENV_ID = "clbench/DoorOpening-v0"
+
+# PR2 motor gains of the peg task without the forearm roll (0.111), one per door motor.
+PR2_GAINS = np.array([3.09, 1.08, 0.393, 0.674, 0.152, 0.098])
+X0_QPOS = np.array([0.0, 0.5, 0.0, -0.6, -0.2, 0.0, 0.0])
+SITES = ("link_top", "link_bottom", "above_handle", "handle")
+HINGE = 6  # qpos / qvel index of the door hinge
+SQUARE = (0.0, 0.1)  # the training offsets' square, [0, 0.1]^2 in x and y
+GRID_N = 11
+VALIDATION_OFFSETS = ((0.025, 0.035), (0.075, 0.065), (0.045, 0.085), (0.085, 0.015))
+_L1, _ALPHA = 0.1, 1e-5  # GPS CostLinWP: l = 0.5 |d|^2 + l1 sqrt(alpha + |d|^2)
+
+
+def _opt(default: Any, lo: float, hi: float, help: str) -> Any:
+    return field(default=default, metadata={"min": lo, "max": hi, "help": help})
+
+
+@dataclass(frozen=True)
+class DoorConfig(TaskConfig):
+    target_angle: float = _opt(-1.0, -2.0, 0.0, "door angle the cost pulls toward (rad)")
+    success_angle: float = _opt(-0.8, -2.0, 0.0, "success: angle at or below this (rad) ...")
+    hold_steps: int = _opt(10, 1, 100, "... at each of this many final observations")
+    torque_weight: float = _opt(10.0, 0.0, 1e4, "torque cost weight (GPS door: 0.1)")
+    door_weight: float = _opt(5.0, 0.0, 1e4, "door-angle cost weight (quadratic ramp)")
+    waypoint_weight: float = _opt(30.0, 0.0, 1e4, "hook-to-handle waypoint cost weight")
+    reach_steps: int = _opt(25, 0, 100, "steps aiming the hook bottom above the handle")
+    hinge_damping: float = _opt(5.0, 0.0, 100.0, "door hinge damping (N m s / rad)")
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not f.metadata["min"] <= value <= f.metadata["max"]:
+                raise ClbenchError(
+                    f"door config {f.name}={value} outside [{f.metadata['min']}, {f.metadata['max']}]"
+                )
+
+
+@dataclass
+class SolveStage:
+    """One stage of a staged trajectory optimisation (see ``DoorTask.solve_stages``)."""
+
+    name: str
+    model: Any  # mujoco.MjModel to linearise and roll out in this stage
+    cost: Callable[[np.ndarray, np.ndarray], CostExpansion]
+    max_iter: int
+
+
+@lru_cache(maxsize=1)
+def _base_model() -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_path(str(ASSET))
+
+
+class DoorTask(MujocoTask):
+    """Door opening: hook the handle and pull the door past -0.8 rad (6 motors, 38-D state)."""
+
+    family: ClassVar[str] = "door"
+    description: ClassVar[str] = "6-motor arm hooks a handle and pulls a hinged door open"
+    Config: ClassVar[type[TaskConfig]] = DoorConfig
+    frame_skip: ClassVar[int] = 5
+
+    def __init__(self, name: str = "door", config: DoorConfig | None = None) -> None:
+        super().__init__(name, config)
+        self.config: DoorConfig
+        base = _base_model()
+        self._base_body = base.body("base").id
+        self._hinge_dof = int(base.joint("door_hinge").dofadr[0])
+        self._site_ids = [base.site(s).id for s in SITES]
+        self._kin: dict[tuple[float, float], tuple[mujoco.MjModel, mujoco.MjData]] = {}
+        self.dt = float(base.opt.timestep) * self.frame_skip
+        self.wu = self.config.torque_weight * 5e-5 / PR2_GAINS
+
+    # -- dimensions and conditions -------------------------------------------------------
+    @property
+    def state_dim(self) -> int:
+        return 38
+
+    @property
+    def action_dim(self) -> int:
+        return 6
+
+    @property
+    def horizon(self) -> int:
+        return 100
+
+    def train_conditions(self) -> list[Condition]:
+        lo, hi = SQUARE
+        return [_cond(x, y) for x, y in ((lo, lo), (lo, hi), (hi, lo), (hi, hi))]
+
+    def test_conditions(self) -> list[Condition]:
+        axis = np.linspace(SQUARE[0], SQUARE[1], GRID_N)
+        return [_cond(x, y) for x in axis for y in axis]
+
+    def validation_conditions(self) -> list[Condition]:
+        return [_cond(x, y) for x, y in VALIDATION_OFFSETS]
+
+    # -- models and simulation -----------------------------------------------------------
+    def model_for(self, condition: Condition, *, contacts: bool = True) -> mujoco.MjModel:
+        """A fresh model with the arm base moved by the condition's (x, y)."""
+        model = copy.copy(_base_model())
+        model.body_pos[self._base_body, 0] += float(condition.params["x"])
+        model.body_pos[self._base_body, 1] += float(condition.params["y"])
+        model.dof_damping[self._hinge_dof] = self.config.hinge_damping
+        if not contacts:
+            model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+        return model
+
+    def initial_state(self, condition: Condition) -> np.ndarray:
+        return np.concatenate([X0_QPOS, np.zeros(7)])
+
+    def observe(self, model: Any, data: Any, prev_obs: np.ndarray | None) -> np.ndarray:
+        mujoco.mj_kinematics(model, data)  # after mj_step, site_xpos lags qpos by one step
+        sites = data.site_xpos[self._site_ids].reshape(-1)
+        vel = np.zeros(12) if prev_obs is None else (sites - prev_obs[14:26]) / self.dt
+        return np.concatenate([data.qpos, data.qvel, sites, vel])
+
+    def batch(self, conditions: list[Condition]) -> MujocoBatch:
+        return MujocoBatch(self, conditions)
+
+    def make_env(self, condition: Condition | None = None) -> MujocoConditionEnv:
+        return MujocoConditionEnv(self, condition or self.train_conditions()[0])
+
+    # -- success -------------------------------------------------------------------------
+    def judge(self, condition: Condition, obs: np.ndarray) -> tuple[bool, float, dict[str, float]]:
+        angle = np.asarray(obs)[:, HINGE]
+        hold = self.config.hold_steps
+        last = angle[-hold:]
+        complete = len(angle) >= self.horizon + 1
+        score = float(np.max(last))
+        success = bool(complete and np.all(last <= self.config.success_angle))
+        return success, score, {"max_open": float(np.min(angle)), "final_angle": float(angle[-1])}
+
+    # -- cost ----------------------------------------------------------------------------
+    def step_cost(self, condition: Condition, obs: np.ndarray, action: np.ndarray) -> float:
+        cfg = self.config
+        torque = 0.5 * float(np.sum(self.wu * np.asarray(action) ** 2))
+        door = cfg.door_weight * 0.5 * float(obs[HINGE] - cfg.target_angle) ** 2
+        s = obs[14:26].reshape(4, 3)
+        d = np.concatenate([s[0] - s[2], s[1] - s[3]])
+        return torque + door + cfg.waypoint_weight * _waypoint(d)[0]
+
+    def cost_expansion(
+        self, condition: Condition, states: np.ndarray, controls: np.ndarray
+    ) -> CostExpansion:
+        return self._expand(condition, states, controls, door_on=True)
+
+    def _expand(
+        self, condition: Condition, states: np.ndarray, controls: np.ndarray, *, door_on: bool
+    ) -> CostExpansion:
+        cfg = self.config
+        states = np.asarray(states, dtype=np.float64)
+        controls = np.asarray(controls, dtype=np.float64)
+        n_t, nx, nu = states.shape[0], states.shape[1], controls.shape[1]
+        horizon = n_t - 1
+        l = np.zeros(n_t)
+        lx = np.zeros((n_t, nx))
+        lxx = np.zeros((n_t, nx, nx))
+        # torque
+        l[:-1] = 0.5 * np.sum(self.wu * controls**2, axis=1)
+        lu = self.wu * controls
+        luu = np.broadcast_to(np.diag(self.wu), (horizon, nu, nu)).copy()
+        lux = np.zeros((horizon, nu, nx))
+        # door angle with the quadratic ramp
+        if door_on and cfg.door_weight > 0:
+            ramp = cfg.door_weight * (np.arange(n_t) / max(horizon, 1)) ** 2
+            err = states[:, HINGE] - cfg.target_angle
+            l += 0.5 * ramp * err**2
+            lx[:, HINGE] += ramp * err
+            lxx[:, HINGE, HINGE] += ramp
+        # waypoints through the site Jacobians
+        model, data = self._kinematics(condition)
+        nq = model.nq
+        jac = np.zeros((4, 3, model.nv))
+        w = cfg.waypoint_weight
+        for t in range(n_t):
+            data.qpos[:] = states[t, :nq]
+            mujoco.mj_kinematics(model, data)
+            mujoco.mj_comPos(model, data)
+            for k, sid in enumerate(self._site_ids):
+                mujoco.mj_jacSite(model, data, jac[k], None, sid)
+            pos = data.site_xpos[self._site_ids]
+            if t < cfg.reach_steps:
+                d, dj = pos[1] - pos[2], jac[1] - jac[2]
+            else:
+                d = np.concatenate([pos[0] - pos[2], pos[1] - pos[3]])
+                dj = np.concatenate([jac[0] - jac[2], jac[1] - jac[3]])
+            val, grad, hess = _waypoint(d)
+            l[t] += w * val
+            lx[t, :nq] += w * dj.T @ grad
+            lxx[t, :nq, :nq] += w * dj.T @ hess @ dj
+        return CostExpansion(l=l, lx=lx, lxx=lxx, lu=lu, luu=luu, lux=lux)
+
+    def _kinematics(self, condition: Condition) -> tuple[mujoco.MjModel, mujoco.MjData]:
+        key = (float(condition.params["x"]), float(condition.params["y"]))
+        if key not in self._kin:
+            model = self.model_for(condition)
+            self._kin[key] = (model, mujoco.MjData(model))
+        return self._kin[key]
+
+    # -- teacher hooks -------------------------------------------------------------------
+    def solve_stages(self, condition: Condition) -> list[SolveStage]:
+        """Contact-free reach with the door term off (<= 40 iterations), then the full cost."""
+
+        def reach(states: np.ndarray, controls: np.ndarray) -> CostExpansion:
+            return self._expand(condition, states, controls, door_on=False)
+
+        def full(states: np.ndarray, controls: np.ndarray) -> CostExpansion:
+            return self._expand(condition, states, controls, door_on=True)
+
+        return [
+            SolveStage("reach", self.model_for(condition, contacts=False), reach, 40),
+            SolveStage("full", self.model_for(condition), full, 150),
+        ]
+
+    def teacher_noise_scale(self) -> np.ndarray:
+        """Per-joint exploration-noise factors, (6,): the PR2 gains (shoulder pan 3.09 ...)."""
+        return PR2_GAINS.copy()
+
+    # -- identity ------------------------------------------------------------------------
+    def fingerprint(self) -> dict[str, Any]:
+        out = super().fingerprint()
+        out["model_sha256"] = hashlib.sha256(ASSET.read_bytes()).hexdigest()
+        return out
+
+
+def _cond(x: float, y: float) -> Condition:
+    return Condition({"x": round(float(x), 10), "y": round(float(y), 10)})
+
+
+def _waypoint(d: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """GPS's lin-WP penalty 0.5 |d|^2 + l1 sqrt(alpha + |d|^2): value, gradient, Hessian."""
+    s = float(np.sqrt(_ALPHA + d @ d))
+    val = 0.5 * float(d @ d) + _L1 * s
+    grad = d * (1.0 + _L1 / s)
+    hess = np.eye(d.size) * (1.0 + _L1 / s) - _L1 * np.outer(d, d) / s**3
+    return val, grad, hess
+
+
+def make_door_env(x: float | None = None, y: float | None = None, **config: Any) -> MujocoConditionEnv:
+    """Gymnasium entry point: ``gym.make("clbench/DoorOpening-v0", x=0.05, y=0.0)``."""
+    task = DoorTask("door", DoorConfig(**config))
+    default = task.train_conditions()[0].params
+    cond = _cond(default["x"] if x is None else x, default["y"] if y is None else y)
+    return task.make_env(cond)
+
+
+register_task("door", DoorTask)
+if ENV_ID not in gym.registry:
+    gym.register(ENV_ID, entry_point=make_door_env)

@@ -1,0 +1,451 @@
+"""Peg insertion with a PR2-like 7-DoF arm (the GPS / SMT-GPS / PGPL peg task).
+
+Model: ``assets/peg.xml`` (our own MJCF from the published facts: gravity 0, dt 0.01, Euler,
+only the peg collides).  A control step holds 7 torques (clipped to +-100) for 5 physics steps
+(0.05 s); an episode is 100 control steps.
+
+Observation (26) = 7 qpos, 7 qvel, world positions of the peg tip (``leg_bottom``) and top
+(``leg_top``), and their finite-difference velocities (cur - prev) / 0.05 (0 at t = 0).  The
+site positions are recomputed from qpos (``mj_kinematics``) so they belong to the same state
+as qpos; after ``mj_step`` MuJoCo's own ``site_xpos`` is one substep old.
+
+Conditions move the arm base (``body_pos`` of ``r_shoulder_pan_link`` += (x, y, 0)); the target
+is fixed in the world: peg tip at the hole bottom (0, 0.3, -0.5), peg top 0.3 above it.
+
+- ``peg``: the 4 SMT-GPS base offsets; test set = the 9 x 9 grid spanning their rectangle
+  x in [-0.12, 0.12], y in [-0.12, 0.08] (x outer, y inner, both ascending).
+- ``peg@k``: training condition k only; test set = ``n_test`` (30; 70 for SMT-GPS Figure 4)
+  offsets drawn uniformly with a fixed seed from the quarter of the rectangle between
+  condition k and the rectangle's centre.  The draws are prefix-stable: the 30-point set is
+  the first 30 of the 70-point set.
+- ``peg4``: the sequence peg@0..peg@3 (120 test positions; 280 with n_test = 70).
+- Validation conditions (hyper-parameter sweeps): 3 random offsets per quarter (fixed seed),
+  at least 5 mm (max-norm) from every grid point and every peg@k test point.
+
+Success: final peg-tip distance to the target < ``success_threshold`` (0.06); score = that
+distance; extra ``in_hole`` = the final tip is below the wall tops and inside the opening.
+
+Cost (GPS peg examples, ``cost_expansion`` / ``cost`` / ``step_cost``), with d = ee - target
+(6 = tip and top) and wp = [2, 2, 1, 2, 2, 1]:
+
+- torque ``0.5 sum wu u^2`` with wu = 1e-3 / PR2_GAINS, on u_0..u_{T-1};
+- running FK ``0.5 l2 sum wp d^2 + 0.5 l1 log(alpha + sum (wp d)^2)``, l1 0.1, l2 10,
+  alpha 1e-5, on x_1..x_T (the states the controls lead to);
+- final FK with wp x 10, l1 1, l2 0, on x_T.
+
+``step_cost`` is torque + running FK to the fixed target: returns are the same number for
+every method.  The teacher's cost (``cost`` / ``cost_expansion``) may add a *timed path*
+(``timed_path``, default on): the running FK target follows a smooth path from the initial peg
+points up to ``path_height`` above the hole (by 35 % of the horizon), holds (to 45 %), descends
+into the hole (by 80 %) and holds; the path end and the final target are lifted by
+``path_target_lift`` so the tip is not pressed into the floor.  Without it iLQR from zero
+controls often ends with the peg resting on a wall top (``reference/peg-feasibility.md``).
+
+Derivatives are over the physical state x = (qpos, qvel): FK gradients and Gauss-Newton
+Hessians ``J^T H_d J`` through the site Jacobians (``mj_jacSite``), with no second-order
+Jacobian terms.  ``H_d`` is the exact Hessian in d (the log term has negative curvature
+radially); ``psd_hessian`` drops that part so lxx is positive semi-definite.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, ClassVar
+
+import gymnasium
+import mujoco
+import numpy as np
+
+from clbench.registry import register_sequence, register_task
+from clbench.tasks.base import Condition, CostExpansion, MujocoTask, TaskConfig
+
+ASSET = Path(__file__).parent / "assets" / "peg.xml"
+BASE_BODY = "r_shoulder_pan_link"
+SITES = ("leg_bottom", "leg_top")
+INITIAL_QPOS = np.array([0.1, 0.1, -1.54, -1.7, 1.54, -0.2, 0.0])
+TARGET_TIP = np.array([0.0, 0.3, -0.5])
+TARGET = np.concatenate([TARGET_TIP, TARGET_TIP + [0.0, 0.0, 0.3]])  # tip, top
+PR2_GAINS = np.array([3.09, 1.08, 0.393, 0.674, 0.111, 0.152, 0.098])
+FK_WP = np.array([2.0, 2.0, 1.0, 2.0, 2.0, 1.0])
+#: SMT-GPS training offsets of the arm base (x, y).
+TRAIN_OFFSETS = ((-0.12, -0.12), (-0.12, 0.08), (0.12, 0.08), (0.12, -0.12))
+X_RANGE = (-0.12, 0.12)
+Y_RANGE = (-0.12, 0.08)
+WALL_TOP = -0.4
+HOLE_HALF = 0.033  # the opening is x in +-0.033, y in 0.3 +-0.033
+GYM_ID = "clbench/PegInsertion-v0"
+_TEST_SEED = 20190826  # peg@k test draws: seed + k
+_VAL_SEED = 7351  # validation draws: seed + k
+
+
+@dataclass(frozen=True)
+class PegConfig(TaskConfig):
+    """Peg-insertion settings (``--set task.KEY=VALUE``)."""
+
+    success_threshold: float = field(
+        default=0.06, metadata={"gt": 0.0, "help": "success iff final peg-tip distance (m) < this"}
+    )
+    horizon: int = field(default=100, metadata={"min": 1, "max": 10000, "help": "control steps per episode"})
+    grid_n: int = field(default=9, metadata={"min": 2, "max": 50, "help": "peg test grid is grid_n x grid_n"})
+    n_test: int = field(
+        default=30, metadata={"min": 1, "max": 10000, "help": "peg@k test positions (30 Table III, 70 Figure 4)"}
+    )
+    torque_weight: float = field(
+        default=1e-3, metadata={"min": 0.0, "help": "torque cost wu = torque_weight / PR2_GAINS"}
+    )
+    final_multiplier: float = field(
+        default=10.0, metadata={"min": 0.0, "help": "wp multiplier of the final FK term"}
+    )
+    timed_path: bool = field(
+        default=True, metadata={"help": "teacher cost: running FK target follows a timed path above the hole"}
+    )
+    path_height: float = field(
+        default=0.20, metadata={"min": 0.0, "max": 1.0, "help": "height (m) above the hole of the path's hold"}
+    )
+    path_rise_end: float = field(default=0.35, metadata={"min": 0.0, "max": 1.0, "help": "fraction of T"})
+    path_hold_end: float = field(default=0.45, metadata={"min": 0.0, "max": 1.0, "help": "fraction of T"})
+    path_descend_end: float = field(default=0.80, metadata={"min": 0.0, "max": 1.0, "help": "fraction of T"})
+    path_target_lift: float = field(
+        default=0.005, metadata={"min": 0.0, "max": 0.1, "help": "with timed_path: targets lifted (m) off the floor"}
+    )
+    psd_hessian: bool = field(
+        default=False, metadata={"help": "drop the log term's negative curvature so lxx is PSD"}
+    )
+
+
+@lru_cache(maxsize=1)
+def _asset_bytes() -> bytes:
+    return ASSET.read_bytes()
+
+
+@lru_cache(maxsize=1)
+def base_model() -> mujoco.MjModel:
+    """The peg model at zero offset, loaded once per process (never hand it out: copy it)."""
+    return mujoco.MjModel.from_xml_string(_asset_bytes().decode())
+
+
+def _ids(model: mujoco.MjModel) -> tuple[int, list[int]]:
+    body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, BASE_BODY)
+    sites = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, s) for s in SITES]
+    return body, sites
+
+
+def _offset(condition: Condition) -> np.ndarray:
+    p = condition.params
+    return np.array([float(p["x"]), float(p["y"]), 0.0])
+
+
+def _cond(x: float, y: float) -> Condition:
+    return Condition({"x": float(x), "y": float(y)})
+
+
+def _smooth(s: float) -> float:
+    s = min(max(s, 0.0), 1.0)
+    return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))  # minimum-jerk profile
+
+
+def logl2(d: np.ndarray, wp: np.ndarray, l1: float, l2: float, alpha: float, psd: bool = False):
+    """GPS ``evallogl2term`` for one state: value, gradient and Hessian in d.
+
+    l = 0.5 l2 sum(wp d^2) + 0.5 l1 log(alpha + sum((wp d)^2)).
+    """
+    w2 = wp * wp
+    s = alpha + float(np.sum(w2 * d * d))
+    val = 0.5 * l2 * float(np.sum(wp * d * d)) + 0.5 * l1 * np.log(s)
+    grad = l2 * wp * d + l1 * w2 * d / s
+    hess = np.diag(l2 * wp + l1 * w2 / s)
+    if not psd:
+        g = w2 * d
+        hess = hess - 2.0 * l1 * np.outer(g, g) / (s * s)
+    return val, grad, hess
+
+
+class PegTask(MujocoTask):
+    """Peg insertion: a PR2-like 7-DoF arm puts a peg in a hole; the arm base moves."""
+
+    family: ClassVar[str] = "peg"
+    description: ClassVar[str] = "PR2-like 7-DoF arm peg insertion; conditions move the arm base"
+    Config: ClassVar[type[TaskConfig]] = PegConfig
+    frame_skip: ClassVar[int] = 5
+
+    def __init__(self, name: str = "peg", config: PegConfig | None = None, condition_index: int | None = None) -> None:
+        super().__init__(name, config)
+        if condition_index is not None and not 0 <= condition_index < len(TRAIN_OFFSETS):
+            raise ValueError(f"condition_index must be in 0..{len(TRAIN_OFFSETS) - 1}")
+        self.condition_index = condition_index
+        self.config: PegConfig
+        self._fk_models: dict[tuple[float, float], tuple[mujoco.MjModel, mujoco.MjData]] = {}
+        body, sites = _ids(base_model())
+        self._base_body = body
+        self._site_ids = sites
+
+    # -- dimensions ------------------------------------------------------------------------
+    @property
+    def state_dim(self) -> int:
+        return 26
+
+    @property
+    def action_dim(self) -> int:
+        return 7
+
+    @property
+    def horizon(self) -> int:
+        return int(self.config.horizon)
+
+    @property
+    def dt(self) -> float:
+        return float(base_model().opt.timestep) * self.frame_skip
+
+    # -- conditions ------------------------------------------------------------------------
+    def train_conditions(self) -> list[Condition]:
+        offsets = TRAIN_OFFSETS if self.condition_index is None else [TRAIN_OFFSETS[self.condition_index]]
+        return [_cond(x, y) for x, y in offsets]
+
+    def grid_conditions(self) -> list[Condition]:
+        n = self.config.grid_n
+        xs = np.linspace(*X_RANGE, n)
+        ys = np.linspace(*Y_RANGE, n)
+        return [_cond(x, y) for x in xs for y in ys]
+
+    @staticmethod
+    def quarter(k: int) -> tuple[tuple[float, float], tuple[float, float]]:
+        """(x range, y range) of the quarter of the rectangle around training condition k."""
+        cx, cy = 0.5 * (X_RANGE[0] + X_RANGE[1]), 0.5 * (Y_RANGE[0] + Y_RANGE[1])
+        x, y = TRAIN_OFFSETS[k]
+        return (min(x, cx), max(x, cx)), (min(y, cy), max(y, cy))
+
+    def quarter_test_conditions(self, k: int, n: int | None = None) -> list[Condition]:
+        n = self.config.n_test if n is None else n
+        (x0, x1), (y0, y1) = self.quarter(k)
+        u = np.random.default_rng(_TEST_SEED + k).random((n, 2))
+        return [_cond(x0 + a * (x1 - x0), y0 + b * (y1 - y0)) for a, b in u]
+
+    def test_conditions(self) -> list[Condition]:
+        if self.condition_index is None:
+            return self.grid_conditions()
+        return self.quarter_test_conditions(self.condition_index)
+
+    def validation_conditions(self) -> list[Condition]:
+        ks = range(len(TRAIN_OFFSETS)) if self.condition_index is None else [self.condition_index]
+        avoid = [(c.params["x"], c.params["y"]) for c in self.grid_conditions()]
+        for k in range(len(TRAIN_OFFSETS)):
+            n = max(self.config.n_test, 70)
+            avoid += [(c.params["x"], c.params["y"]) for c in self.quarter_test_conditions(k, n)]
+        avoid_arr = np.array(avoid)
+        out = []
+        for k in ks:
+            (x0, x1), (y0, y1) = self.quarter(k)
+            rng = np.random.default_rng(_VAL_SEED + k)
+            picked = 0
+            while picked < 3:
+                p = np.array([x0 + rng.random() * (x1 - x0), y0 + rng.random() * (y1 - y0)])
+                if np.min(np.max(np.abs(avoid_arr - p), axis=1)) >= 0.005:
+                    out.append(_cond(*p))
+                    picked += 1
+        return out
+
+    # -- models and simulation -------------------------------------------------------------
+    def model_for(self, condition: Condition) -> mujoco.MjModel:
+        """A fresh copy of the base model with the arm base shifted by the condition's offset."""
+        model = copy.copy(base_model())
+        model.body_pos[self._base_body] += _offset(condition)
+        return model
+
+    def initial_state(self, condition: Condition) -> np.ndarray:
+        return np.concatenate([INITIAL_QPOS, np.zeros(7)])
+
+    obs_sites: ClassVar[tuple[str, ...]] = SITES  # for FastMujocoBatch's vectorised path
+
+    def observe(self, model: Any, data: Any, prev_obs: np.ndarray | None) -> np.ndarray:
+        mujoco.mj_kinematics(model, data)  # after mj_step, site_xpos lags qpos by one substep
+        sites = data.site_xpos[self._site_ids].reshape(1, 6)
+        prev = None if prev_obs is None else np.asarray(prev_obs)[None]
+        return self.observe_arrays(data.qpos[None], data.qvel[None], sites, prev)[0]
+
+    def observe_arrays(
+        self, qpos: np.ndarray, qvel: np.ndarray, sites: np.ndarray, prev_obs: np.ndarray | None
+    ) -> np.ndarray:
+        """Observations (n, 26) from qpos (n, 7), qvel (n, 7), peg tip and top (n, 6)."""
+        n = qpos.shape[0]
+        out = np.empty((n, 26))
+        out[:, :7] = qpos
+        out[:, 7:14] = qvel
+        out[:, 14:20] = sites
+        if prev_obs is None:
+            out[:, 20:] = 0.0
+        else:
+            out[:, 20:] = (sites - prev_obs[:, 14:20]) / self.dt
+        return out
+
+    def batch(self, conditions: list[Condition]):
+        from clbench.tasks.fast_batch import FastMujocoBatch
+
+        return FastMujocoBatch(self, conditions)
+
+    def make_env(self, condition: Condition | None = None):
+        from clbench.tasks.mujoco_sim import MujocoConditionEnv
+
+        return MujocoConditionEnv(self, condition if condition is not None else self.train_conditions()[0])
+
+    # -- cost --------------------------------------------------------------------------------
+    @property
+    def torque_weights(self) -> np.ndarray:
+        return self.config.torque_weight / PR2_GAINS
+
+    def teacher_noise_scale(self) -> np.ndarray:
+        """Per-joint scale for exploration noise (std = s x scale): the PR2 gains."""
+        return PR2_GAINS.copy()
+
+    def targets(self, condition: Condition) -> tuple[np.ndarray, np.ndarray]:
+        """Running FK targets (T+1, 6) for x_0..x_T and the final target (6,) of the cost."""
+        T = self.horizon
+        cfg = self.config
+        if not cfg.timed_path:
+            return np.tile(TARGET, (T + 1, 1)), TARGET.copy()
+        lift = np.tile([0.0, 0.0, cfg.path_target_lift], 2)
+        end = TARGET + lift
+        above = TARGET + np.tile([0.0, 0.0, cfg.path_height], 2)
+        start = self.ee_points(condition, self.initial_state(condition)[None])[0][0]
+        t1, t2, t3 = (f * T for f in (cfg.path_rise_end, cfg.path_hold_end, cfg.path_descend_end))
+        out = np.empty((T + 1, 6))
+        for t in range(T + 1):
+            if t <= t1:
+                out[t] = start + _smooth(t / t1 if t1 > 0 else 1.0) * (above - start)
+            elif t <= t2:
+                out[t] = above
+            elif t <= t3:
+                out[t] = above + _smooth((t - t2) / (t3 - t2) if t3 > t2 else 1.0) * (end - above)
+            else:
+                out[t] = end
+        return out, end
+
+    def _fk(self, condition: Condition) -> tuple[mujoco.MjModel, mujoco.MjData]:
+        key = (float(condition.params["x"]), float(condition.params["y"]))
+        if key not in self._fk_models:
+            if len(self._fk_models) > 256:
+                self._fk_models.clear()
+            model = self.model_for(condition)
+            self._fk_models[key] = (model, mujoco.MjData(model))
+        return self._fk_models[key]
+
+    def ee_points(self, condition: Condition, states: np.ndarray, jacobians: bool = False):
+        """Peg tip and top world positions (n, 6) for physical states (n, 14+) and, if asked,
+        their position Jacobians in qpos (n, 6, 7)."""
+        model, data = self._fk(condition)
+        n = states.shape[0]
+        ee = np.empty((n, 6))
+        jac = np.zeros((n, 6, model.nv)) if jacobians else None
+        jp = np.empty((3, model.nv))
+        for t in range(n):
+            data.qpos[:] = states[t, : model.nq]
+            mujoco.mj_kinematics(model, data)
+            ee[t] = data.site_xpos[self._site_ids].reshape(6)
+            if jacobians:
+                mujoco.mj_comPos(model, data)
+                for j, sid in enumerate(self._site_ids):
+                    mujoco.mj_jacSite(model, data, jp, None, sid)
+                    jac[t, 3 * j : 3 * j + 3] = jp
+        return ee, jac
+
+    def cost_expansion(self, condition: Condition, states: np.ndarray, controls: np.ndarray) -> CostExpansion:
+        return self._expand(condition, np.asarray(states, float), np.asarray(controls, float), derivs=True)
+
+    def cost_terms(self, condition: Condition, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        """Per-step cost l (T+1,) of a (T+1, 14) / (T, 7) trajectory: ``cost_expansion(...).l``."""
+        return self._expand(condition, np.asarray(states, float), np.asarray(controls, float), derivs=False).l
+
+    def trajectory_cost(self, condition: Condition, states: np.ndarray, controls: np.ndarray) -> float:
+        """Total cost of a trajectory (the iLQR line search uses this)."""
+        return float(np.sum(self.cost_terms(condition, states, controls)))
+
+    def _expand(self, condition: Condition, states: np.ndarray, controls: np.ndarray, derivs: bool) -> CostExpansion:
+        cfg = self.config
+        T1, nx = states.shape
+        T, nu = controls.shape
+        if T1 != T + 1:
+            raise ValueError(f"states must have one more row than controls, got {T1} and {T}")
+        nq = 7
+        wu = self.torque_weights
+        l = np.zeros(T1)
+        lx = np.zeros((T1, nx))
+        lxx = np.zeros((T1, nx, nx))
+        lu = wu * controls
+        luu = np.tile(np.diag(wu), (T, 1, 1))
+        lux = np.zeros((T, nu, nx))
+        l[:T] += 0.5 * np.sum(wu * controls**2, axis=1)
+        run_targets, final_target = self.targets(condition)
+        if T1 - 1 != self.horizon:  # other lengths: hold the path's last target
+            idx = np.minimum(np.arange(T1), self.horizon)
+            run_targets = run_targets[idx]
+        ee, jac = self.ee_points(condition, states, jacobians=derivs)
+        psd = cfg.psd_hessian
+        for t in range(1, T1):
+            terms = [(ee[t] - run_targets[t], FK_WP, 0.1, 10.0)]
+            if t == T1 - 1:
+                terms.append((ee[t] - final_target, FK_WP * cfg.final_multiplier, 1.0, 0.0))
+            for d, wp, l1, l2 in terms:
+                v, g, h = logl2(d, wp, l1, l2, 1e-5, psd)
+                l[t] += v
+                if derivs:
+                    J = jac[t]
+                    lx[t, :nq] += J.T @ g
+                    lxx[t, :nq, :nq] += J.T @ h @ J
+        return CostExpansion(l=l, lx=lx, lxx=lxx, lu=lu, luu=luu, lux=lux)
+
+    def step_cost(self, condition: Condition, obs: np.ndarray, action: np.ndarray) -> float:
+        """Torque + running FK cost (fixed target, no path) of the step that led to ``obs``."""
+        return float(self.step_cost_batch([condition], np.asarray(obs, float)[None], np.asarray(action, float)[None])[0])
+
+    def step_cost_batch(self, conditions: list[Condition], obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """``step_cost`` for rows of obs (n, 26) and actions (n, 7) -> (n,)."""
+        d = obs[:, 14:20] - TARGET
+        s = 1e-5 + np.sum((FK_WP * d) ** 2, axis=1)
+        fk = 0.5 * 10.0 * np.sum(FK_WP * d * d, axis=1) + 0.5 * 0.1 * np.log(s)
+        return 0.5 * np.sum(self.torque_weights * actions * actions, axis=1) + fk
+
+    # -- success ---------------------------------------------------------------------------
+    def judge(self, condition: Condition, obs: np.ndarray) -> tuple[bool, float, dict[str, float]]:
+        tip = np.asarray(obs)[-1, 14:17]
+        dist = float(np.linalg.norm(tip - TARGET_TIP))
+        in_hole = bool(
+            tip[2] < WALL_TOP and abs(tip[0] - TARGET_TIP[0]) < HOLE_HALF and abs(tip[1] - TARGET_TIP[1]) < HOLE_HALF
+        )
+        return dist < self.config.success_threshold, dist, {"in_hole": float(in_hole)}
+
+    # -- identity --------------------------------------------------------------------------
+    def fingerprint(self) -> dict[str, Any]:
+        fp = super().fingerprint()
+        fp["condition_index"] = self.condition_index
+        fp["model_sha256"] = hashlib.sha256(_asset_bytes()).hexdigest()
+        return fp
+
+
+# -- registration ---------------------------------------------------------------------------
+register_task("peg", PegTask, description="peg insertion, 4 SMT-GPS base offsets, 9x9 test grid")
+for _k in range(len(TRAIN_OFFSETS)):
+    register_task(
+        f"peg@{_k}",
+        PegTask,
+        condition_index=_k,
+        description=f"peg insertion at base offset {TRAIN_OFFSETS[_k]}; 30 test offsets in its quarter",
+    )
+register_sequence("peg4", [f"peg@{k}" for k in range(len(TRAIN_OFFSETS))], description="peg@0..peg@3 (SMT-GPS)")
+
+
+def make_peg_env(
+    task: str = "peg", condition_index: int = 0, x: float | None = None, y: float | None = None, **config: Any
+):
+    """Gymnasium entry point: the env for training condition ``condition_index`` of ``task``
+    (``peg`` or ``peg@k``), or for base offset (x, y) when both are given."""
+    index = int(task.split("@")[1]) if "@" in task else None
+    t = PegTask(task, PegConfig(**config), condition_index=index)
+    cond = _cond(x, y) if x is not None and y is not None else t.train_conditions()[condition_index]
+    return t.make_env(cond)
+
+
+if GYM_ID not in gymnasium.registry:
+    gymnasium.register(GYM_ID, entry_point="clbench.tasks.peg:make_peg_env")

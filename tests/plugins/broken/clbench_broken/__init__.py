@@ -1,0 +1,2 @@
+class NotAMethod:
+    """Has none of the Method interface."""
