@@ -28,13 +28,16 @@ from clbench.tasks.mujoco_sim import MujocoBatch, set_physical_state
 from clbench.tasks.peg import PegTask
 
 
-def best_of(fn, repeats: int) -> float:
-    times = []
+def best_of_interleaved(fns: dict, repeats: int) -> dict[str, float]:
+    """Best wall time of each function over ``repeats`` rounds; the rounds interleave the
+    functions so that load from other processes hits them alike."""
+    best = {name: float("inf") for name in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            best[name] = min(best[name], time.perf_counter() - t0)
+    return best
 
 
 def main() -> None:
@@ -42,7 +45,7 @@ def main() -> None:
     ap.add_argument("--actions", choices=("zero", "random"), default="random")
     ap.add_argument("--scale", type=float, default=10.0, help="random actions ~ U(-scale, scale)")
     ap.add_argument("--steps", type=int, default=100)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
 
     task = PegTask("peg")
@@ -51,7 +54,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     acts = np.zeros((T, n, 7)) if args.actions == "zero" else rng.uniform(-args.scale, args.scale, (T, n, 7))
     work = n * T
-    results: dict[str, float] = {}
+    fns: dict = {}
 
     def run_batch(batch) -> None:
         batch.reset()
@@ -61,9 +64,9 @@ def main() -> None:
     fast = task.batch(conds)
     ref = MujocoBatch(task, conds)
     fast_ro = FastMujocoBatch(task, conds, backend="rollout")
-    results["task.batch (FastMujocoBatch, loop)"] = best_of(lambda: run_batch(fast), args.repeats)
-    results["MujocoBatch (reference)"] = best_of(lambda: run_batch(ref), args.repeats)
-    results["FastMujocoBatch (rollout backend)"] = best_of(lambda: run_batch(fast_ro), args.repeats)
+    fns["task.batch (FastMujocoBatch, loop)"] = lambda: run_batch(fast)
+    fns["MujocoBatch (reference)"] = lambda: run_batch(ref)
+    fns["FastMujocoBatch (rollout backend)"] = lambda: run_batch(fast_ro)
 
     models = [task.model_for(c) for c in conds]
     datas = [mujoco.MjData(m) for m in models]
@@ -92,13 +95,19 @@ def main() -> None:
                 d.ctrl[:] = a[i]
                 mujoco.mj_step(m, d, fs)
 
-    results["raw mj_step loop (5 calls)"] = best_of(raw_calls, args.repeats)
-    results["raw mj_step(m, d, 5)"] = best_of(raw_nstep, args.repeats)
+    fns["raw mj_step loop (5 calls)"] = raw_calls
+    fns["raw mj_step(m, d, 5)"] = raw_nstep
 
     spec = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
     nstate = mujoco.mj_stateSize(models[0], spec)
-    for nthread in (0, 2):
+    spec = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    nstate = mujoco.mj_stateSize(models[0], spec)
+    assert nstate == 15, "the raw rollout assumes state = (time, qpos, qvel)"
+    pools = []
+
+    def make_raw_rollout(nthread: int):
         pool = rollout.Rollout(nthread=nthread)
+        pools.append(pool)
         rdatas = [mujoco.MjData(models[0]) for _ in range(max(1, nthread))]
         out = np.empty((n, fs, nstate))
         sens = np.empty((n, fs, models[0].nsensordata))
@@ -113,8 +122,12 @@ def main() -> None:
                              sensordata=sens, chunk_size=max(1, n // (4 * max(1, nthread))))
                 x = np.ascontiguousarray(out[:, -1])
 
-        assert nstate == 15, "the raw rollout assumes state = (time, qpos, qvel)"
-        results[f"raw mujoco.rollout, nthread={nthread}"] = best_of(raw_rollout, args.repeats)
+        return raw_rollout
+
+    for nthread in (0, 2):
+        fns[f"raw mujoco.rollout, nthread={nthread}"] = make_raw_rollout(nthread)
+    results = best_of_interleaved(fns, args.repeats)
+    for pool in pools:
         pool.close()
     fast_ro.close()
 

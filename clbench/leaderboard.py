@@ -138,7 +138,8 @@ def publish(run_dirs: Iterable[Path], path: Path) -> int:
                 seen.add(key)
                 added.append(row)
         if added:
-            frame = pd.concat([frame, pd.DataFrame(added, columns=list(COLUMNS))], ignore_index=True)
+            new = pd.DataFrame(added, columns=list(COLUMNS))
+            frame = new if frame.empty else pd.concat([frame, new], ignore_index=True)
             frame = frame.sort_values(["sequence", "method", "config_hash", "seed"], kind="stable")
             atomic_write_bytes(path, _to_csv(frame))
     return len(added)
@@ -165,7 +166,7 @@ def aggregate(frame: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
                 per_task = np.array([list(json.loads(s).values()) for s in rows["final_success"]], float)
                 point, ci = rly.get_interval_estimates(
                     {"m": per_task}, lambda x: np.array([rmetrics.aggregate_iqm(x)]),
-                    reps=2000, confidence_interval_size=0.90, random_state=np.random.RandomState(seed),
+                    reps=2000, confidence_interval_size=0.90, random_state=np.random.RandomState(seed),  # rliable 1.2's API
                 )
                 rec.update(iqm=float(point["m"][0]), iqm_lo=float(ci["m"][0][0]), iqm_hi=float(ci["m"][1][0]))
         out.append(rec)

@@ -116,6 +116,7 @@ def write_recording(run: Any, method: Any, results: Any, path: Path) -> Path:
         rec.set_time("epoch", sequence=int(c["step"]))
         rec.log(f"train/{c['task']}/{c['name']}", rr.Scalars(float(c["value"])))
 
+    rec.reset_time()
     R = np.asarray(results.rows, float)
     grid = pd.DataFrame(results.grid)
     for i, row in enumerate(R):
@@ -139,6 +140,7 @@ def write_recording(run: Any, method: Any, results: Any, path: Path) -> Path:
         C = confusion_matrix([r["true_id"] for r in counted], [r["inferred_id"] for r in counted], len(names))
         rec.log("eval/taskid_confusion", rr.Tensor(C, dim_names=("true", "inferred")), static=True)
 
+    rec.reset_time()
     extras = getattr(method, "recording_extras", None)
     if callable(extras):
         for entity, value in extras():

@@ -139,7 +139,7 @@ class Dynamics:
             if ref is None:
                 u = us[t]
             else:
-                u = np.clip(u_ff[t] + K[t] @ (xs[t] - x_ref[t]), lo, hi)
+                u = np.minimum(np.maximum(u_ff[t] + K[t] @ (xs[t] - x_ref[t]), lo), hi)
                 us[t] = u
             d.ctrl[:] = u
             for _ in range(fs):

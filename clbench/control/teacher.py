@@ -46,6 +46,7 @@ and score, noisy success rate and scores, wall time, ms per iteration; plus the 
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from dataclasses import dataclass
@@ -81,6 +82,7 @@ class TeacherConfig:
     ilqr_random_restarts: int = 2  # smooth random guesses beside zero and +-10 %
     ilqr_tol: float = 1e-6
     constrained_gains: bool = True  # gains zero on controls saturated in the nominal
+    control_margin: float = 0.0  # plan within (1 - margin) of each half-range; feedback uses all
 
     def ilqr_config(self, **overrides: Any) -> ILQRConfig:
         base = ILQRConfig(
@@ -112,6 +114,16 @@ def _solve_chain(
     return result, history, iterations, wall
 
 
+def _shrunk(model: mujoco.MjModel, margin: float) -> mujoco.MjModel:
+    """A copy of ``model`` whose ctrlranges are shrunk by ``margin`` of their half-width."""
+    out = copy.copy(model)
+    lo, hi = out.actuator_ctrlrange[:, 0].copy(), out.actuator_ctrlrange[:, 1].copy()
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo) * (1.0 - margin)
+    out.actuator_ctrlrange[:, 0] = mid - half
+    out.actuator_ctrlrange[:, 1] = mid + half
+    return out
+
+
 def solve_condition(
     task: MujocoTask, condition: Condition, config: TeacherConfig, rng: np.random.Generator
 ) -> dict[str, Any]:
@@ -125,15 +137,18 @@ def solve_condition(
         guesses = initial_guesses(task.horizon, dyn.lo, dyn.hi, rng, config.ilqr_random_restarts)
     stages_hook = getattr(task, "teacher_stages", None)
     stages = list(stages_hook(condition)) if stages_hook is not None else [{}]
+    if config.control_margin > 0.0:
+        stages = [dict(st, model=_shrunk(st.get("model") or model, config.control_margin)) for st in stages]
     runs = [_solve_chain(task, condition, g, stages, config) for g in guesses]
     best_i = int(np.argmin([r[0].cost for r in runs]))
     best, history, iterations, ilqr_time = runs[best_i]
     K = best.K
     gain_hook = getattr(task, "teacher_gain_model", None)
-    if gain_hook is not None:
+    if gain_hook is not None or config.control_margin > 0.0:
         K, _ = feedback_gains(
-            task, condition, best.states, best.controls, model=gain_hook(condition),
-            constrained=config.constrained_gains, config=config.ilqr_config(),
+            task, condition, best.states, best.controls,
+            model=gain_hook(condition) if gain_hook is not None else model,
+            cost=stages[-1].get("cost"), constrained=config.constrained_gains, config=config.ilqr_config(),
         )
     total_iters = sum(r[2] for r in runs)
     total_time = sum(r[3] for r in runs)

@@ -39,21 +39,23 @@ kinematics), so lx is exact and lxx is positive semi-definite.  ``step_cost`` (w
 sum is every method's return) is the time-invariant version computed from the observation:
 torque + unramped door term + second-phase waypoint term.
 
-Hooks for teachers (``clbench.control``):
-  ``model_for(cond, contacts=False)``  a variant with contacts disabled;
-  ``solve_stages(cond)``  the staged solve that worked in the feasibility study: a contact-free
-        reach with the door term off, then the full cost with contacts; each ``SolveStage``
-        carries its model, its cost function (states, controls) -> CostExpansion and an
-        iteration budget; the teacher warm-starts each stage with the previous controls;
-  ``teacher_noise_scale()``  per-joint factors for exploration noise (torque units per unit
-        noise level), proportional to the PR2 gains so the heavy shoulder gets the most.
+Hooks for ``clbench.control.teacher`` (looked up with ``getattr``):
+  ``teacher_stages(cond)``  the staged solve that worked in the feasibility study: iLQR on a
+        contact-free variant (``model_for(cond, contacts=False)``) with the door term off
+        (``reach_cost_expansion``, <= 40 iterations), then the full cost and model (<= 150),
+        each stage warm-started from the previous one's controls;
+  ``teacher_initial_controls``  zero torques only (the reach stage needs no symmetry breaking);
+  ``teacher_gain_model(cond)``  the contact-free variant, whose LQR gains made noisy rollouts
+        far more robust than open loop or contact-linearised gains in the study;
+  ``teacher_noise_scale(cond)``  per-motor noise std (N m) at noise level 1.
+``trajectory_cost`` (no Jacobians) serves the line search; ``site_positions`` gives the sites and
+their Jacobians; ``obs_sites`` / ``observe_arrays`` / ``step_cost_batch`` feed FastMujocoBatch.
 """
 
 from __future__ import annotations
 
 import copy
 import hashlib
-from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from functools import lru_cache
 from pathlib import Path
@@ -66,7 +68,8 @@ import numpy as np
 from clbench.errors import ClbenchError
 from clbench.registry import register_task
 from clbench.tasks.base import Condition, CostExpansion, MujocoTask, TaskConfig
-from clbench.tasks.mujoco_sim import MujocoBatch, MujocoConditionEnv
+from clbench.tasks.fast_batch import FastMujocoBatch
+from clbench.tasks.mujoco_sim import MujocoConditionEnv
 
 ASSET = Path(__file__).parent / "assets" / "door.xml"
 ENV_ID = "clbench/DoorOpening-v0"
@@ -104,16 +107,6 @@ class DoorConfig(TaskConfig):
                 raise ClbenchError(
                     f"door config {f.name}={value} outside [{f.metadata['min']}, {f.metadata['max']}]"
                 )
-
-
-@dataclass
-class SolveStage:
-    """One stage of a staged trajectory optimisation (see ``DoorTask.solve_stages``)."""
-
-    name: str
-    model: Any  # mujoco.MjModel to linearise and roll out in this stage
-    cost: Callable[[np.ndarray, np.ndarray], CostExpansion]
-    max_iter: int
 
 
 @lru_cache(maxsize=1)
@@ -178,14 +171,27 @@ class DoorTask(MujocoTask):
     def initial_state(self, condition: Condition) -> np.ndarray:
         return np.concatenate([X0_QPOS, np.zeros(7)])
 
-    def observe(self, model: Any, data: Any, prev_obs: np.ndarray | None) -> np.ndarray:
-        mujoco.mj_kinematics(model, data)  # after mj_step, site_xpos lags qpos by one step
-        sites = data.site_xpos[self._site_ids].reshape(-1)
-        vel = np.zeros(12) if prev_obs is None else (sites - prev_obs[14:26]) / self.dt
-        return np.concatenate([data.qpos, data.qvel, sites, vel])
+    obs_sites: ClassVar[tuple[str, ...]] = SITES  # for FastMujocoBatch's vectorised path
 
-    def batch(self, conditions: list[Condition]) -> MujocoBatch:
-        return MujocoBatch(self, conditions)
+    def observe(self, model: Any, data: Any, prev_obs: np.ndarray | None) -> np.ndarray:
+        mujoco.mj_kinematics(model, data)  # after mj_step, site_xpos lags qpos by one substep
+        sites = data.site_xpos[self._site_ids].reshape(1, 12)
+        prev = None if prev_obs is None else np.asarray(prev_obs)[None]
+        return self.observe_arrays(data.qpos[None], data.qvel[None], sites, prev)[0]
+
+    def observe_arrays(
+        self, qpos: np.ndarray, qvel: np.ndarray, sites: np.ndarray, prev_obs: np.ndarray | None
+    ) -> np.ndarray:
+        """Observations (n, 38) from qpos (n, 7), qvel (n, 7) and the 4 sites (n, 12)."""
+        out = np.empty((qpos.shape[0], 38))
+        out[:, :7] = qpos
+        out[:, 7:14] = qvel
+        out[:, 14:26] = sites
+        out[:, 26:] = 0.0 if prev_obs is None else (sites - prev_obs[:, 14:26]) / self.dt
+        return out
+
+    def batch(self, conditions: list[Condition]) -> FastMujocoBatch:
+        return FastMujocoBatch(self, conditions)
 
     def make_env(self, condition: Condition | None = None) -> MujocoConditionEnv:
         return MujocoConditionEnv(self, condition or self.train_conditions()[0])
@@ -202,88 +208,136 @@ class DoorTask(MujocoTask):
 
     # -- cost ----------------------------------------------------------------------------
     def step_cost(self, condition: Condition, obs: np.ndarray, action: np.ndarray) -> float:
+        """Torque + unramped door term + second-phase waypoints of the step that led to ``obs``."""
+        o, a = np.asarray(obs, float)[None], np.asarray(action, float)[None]
+        return float(self.step_cost_batch([condition], o, a)[0])
+
+    def step_cost_batch(self, conditions: list[Condition], obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """``step_cost`` for rows of obs (n, 38) and actions (n, 6) -> (n,)."""
         cfg = self.config
-        torque = 0.5 * float(np.sum(self.wu * np.asarray(action) ** 2))
-        door = cfg.door_weight * 0.5 * float(obs[HINGE] - cfg.target_angle) ** 2
-        s = obs[14:26].reshape(4, 3)
-        d = np.concatenate([s[0] - s[2], s[1] - s[3]])
-        return torque + door + cfg.waypoint_weight * _waypoint(d)[0]
+        torque = 0.5 * np.sum(self.wu * actions * actions, axis=1)
+        door = cfg.door_weight * 0.5 * (obs[:, HINGE] - cfg.target_angle) ** 2
+        s = obs[:, 14:26]
+        d = np.concatenate([s[:, 0:3] - s[:, 6:9], s[:, 3:6] - s[:, 9:12]], axis=1)
+        dd = np.sum(d * d, axis=1)
+        return torque + door + cfg.waypoint_weight * (0.5 * dd + _L1 * np.sqrt(_ALPHA + dd))
 
     def cost_expansion(
         self, condition: Condition, states: np.ndarray, controls: np.ndarray
     ) -> CostExpansion:
-        return self._expand(condition, states, controls, door_on=True)
+        return self._expand(condition, states, controls, door_on=True, derivs=True)
+
+    def trajectory_cost(self, condition: Condition, states: np.ndarray, controls: np.ndarray) -> float:
+        """Total cost of a trajectory, ``sum(cost_expansion(...).l)`` (the iLQR line search)."""
+        return float(np.sum(self._expand(condition, states, controls, door_on=True, derivs=False).l))
+
+    def reach_cost_expansion(
+        self, condition: Condition, states: np.ndarray, controls: np.ndarray
+    ) -> CostExpansion:
+        """The cost without the door term: the contact-free reach stage of the teacher."""
+        return self._expand(condition, states, controls, door_on=False, derivs=True)
 
     def _expand(
-        self, condition: Condition, states: np.ndarray, controls: np.ndarray, *, door_on: bool
+        self,
+        condition: Condition,
+        states: np.ndarray,
+        controls: np.ndarray,
+        *,
+        door_on: bool,
+        derivs: bool,
     ) -> CostExpansion:
         cfg = self.config
         states = np.asarray(states, dtype=np.float64)
         controls = np.asarray(controls, dtype=np.float64)
-        n_t, nx, nu = states.shape[0], states.shape[1], controls.shape[1]
-        horizon = n_t - 1
+        n_t, nx = states.shape
+        horizon, nu = controls.shape
+        if n_t != horizon + 1:
+            raise ValueError(f"states must have one more row than controls, got {n_t} and {horizon}")
         l = np.zeros(n_t)
         lx = np.zeros((n_t, nx))
         lxx = np.zeros((n_t, nx, nx))
         # torque
         l[:-1] = 0.5 * np.sum(self.wu * controls**2, axis=1)
         lu = self.wu * controls
-        luu = np.broadcast_to(np.diag(self.wu), (horizon, nu, nu)).copy()
+        luu = np.tile(np.diag(self.wu), (horizon, 1, 1))
         lux = np.zeros((horizon, nu, nx))
-        # door angle with the quadratic ramp
+        # door angle with the quadratic ramp (t / T)^2 over x_0..x_T
         if door_on and cfg.door_weight > 0:
             ramp = cfg.door_weight * (np.arange(n_t) / max(horizon, 1)) ** 2
             err = states[:, HINGE] - cfg.target_angle
             l += 0.5 * ramp * err**2
             lx[:, HINGE] += ramp * err
             lxx[:, HINGE, HINGE] += ramp
-        # waypoints through the site Jacobians
-        model, data = self._kinematics(condition)
-        nq = model.nq
-        jac = np.zeros((4, 3, model.nv))
+        # waypoints, mapped to qpos through the site Jacobians (Gauss-Newton)
+        pos, jac = self.site_positions(condition, states, jacobians=derivs)
         w = cfg.waypoint_weight
+        nq = 7
         for t in range(n_t):
-            data.qpos[:] = states[t, :nq]
-            mujoco.mj_kinematics(model, data)
-            mujoco.mj_comPos(model, data)
-            for k, sid in enumerate(self._site_ids):
-                mujoco.mj_jacSite(model, data, jac[k], None, sid)
-            pos = data.site_xpos[self._site_ids]
+            p = pos[t]
             if t < cfg.reach_steps:
-                d, dj = pos[1] - pos[2], jac[1] - jac[2]
+                d = p[1] - p[2]
             else:
-                d = np.concatenate([pos[0] - pos[2], pos[1] - pos[3]])
-                dj = np.concatenate([jac[0] - jac[2], jac[1] - jac[3]])
+                d = np.concatenate([p[0] - p[2], p[1] - p[3]])
             val, grad, hess = _waypoint(d)
             l[t] += w * val
-            lx[t, :nq] += w * dj.T @ grad
-            lxx[t, :nq, :nq] += w * dj.T @ hess @ dj
+            if derivs:
+                jt = jac[t]
+                dj = jt[1] - jt[2] if t < cfg.reach_steps else np.concatenate([jt[0] - jt[2], jt[1] - jt[3]])
+                lx[t, :nq] += w * (dj.T @ grad)
+                lxx[t, :nq, :nq] += w * (dj.T @ hess @ dj)
         return CostExpansion(l=l, lx=lx, lxx=lxx, lu=lu, luu=luu, lux=lux)
+
+    def site_positions(
+        self, condition: Condition, states: np.ndarray, jacobians: bool = False
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """World positions (n, 4, 3) of the 4 sites for physical states (n, 14+) and, if asked,
+        their position Jacobians in qpos (n, 4, 3, 7)."""
+        model, data = self._kinematics(condition)
+        n = states.shape[0]
+        pos = np.empty((n, 4, 3))
+        jac = np.zeros((n, 4, 3, model.nv)) if jacobians else None
+        for t in range(n):
+            data.qpos[:] = states[t, : model.nq]
+            mujoco.mj_kinematics(model, data)
+            pos[t] = data.site_xpos[self._site_ids]
+            if jacobians:
+                mujoco.mj_comPos(model, data)
+                for k, sid in enumerate(self._site_ids):
+                    mujoco.mj_jacSite(model, data, jac[t, k], None, sid)
+        return pos, jac
 
     def _kinematics(self, condition: Condition) -> tuple[mujoco.MjModel, mujoco.MjData]:
         key = (float(condition.params["x"]), float(condition.params["y"]))
         if key not in self._kin:
+            if len(self._kin) > 256:
+                self._kin.clear()
             model = self.model_for(condition)
             self._kin[key] = (model, mujoco.MjData(model))
         return self._kin[key]
 
-    # -- teacher hooks -------------------------------------------------------------------
-    def solve_stages(self, condition: Condition) -> list[SolveStage]:
-        """Contact-free reach with the door term off (<= 40 iterations), then the full cost."""
-
-        def reach(states: np.ndarray, controls: np.ndarray) -> CostExpansion:
-            return self._expand(condition, states, controls, door_on=False)
-
-        def full(states: np.ndarray, controls: np.ndarray) -> CostExpansion:
-            return self._expand(condition, states, controls, door_on=True)
-
+    # -- teacher hooks (clbench.control.teacher looks these up) ------------------------------
+    def teacher_stages(self, condition: Condition) -> list[dict[str, Any]]:
+        """Contact-free reach with the door term off, then the full cost with contacts."""
         return [
-            SolveStage("reach", self.model_for(condition, contacts=False), reach, 40),
-            SolveStage("full", self.model_for(condition), full, 150),
+            {
+                "name": "reach",
+                "model": self.model_for(condition, contacts=False),
+                "cost": lambda xs, us: self.reach_cost_expansion(condition, xs, us),
+                "max_iter": 40,
+            },
+            {"name": "full", "model": None, "cost": None, "max_iter": 150},
         ]
 
-    def teacher_noise_scale(self) -> np.ndarray:
-        """Per-joint exploration-noise factors, (6,): the PR2 gains (shoulder pan 3.09 ...)."""
+    def teacher_initial_controls(self, condition: Condition, rng: np.random.Generator) -> list[np.ndarray]:
+        """Zero torques: the contact-free reach stage needs no symmetry breaking."""
+        return [np.zeros((self.horizon, self.action_dim))]
+
+    def teacher_gain_model(self, condition: Condition) -> mujoco.MjModel:
+        """Feedback gains from a contact-free linearisation (contact gains reach 1e5-1e6)."""
+        return self.model_for(condition, contacts=False)
+
+    def teacher_noise_scale(self, condition: Condition | None = None) -> np.ndarray:
+        """Absolute noise std per motor at noise level 1 (N m): the PR2 gains, shoulder first."""
         return PR2_GAINS.copy()
 
     # -- identity ------------------------------------------------------------------------

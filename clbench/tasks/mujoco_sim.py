@@ -31,16 +31,31 @@ def physical_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
     return np.concatenate([data.qpos, data.qvel])
 
 
+_RESET_WARNINGS = (
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC,
+)
+
+
+def _reset_warning_count(data: mujoco.MjData) -> int:
+    return sum(int(data.warning[w].number) for w in _RESET_WARNINGS)
+
+
 def control_step(model: mujoco.MjModel, data: mujoco.MjData, u: np.ndarray, frame_skip: int) -> bool:
-    """One control step; False when the simulation became unstable (NaN, blow-up, warnings)."""
-    warnings_before = int(data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
+    """One control step; False when the simulation became unstable (NaN, blow-up, warnings).
+
+    A bad qpos, qvel or qacc makes MuJoCo reset the data (the state then looks fine), so any of
+    those warnings counts as unstable.  ``mj_step(m, d, frame_skip)`` is the same sequence of
+    physics steps as ``frame_skip`` calls, in one Python call.
+    """
+    warnings_before = _reset_warning_count(data)
     data.ctrl[:] = u
-    for _ in range(frame_skip):
-        mujoco.mj_step(model, data)
-    bad_acc = int(data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number) > warnings_before
+    mujoco.mj_step(model, data, frame_skip)
+    bad_warning = _reset_warning_count(data) > warnings_before
     state_ok = bool(np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel)))
     state_ok = state_ok and float(np.max(np.abs(data.qvel), initial=0.0)) < _STATE_LIMIT
-    return state_ok and not bad_acc
+    return state_ok and not bad_warning
 
 
 def clip_to_ctrlrange(model: mujoco.MjModel, u: np.ndarray) -> np.ndarray:

@@ -112,6 +112,10 @@ class PegConfig(TaskConfig):
     path_target_lift: float = field(
         default=0.005, metadata={"min": 0.0, "max": 0.1, "help": "with timed_path: targets lifted (m) off the floor"}
     )
+    posture_weight: float = field(
+        default=1.0,
+        metadata={"min": 0.0, "help": "with timed_path: weight of 0.5 |q - q_ref(t)|^2, q_ref = IK along the path"},
+    )
     psd_hessian: bool = field(
         default=False, metadata={"help": "drop the log term's negative curvature so lxx is PSD"}
     )
@@ -148,19 +152,25 @@ def _smooth(s: float) -> float:
     return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))  # minimum-jerk profile
 
 
-def logl2(d: np.ndarray, wp: np.ndarray, l1: float, l2: float, alpha: float, psd: bool = False):
-    """GPS ``evallogl2term`` for one state: value, gradient and Hessian in d.
+def logl2(d: np.ndarray, wp: np.ndarray, l1: float, l2: float, alpha: float, psd: bool = False, derivs: bool = True):
+    """GPS ``evallogl2term`` for rows d (n, 6): values (n,), gradients (n, 6), Hessians (n, 6, 6).
 
-    l = 0.5 l2 sum(wp d^2) + 0.5 l1 log(alpha + sum((wp d)^2)).
+    l = 0.5 l2 sum(wp d^2) + 0.5 l1 log(alpha + sum((wp d)^2)).  With ``psd`` the Hessian
+    drops the log term's negative outer-product part.  ``derivs=False`` returns values only.
     """
     w2 = wp * wp
-    s = alpha + float(np.sum(w2 * d * d))
-    val = 0.5 * l2 * float(np.sum(wp * d * d)) + 0.5 * l1 * np.log(s)
-    grad = l2 * wp * d + l1 * w2 * d / s
-    hess = np.diag(l2 * wp + l1 * w2 / s)
+    s = alpha + np.sum(w2 * d * d, axis=-1)
+    val = 0.5 * l2 * np.sum(wp * d * d, axis=-1) + 0.5 * l1 * np.log(s)
+    if not derivs:
+        return val, None, None
+    g_log = w2 * d / s[:, None]
+    grad = l2 * wp * d + l1 * g_log
+    n = d.shape[0]
+    hess = np.zeros((n, 6, 6))
+    idx = np.arange(6)
+    hess[:, idx, idx] = l2 * wp + l1 * w2 / s[:, None]
     if not psd:
-        g = w2 * d
-        hess = hess - 2.0 * l1 * np.outer(g, g) / (s * s)
+        hess -= 2.0 * l1 * g_log[:, :, None] * g_log[:, None, :]
     return val, grad, hess
 
 
@@ -179,6 +189,7 @@ class PegTask(MujocoTask):
         self.condition_index = condition_index
         self.config: PegConfig
         self._fk_models: dict[tuple[float, float], tuple[mujoco.MjModel, mujoco.MjData]] = {}
+        self._joint_paths: dict[tuple[float, float], np.ndarray] = {}
         body, sites = _ids(base_model())
         self._base_body = body
         self._site_ids = sites
@@ -296,9 +307,23 @@ class PegTask(MujocoTask):
     def torque_weights(self) -> np.ndarray:
         return self.config.torque_weight / PR2_GAINS
 
-    def teacher_noise_scale(self) -> np.ndarray:
-        """Per-joint scale for exploration noise (std = s x scale): the PR2 gains."""
+    # -- teacher hooks (clbench.control.teacher looks these up) -------------------------------
+    def teacher_noise_scale(self, condition: Condition | None = None) -> np.ndarray:
+        """Per-joint noise std for noise_std = 1: the PR2 gains (the wrist roll gets 1/31 of the
+        shoulder pan), as GPS scales its exploration noise."""
         return PR2_GAINS.copy()
+
+    def teacher_gain_model(self, condition: Condition) -> mujoco.MjModel:
+        """Contact-free variant for linearising the feedback gains: gains linearised through
+        contact are huge and make noisy rollouts fail (``reference/peg-feasibility.md``)."""
+        model = self.model_for(condition)
+        model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+        return model
+
+    def teacher_initial_controls(self, condition: Condition, rng: np.random.Generator) -> list[np.ndarray]:
+        """iLQR starts from zero torques only (with the timed path that solved every condition in
+        the feasibility study; constant +-10 Nm guesses just cost time)."""
+        return [np.zeros((self.horizon, 7))]
 
     def targets(self, condition: Condition) -> tuple[np.ndarray, np.ndarray]:
         """Running FK targets (T+1, 6) for x_0..x_T and the final target (6,) of the cost."""
@@ -322,6 +347,49 @@ class PegTask(MujocoTask):
             else:
                 out[t] = end
         return out, end
+
+    def inverse_kinematics(
+        self, condition: Condition, points: np.ndarray, q0: np.ndarray | None = None, iters: int = 30
+    ) -> tuple[np.ndarray, float]:
+        """qpos (7,) putting the peg tip and top at ``points`` (6,) by damped least squares from
+        ``q0`` (default the initial pose) within the joint ranges; (qpos, residual norm)."""
+        model = base_model()
+        lo, hi = model.jnt_range[:, 0].copy(), model.jnt_range[:, 1].copy()
+        free = ~model.jnt_limited.astype(bool)
+        lo[free], hi[free] = -np.inf, np.inf
+        q = np.array(INITIAL_QPOS if q0 is None else q0, dtype=float)
+        x = np.zeros((1, 14))
+        err = np.inf
+        for _ in range(iters):
+            x[0, :7] = q
+            ee, jac = self.ee_points(condition, x, jacobians=True)
+            e = points - ee[0]
+            err = float(np.linalg.norm(e))
+            J = jac[0]
+            dq = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), e)
+            if float(np.max(np.abs(dq))) < 1e-8:
+                break
+            q = np.clip(q + dq, lo, hi)
+        x[0, :7] = q
+        err = float(np.linalg.norm(points - self.ee_points(condition, x)[0][0]))
+        return q, err
+
+    def joint_path(self, condition: Condition) -> np.ndarray:
+        """Reference joint angles (T+1, 7) along the timed path: IK at each path point, warm
+        started from the previous one (so it stays on the initial pose's branch and in range)."""
+        key = (float(condition.params["x"]), float(condition.params["y"]))
+        if key not in self._joint_paths:
+            run, _ = self.targets(condition)
+            q = INITIAL_QPOS.copy()
+            out = np.empty((run.shape[0], 7))
+            out[0] = q
+            for t in range(1, run.shape[0]):
+                q, _ = self.inverse_kinematics(condition, run[t], q, iters=10)
+                out[t] = q
+            if len(self._joint_paths) > 256:
+                self._joint_paths.clear()
+            self._joint_paths[key] = out
+        return self._joint_paths[key]
 
     def _fk(self, condition: Condition) -> tuple[mujoco.MjModel, mujoco.MjData]:
         key = (float(condition.params["x"]), float(condition.params["y"]))
@@ -379,21 +447,28 @@ class PegTask(MujocoTask):
         l[:T] += 0.5 * np.sum(wu * controls**2, axis=1)
         run_targets, final_target = self.targets(condition)
         if T1 - 1 != self.horizon:  # other lengths: hold the path's last target
-            idx = np.minimum(np.arange(T1), self.horizon)
-            run_targets = run_targets[idx]
+            run_targets = run_targets[np.minimum(np.arange(T1), self.horizon)]
         ee, jac = self.ee_points(condition, states, jacobians=derivs)
         psd = cfg.psd_hessian
-        for t in range(1, T1):
-            terms = [(ee[t] - run_targets[t], FK_WP, 0.1, 10.0)]
-            if t == T1 - 1:
-                terms.append((ee[t] - final_target, FK_WP * cfg.final_multiplier, 1.0, 0.0))
-            for d, wp, l1, l2 in terms:
-                v, g, h = logl2(d, wp, l1, l2, 1e-5, psd)
-                l[t] += v
-                if derivs:
-                    J = jac[t]
-                    lx[t, :nq] += J.T @ g
-                    lxx[t, :nq, :nq] += J.T @ h @ J
+        # running FK on x_1..x_T, final FK on x_T
+        v, g, h = logl2(ee[1:] - run_targets[1:], FK_WP, 0.1, 10.0, 1e-5, psd, derivs)
+        vf, gf, hf = logl2(ee[-1:] - final_target, FK_WP * cfg.final_multiplier, 1.0, 0.0, 1e-5, psd, derivs)
+        l[1:] += v
+        l[-1] += vf[0]
+        if cfg.timed_path and cfg.posture_weight > 0:
+            q_ref = self.joint_path(condition)[np.minimum(np.arange(T1), self.horizon)]
+            dq = states[1:, :nq] - q_ref[1:]
+            l[1:] += 0.5 * cfg.posture_weight * np.sum(dq * dq, axis=1)
+            if derivs:
+                lx[1:, :nq] += cfg.posture_weight * dq
+                idx = np.arange(nq)
+                lxx[1:, idx, idx] += cfg.posture_weight
+        if derivs:
+            g[-1] += gf[0]
+            h[-1] += hf[0]
+            J = jac[1:]  # (T, 6, 7)
+            lx[1:, :nq] += np.einsum("tdq,td->tq", J, g)
+            lxx[1:, :nq, :nq] += np.einsum("tdq,tde,tep->tqp", J, h, J, optimize=True)
         return CostExpansion(l=l, lx=lx, lxx=lxx, lu=lu, luu=luu, lux=lux)
 
     def step_cost(self, condition: Condition, obs: np.ndarray, action: np.ndarray) -> float:
@@ -402,9 +477,7 @@ class PegTask(MujocoTask):
 
     def step_cost_batch(self, conditions: list[Condition], obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``step_cost`` for rows of obs (n, 26) and actions (n, 7) -> (n,)."""
-        d = obs[:, 14:20] - TARGET
-        s = 1e-5 + np.sum((FK_WP * d) ** 2, axis=1)
-        fk = 0.5 * 10.0 * np.sum(FK_WP * d * d, axis=1) + 0.5 * 0.1 * np.log(s)
+        fk, _, _ = logl2(obs[:, 14:20] - TARGET, FK_WP, 0.1, 10.0, 1e-5, derivs=False)
         return 0.5 * np.sum(self.torque_weights * actions * actions, axis=1) + fk
 
     # -- success ---------------------------------------------------------------------------

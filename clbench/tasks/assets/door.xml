@@ -93,7 +93,7 @@
             size="0.01 0.0575 0.015" density="100"/>
       <!-- targets 0.03 m past the bar axis on the robot side: the hook tip behind the bar can
            only approach them by pressing the bar, so reaching for them pulls the door -->
-      <site name="above_handle" pos="-0.1 -0.165 0.2" size="0.01"/>
+      <site name="above_handle" pos="-0.1 -0.07 0.2" size="0.01"/>
       <site name="handle" pos="-0.1 -0.165 0.05" size="0.01"/>
     </body>
   </worldbody>

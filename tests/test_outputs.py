@@ -1,0 +1,152 @@
+"""Recordings, figures and leaderboards made from a finished run."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from clbench import leaderboard as lb
+from clbench.errors import ClbenchError
+from clbench.protocol import RunRequest, execute, resolve
+
+from .conftest import SEQ, SMALL
+
+
+@pytest.fixture(scope="module")
+def recorded_run(tmp_path_factory: pytest.TempPathFactory):
+    out = tmp_path_factory.mktemp("recorded")
+    return execute(resolve(RunRequest(method="finetune", seq=SEQ, seed=0, out=out, overrides=SMALL, record=True)))
+
+
+def _entities(rrd: Path) -> dict[str, list]:
+    from rerun.chunk import RrdReader
+
+    found: dict[str, list] = {}
+    for chunk in RrdReader(str(rrd)).stream().to_chunks():
+        path = str(chunk.entity_path).replace("\\@", "@")
+        found.setdefault(path, []).append(chunk.to_record_batch())
+    return found
+
+
+def test_recording_has_the_entities(recorded_run):
+    rrd = recorded_run.path / "recording.rrd"
+    assert rrd.stat().st_size > 10_000
+    entities = _entities(rrd)
+    names = set(entities)
+    for needed in ("/eval/R", "/eval/grid/pendulum@0/tensor", "/eval/grid/pendulum@1/image", "/train/pendulum@0/train/policy_loss", "/eval/success/pendulum@1"):
+        assert needed in names, sorted(names)[:40]
+    assert any(n.startswith("/rollouts/pendulum@1/point0/robot/") for n in names)
+    assert any(n.endswith("/site_paths") for n in names)
+    # the R tensor has the matrix's shape
+    batch = entities["/eval/R"][0]
+    assert "epoch" not in batch.schema.names  # R lives on the after_task timeline only
+    value = batch.column("Tensor:data")[0].as_py()[0]
+    assert value["shape"] == [3, 2] and value["names"] == ["after", "task"]
+    grid = entities["/eval/grid/pendulum@0/tensor"][0].column("Tensor:data")[0].as_py()[0]
+    assert grid["shape"] == [8]  # the pendulum's test starts are not a regular grid
+
+
+def test_figures_are_real_images(recorded_run):
+    from PIL import Image
+
+    figs = sorted((recorded_run.path / "figures").glob("*.png"))
+    assert {f.name for f in figs} >= {"matrix.png", "curves.png", "grid-after-pendulum_1-pendulum_0.png"}
+    for f in figs:
+        img = np.asarray(Image.open(f).convert("L"), dtype=float)
+        assert img.shape[0] > 200 and img.shape[1] > 200
+        assert img.std() > 5  # not a blank canvas
+
+
+def _publish(args: tuple[str, str]) -> int:
+    run_dir, board = args
+    return lb.publish([Path(run_dir)], Path(board))
+
+
+def test_concurrent_publishers_keep_every_row(recorded_run, tmp_path: Path):
+    dirs = []
+    for k in range(8):  # 8 distinct runs: copies of one with different seeds in their metrics
+        d = tmp_path / f"run{k}"
+        shutil.copytree(recorded_run.path, d, ignore=shutil.ignore_patterns("recording.rrd", "checkpoints", "figures"))
+        m = json.loads((d / "metrics.json").read_text())
+        m["seed"] = 100 + k
+        (d / "metrics.json").write_text(json.dumps(m))
+        dirs.append(str(d))
+    board = tmp_path / "board.csv"
+    with mp.get_context("spawn").Pool(8) as pool:
+        added = pool.map(_publish, [(d, str(board)) for d in dirs])
+    assert sum(added) == 8
+    frame = lb.read(board)
+    assert sorted(frame["seed"]) == list(range(100, 108))
+    assert lb.publish([Path(dirs[0])], board) == 0  # de-duplicated by run id and config hash
+    assert len(lb.read(board)) == 8
+
+
+def test_wrong_schema_is_refused(tmp_path: Path, recorded_run):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("sequence,method,score\npeg,x,1\n")
+    with pytest.raises(ClbenchError, match="schema"):
+        lb.read(bad)
+    with pytest.raises(ClbenchError, match="schema"):
+        lb.publish([recorded_run.path], bad)
+    assert bad.read_text() == "sequence,method,score\npeg,x,1\n"
+
+
+@pytest.fixture(scope="module")
+def board(recorded_run, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A leaderboard of 5 seeds whose successes are 0.2 .. 1.0 (copies of one run)."""
+    tmp_path = tmp_path_factory.mktemp("board")
+    board = tmp_path / "boards"
+    dirs = []
+    for k, success in enumerate([0.2, 0.4, 0.6, 0.8, 1.0]):
+        d = tmp_path / f"r{k}"
+        shutil.copytree(recorded_run.path, d, ignore=shutil.ignore_patterns("recording.rrd", "checkpoints"))
+        m = json.loads((d / "metrics.json").read_text())
+        m.update(seed=k, average_success=success, final_success_per_task=[success, success])
+        (d / "metrics.json").write_text(json.dumps(m))
+        dirs.append(d)
+    lb.publish(dirs, board / lb.leaderboard_name(SEQ.split(",")))
+    return board
+
+
+def test_show_and_render_aggregate_across_seeds(board: Path):
+    agg = lb.aggregate(lb.read(board / lb.leaderboard_name(SEQ.split(","))))
+    assert agg.loc[0, "seeds"] == 5
+    assert agg.loc[0, "average_success"] == pytest.approx(0.6)
+    assert agg.loc[0, "average_success_lo"] < 0.6 < agg.loc[0, "average_success_hi"]
+    assert agg.loc[0, "iqm"] == pytest.approx(0.6)  # IQM of a symmetric set
+    again = lb.aggregate(lb.read(board / lb.leaderboard_name(SEQ.split(","))))
+    pd.testing.assert_frame_equal(agg, again)  # fixed random state
+    md, page = lb.render(board)
+    assert "finetune" in md.read_text() and (board / "figures").is_dir()
+    assert "<table" in page.read_text()
+
+
+def _chromium() -> str | None:
+    return shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+def test_html_page_loads_in_headless_chromium(board: Path, tmp_path: Path):
+    browser = _chromium()
+    assert browser, "chromium is installed by scripts/test.sh; run the suite through it"
+    _, page = lb.render(board)
+    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+             "--disable-background-networking", "--disable-component-update", "--disable-sync",
+             f"--user-data-dir={tmp_path / 'profile'}"]
+    dom = subprocess.run([browser, *flags, "--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120)
+    assert "<table" in dom.stdout and "finetune" in dom.stdout
+    shot = tmp_path / "shot.png"
+    subprocess.run([browser, *flags, f"--screenshot={shot}", "--window-size=1000,900", page.as_uri()], capture_output=True, timeout=120)
+    from PIL import Image
+
+    img = np.asarray(Image.open(shot).convert("RGB"), dtype=float)
+    # the bar chart's blue and the table's text are on the page, not a blank or broken image
+    blue = np.mean((img[..., 2] > 150) & (img[..., 0] < 80))
+    dark = np.mean(img.mean(axis=2) < 100)
+    assert blue > 0.002 and dark > 0.002

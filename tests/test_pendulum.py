@@ -1,0 +1,191 @@
+"""The pendulum tasks: registry, conditions, env, physics, success test and cost derivatives."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium
+import mujoco
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from clbench.errors import ClbenchError
+from clbench.registry import SEQUENCES, TASKS, expand_sequence, make_task
+from clbench.tasks.base import Condition
+from clbench.tasks.mujoco_sim import MujocoConditionEnv
+from clbench.tasks.pendulum import GYM_ID, START_ANGLES, PendulumConfig, PendulumTask, wrap_angle
+
+NAMES = [f"pendulum@{k}" for k in range(4)]
+
+
+def obs_of(theta: float, omega: float) -> np.ndarray:
+    return np.array([math.cos(theta), math.sin(theta), omega])
+
+
+def test_dims_and_model():
+    task = make_task("pendulum@0")
+    assert (task.state_dim, task.action_dim, task.horizon, task.frame_skip) == (3, 1, 100, 5)
+    model = task.model_for(task.train_conditions()[0])
+    assert model.opt.timestep == pytest.approx(0.01)
+    assert model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+    assert np.allclose(model.opt.gravity, [0, 0, -9.81])
+    assert np.allclose(model.actuator_ctrlrange, [[-3.0, 3.0]])
+    assert model.nq == model.nv == model.nu == 1
+    assert model.body_mass[1] == pytest.approx(1.0)
+    assert np.allclose(model.body_ipos[1], [0, 0, 1.0])
+    obs = task.batch(task.train_conditions()).reset()
+    assert obs.shape == (1, 3)
+
+
+def test_registry_and_sequence():
+    for k, name in enumerate(NAMES):
+        assert name in TASKS
+        task = make_task(name)
+        assert isinstance(task, PendulumTask) and task.condition_index == k
+        assert task.train_conditions() == [Condition({"theta0": START_ANGLES[k], "omega0": 0.0})]
+    assert SEQUENCES.get("pendulum") == NAMES
+    assert expand_sequence("pendulum") == NAMES
+    assert np.allclose(np.array(START_ANGLES) / math.pi, [0.55, 0.7, 0.85, 1.0])
+
+
+def test_test_and_validation_sets():
+    cfg = PendulumConfig()
+    sets = []
+    for k, name in enumerate(NAMES):
+        tests = make_task(name).test_conditions()
+        assert len(tests) == 50
+        assert tests == make_task(name).test_conditions()  # fixed seed: identical every time
+        theta = np.array([c.params["theta0"] for c in tests])
+        omega = np.array([c.params["omega0"] for c in tests])
+        assert np.all(np.abs(theta - START_ANGLES[k]) <= cfg.test_angle_jitter)
+        assert np.all(np.abs(omega) <= cfg.test_velocity_jitter)
+        assert np.std(theta) > 0.2 * cfg.test_angle_jitter and np.std(omega) > 0.2 * cfg.test_velocity_jitter
+        val = make_task(name).validation_conditions()
+        assert len(val) == cfg.n_validation
+        assert not {tuple(c.params.items()) for c in val} & {tuple(c.params.items()) for c in tests}
+        sets.append(theta)
+    assert not np.allclose(sets[0] - START_ANGLES[0], sets[1] - START_ANGLES[1])  # per-task draws
+    small = PendulumTask("pendulum@1", PendulumConfig(n_test=7), condition_index=1)
+    assert len(small.test_conditions()) == 7
+
+
+def test_check_env_and_gym_id():
+    task = make_task("pendulum@3")
+    env = task.make_env()
+    assert isinstance(env, MujocoConditionEnv)
+    check_env(env, skip_render_check=True)
+    env = gymnasium.make(GYM_ID, condition_index=2)
+    obs, _ = env.reset(seed=0)
+    assert np.allclose(obs, obs_of(START_ANGLES[2], 0.0))
+    n_steps, truncated = 0, False
+    while not truncated:
+        obs, reward, terminated, truncated, info = env.step(np.zeros(1, dtype=np.float32))
+        n_steps += 1
+        assert not terminated
+    assert n_steps == 100 and info["success"] is False  # zero torque never swings up
+    env.close()
+
+
+def test_judge_on_constructed_states():
+    task = make_task("pendulum@3")
+    cond = task.train_conditions()[0]
+    rest = np.tile(obs_of(0.0, 0.0), (101, 1))
+    ok, score, extras = task.judge(cond, rest)
+    assert ok and score == pytest.approx(0.0)
+    hanging = np.tile(obs_of(math.pi, 0.0), (101, 1))
+    ok, score, _ = task.judge(cond, hanging)
+    assert not ok and score == pytest.approx(math.pi)
+    near = rest.copy()
+    near[-1] = obs_of(2 * math.pi - 0.05 * math.pi, 0.3)  # wrapped: 0.05 pi off upright
+    ok, score, _ = task.judge(cond, near)
+    assert ok and score == pytest.approx(0.05 * math.pi)
+    fast = rest.copy()
+    fast[-1] = obs_of(0.0, 0.6)  # upright but too fast
+    assert not task.judge(cond, fast)[0]
+    wide = rest.copy()
+    wide[-1] = obs_of(0.11 * math.pi, 0.0)
+    assert not task.judge(cond, wide)[0]
+    early = hanging.copy()
+    early[50] = obs_of(0.0, 0.0)  # only the final step counts
+    assert not task.judge(cond, early)[0]
+
+
+def test_stepping_is_deterministic_and_physical():
+    task = make_task("pendulum@1")
+    conds = task.test_conditions()[:3]
+    actions = np.random.default_rng(0).uniform(-5, 5, size=(20, 3, 1))  # beyond the limit
+    runs = []
+    for _ in range(2):
+        batch = task.batch(conds)
+        batch.reset()
+        for a in actions:
+            batch.step(a)
+        runs.append(batch.observations())
+    assert np.array_equal(runs[0], runs[1])
+    # one control step against semi-implicit Euler of m l^2 th'' = m g l sin(th) + u
+    cond = Condition({"theta0": 0.3, "omega0": -0.2})
+    batch = task.batch([cond])
+    batch.reset()
+    obs = batch.step(np.array([[7.0]]))[0]  # clipped to 3 Nm
+    th, w = 0.3, -0.2
+    for _ in range(5):
+        w += 0.01 * (9.81 * math.sin(th) + 3.0)
+        th += 0.01 * w
+    assert np.allclose(obs, obs_of(th, w), atol=1e-5)
+
+
+def test_config_changes_the_model():
+    rod = PendulumTask("pendulum@0", PendulumConfig(mass_model="rod", mass=2.0, length=0.5, torque_limit=5.0, damping=0.1))
+    model = rod.model_for(rod.train_conditions()[0])
+    assert np.allclose(model.actuator_ctrlrange, [[-5.0, 5.0]])
+    assert model.body_mass[1] == pytest.approx(2.0) and model.dof_damping[0] == pytest.approx(0.1)
+    data = mujoco.MjData(model)
+    data.qpos[0] = 0.4
+    mujoco.mj_forward(model, data)
+    # uniform rod about its end: I = m l^2 / 3, gravity torque m g (l/2) sin(theta)
+    assert data.qacc[0] == pytest.approx(2.0 * 9.81 * 0.25 * math.sin(0.4) / (2.0 * 0.25 / 3), rel=1e-4)
+    with pytest.raises(ClbenchError):
+        PendulumConfig(torque_limit=0.0)
+    with pytest.raises(ClbenchError):
+        PendulumConfig(mass_model="cube")
+
+
+def test_cost_expansion_matches_finite_differences():
+    task = make_task("pendulum@2")
+    cond = task.train_conditions()[0]
+    rng = np.random.default_rng(1)
+    n_t = 6
+    states = np.column_stack([rng.uniform(-6, 6, n_t + 1), rng.uniform(-4, 4, n_t + 1)])
+    states[:, 0] = np.where(np.abs(np.abs(wrap_angle(states[:, 0])) - math.pi) < 0.1, 0.5, states[:, 0])
+    controls = rng.uniform(-3, 3, (n_t, 1))
+    ce = task.cost_expansion(cond, states, controls)
+    assert ce.l.shape == (n_t + 1,) and ce.lxx.shape == (n_t + 1, 2, 2) and ce.lux.shape == (n_t, 1, 2)
+    assert float(np.sum(ce.l)) == pytest.approx(task.trajectory_cost(cond, states, controls))
+
+    def total(x, u):
+        return float(np.sum(task.cost_expansion(cond, x, u).l))
+
+    h = 1e-5
+    for t in range(n_t + 1):
+        for i in range(2):
+            dx = np.zeros_like(states)
+            dx[t, i] = h
+            fd = (total(states + dx, controls) - total(states - dx, controls)) / (2 * h)
+            assert ce.lx[t, i] == pytest.approx(fd, rel=1e-6, abs=1e-7)
+            gp = task.cost_expansion(cond, states + dx, controls).lx[t]
+            gm = task.cost_expansion(cond, states - dx, controls).lx[t]
+            assert np.allclose(ce.lxx[t, :, i], (gp - gm) / (2 * h), rtol=1e-5, atol=1e-6)
+    for t in range(n_t):
+        du = np.zeros_like(controls)
+        du[t, 0] = h
+        fd = (total(states, controls + du) - total(states, controls - du)) / (2 * h)
+        assert ce.lu[t, 0] == pytest.approx(fd, rel=1e-6, abs=1e-7)
+        lup = task.cost_expansion(cond, states, controls + du).lu[t]
+        lum = task.cost_expansion(cond, states, controls - du).lu[t]
+        assert ce.luu[t, 0, 0] == pytest.approx(((lup - lum) / (2 * h))[0], rel=1e-5)
+    # the sum of step costs (the returns) is J without the terminal term
+    obs = np.column_stack([np.cos(states[:, 0]), np.sin(states[:, 0]), states[:, 1]])
+    steps = sum(task.step_cost(cond, obs[t + 1], controls[t]) for t in range(n_t))
+    terminal = task.cfg.final_weight * task._state_cost(states[-1, 0], states[-1, 1])
+    assert steps + float(terminal) == pytest.approx(float(np.sum(ce.l)))
