@@ -235,7 +235,7 @@ class DoorTask(MujocoTask):
         self, condition: Condition, states: np.ndarray, controls: np.ndarray
     ) -> CostExpansion:
         """The cost without the door term: the contact-free reach stage of the teacher."""
-        return self._expand(condition, states, controls, door_on=False, derivs=True)
+        return self._expand(condition, states, controls, door_on=False, derivs=True, hover=True)
 
     def _expand(
         self,
@@ -245,8 +245,10 @@ class DoorTask(MujocoTask):
         *,
         door_on: bool,
         derivs: bool,
+        hover: bool = False,
     ) -> CostExpansion:
         cfg = self.config
+        reach_steps = states.shape[0] if hover else cfg.reach_steps
         states = np.asarray(states, dtype=np.float64)
         controls = np.asarray(controls, dtype=np.float64)
         n_t, nx = states.shape
@@ -274,7 +276,7 @@ class DoorTask(MujocoTask):
         nq = 7
         for t in range(n_t):
             p = pos[t]
-            if t < cfg.reach_steps:
+            if t < reach_steps:
                 d = p[1] - p[2]
             else:
                 d = np.concatenate([p[0] - p[2], p[1] - p[3]])
@@ -282,7 +284,7 @@ class DoorTask(MujocoTask):
             l[t] += w * val
             if derivs:
                 jt = jac[t]
-                dj = jt[1] - jt[2] if t < cfg.reach_steps else np.concatenate([jt[0] - jt[2], jt[1] - jt[3]])
+                dj = jt[1] - jt[2] if t < reach_steps else np.concatenate([jt[0] - jt[2], jt[1] - jt[3]])
                 lx[t, :nq] += w * (dj.T @ grad)
                 lxx[t, :nq, :nq] += w * (dj.T @ hess @ dj)
         return CostExpansion(l=l, lx=lx, lxx=lxx, lu=lu, luu=luu, lux=lux)
