@@ -82,8 +82,17 @@ def resolve(req: RunRequest) -> ResolvedRun:
     overrides = cfg.parse_overrides(req.overrides)
     cfg.check_scopes(overrides, names)
 
-    method_config = cfg.apply(method_cls.Config(), overrides, "method", None, f"method {req.method}")
-    method_configs = [cfg.apply(method_config, overrides, "method", n, f"method {req.method}") for n in names]
+    where = f"method {req.method}"
+    method_config = cfg.apply(method_cls.Config(), overrides, "method", None, where)
+    method_configs = []
+    for n in names:
+        # paper values that differ per task (PGPL: 150 epochs on the door) sit under the user's
+        # global --set values, which sit under the user's KEY@TASK values
+        family = n.split("@")[0]
+        paper = method_cls.task_defaults.get(n, method_cls.task_defaults.get(family, {}))
+        per_task = dataclasses.replace(method_cls.Config(), **paper)
+        per_task = cfg.apply(per_task, overrides, "method", None, where)
+        method_configs.append(cfg.apply(per_task, overrides, "method", n, where))
 
     tasks: list[Task] = []
     teacher_configs: list[Any] = []

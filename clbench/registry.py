@@ -25,6 +25,9 @@ BUILTIN_MODULES = (
     "clbench.tasks.door",
     "clbench.tasks.sequences",
     "clbench.methods.finetune",
+    "clbench.methods.pgpl",
+    "clbench.methods.ewc",
+    "clbench.methods.imm",
 )
 
 

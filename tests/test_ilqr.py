@@ -110,8 +110,9 @@ def step_matrices(model: mujoco.MjModel, frame_skip: int) -> tuple[np.ndarray, n
         return np.concatenate([data.qpos, data.qvel])
 
     f0 = f(np.zeros(4), np.zeros(2))
-    A = np.column_stack([f(e, np.zeros(2)) - f0 for e in np.eye(4)])
-    B = np.column_stack([f(np.zeros(4), e) - f0 for e in np.eye(2)])
+    h = 0.1  # inside every control limit used here (MuJoCo clips ctrl)
+    A = np.column_stack([f(h * e, np.zeros(2)) - f0 for e in np.eye(4)]) / h
+    B = np.column_stack([f(np.zeros(4), h * e) - f0 for e in np.eye(2)]) / h
     return A, B
 
 

@@ -70,6 +70,7 @@ def test_test_and_validation_sets():
     assert len(small.test_conditions()) == 7
 
 
+@pytest.mark.filterwarnings("ignore:.*(symmetric and normalized|infinity):UserWarning")
 def test_check_env_and_gym_id():
     task = make_task("pendulum@3")
     env = task.make_env()

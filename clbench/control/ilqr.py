@@ -567,7 +567,8 @@ def solve(
 ) -> tuple[ILQRResult, list[ILQRResult]]:
     """iLQR from several initial guesses; (best by cost, all results in guess order)."""
     if guesses is None:
-        model = kwargs.get("model") or task.model_for(condition)
+        model = kwargs.get("model")
+        model = model if model is not None else task.model_for(condition)
         dyn = Dynamics(model, task.frame_skip)
         rng = rng if rng is not None else np.random.default_rng(0)
         guesses = initial_guesses(task.horizon, dyn.lo, dyn.hi, rng, n_random)

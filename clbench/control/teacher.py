@@ -138,7 +138,10 @@ def solve_condition(
     stages_hook = getattr(task, "teacher_stages", None)
     stages = list(stages_hook(condition)) if stages_hook is not None else [{}]
     if config.control_margin > 0.0:
-        stages = [dict(st, model=_shrunk(st.get("model") or model, config.control_margin)) for st in stages]
+        stages = [
+            dict(st, model=_shrunk(st["model"] if st.get("model") is not None else model, config.control_margin))
+            for st in stages
+        ]
     runs = [_solve_chain(task, condition, g, stages, config) for g in guesses]
     best_i = int(np.argmin([r[0].cost for r in runs]))
     best, history, iterations, ilqr_time = runs[best_i]

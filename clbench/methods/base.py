@@ -81,6 +81,9 @@ class Method(ABC):
     Config: ClassVar[type] = MethodConfig
     needs: ClassVar[frozenset[str]] = frozenset({"teacher_data"})
     upper_bound: ClassVar[bool] = False  # True for batch (non-continual) reference methods
+    # Config values that differ per task family or task name by default (the paper's values),
+    # e.g. {"door": {"epochs": 150}}; a user's --set still wins.
+    task_defaults: ClassVar[dict[str, dict[str, Any]]] = {}
 
     def __init__(self, config: Any, spec: SequenceSpec, seed: int) -> None:
         self.config = config

@@ -5,9 +5,12 @@ Continual-learning baselines differ from it only in small hooks, so each stays a
 after training (EWC computes its Fisher there, IMM merges there).  Finetune is this class with
 no hooks at all.
 
-Inputs and targets are standardised with statistics accumulated over every task seen so far
-(counts, sums and squared sums only — no data is kept), because joint velocities, positions
-and torques differ by orders of magnitude and an unscaled MSE would fit the torques alone.
+Inputs and targets are standardised, because joint velocities, positions and torques differ by
+orders of magnitude and an unscaled MSE would fit the torques alone.  By default the statistics
+come from the first task and are then frozen (``normalize=first``): re-estimating them on a
+later task would silently change the function the network computes for earlier tasks, which
+would be forgetting caused by the harness, not by the method.  ``normalize=running`` keeps
+accumulating (counts and sums only, no data), ``none`` switches it off.
 """
 
 from __future__ import annotations
@@ -30,7 +33,10 @@ class LearnerConfig(MethodConfig):
     batch_size: int = field(default=25, metadata={"min": 1, "help": "minibatch size"})
     epochs: int = field(default=100, metadata={"min": 1, "help": "passes over the task's teacher pairs"})
     weight_decay: float = field(default=0.0, metadata={"min": 0.0, "help": "Adam weight decay"})
-    normalize: bool = field(default=True, metadata={"help": "standardise inputs and targets"})
+    normalize: str = field(
+        default="first",
+        metadata={"help": "standardise inputs/targets: first task's stats (frozen), running, or none", "choices": ("first", "running", "none")},
+    )
 
 
 class RunningMoments(nn.Module):
@@ -95,7 +101,7 @@ class TeacherLearner(Method):
 
     def _normalized(self, x: np.ndarray, y: np.ndarray, mask: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         cfg: LearnerConfig = self.config
-        if cfg.normalize:
+        if cfg.normalize == "running" or (cfg.normalize == "first" and self.tasks_learned == 0):
             self.x_stats.update(x)
             self.y_stats.update(y)
         xm, xs = self.x_stats.mean_std()

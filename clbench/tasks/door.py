@@ -129,6 +129,7 @@ class DoorTask(MujocoTask):
         self._base_body = base.body("base").id
         self._hinge_dof = int(base.joint("door_hinge").dofadr[0])
         self._site_ids = [base.site(s).id for s in SITES]
+        self._cost_site_ids = self._site_ids + [base.site("handle_gap").id]
         self._kin: dict[tuple[float, float], tuple[mujoco.MjModel, mujoco.MjData]] = {}
         self.dt = float(base.opt.timestep) * self.frame_skip
         self.wu = self.config.torque_weight * 5e-5 / PR2_GAINS
@@ -235,7 +236,7 @@ class DoorTask(MujocoTask):
         self, condition: Condition, states: np.ndarray, controls: np.ndarray
     ) -> CostExpansion:
         """The cost without the door term: the contact-free reach stage of the teacher."""
-        return self._expand(condition, states, controls, door_on=False, derivs=True, hover=True)
+        return self._expand(condition, states, controls, door_on=False, derivs=True, reach=True)
 
     def _expand(
         self,
@@ -245,10 +246,10 @@ class DoorTask(MujocoTask):
         *,
         door_on: bool,
         derivs: bool,
-        hover: bool = False,
+        reach: bool = False,
     ) -> CostExpansion:
         cfg = self.config
-        reach_steps = states.shape[0] if hover else cfg.reach_steps
+        low = 4 if reach else 3  # target of link_bottom after reach_steps: handle_gap or handle
         states = np.asarray(states, dtype=np.float64)
         controls = np.asarray(controls, dtype=np.float64)
         n_t, nx = states.shape
@@ -276,15 +277,15 @@ class DoorTask(MujocoTask):
         nq = 7
         for t in range(n_t):
             p = pos[t]
-            if t < reach_steps:
+            if t < cfg.reach_steps:
                 d = p[1] - p[2]
             else:
-                d = np.concatenate([p[0] - p[2], p[1] - p[3]])
+                d = np.concatenate([p[0] - p[2], p[1] - p[low]])
             val, grad, hess = _waypoint(d)
             l[t] += w * val
             if derivs:
                 jt = jac[t]
-                dj = jt[1] - jt[2] if t < reach_steps else np.concatenate([jt[0] - jt[2], jt[1] - jt[3]])
+                dj = jt[1] - jt[2] if t < cfg.reach_steps else np.concatenate([jt[0] - jt[2], jt[1] - jt[low]])
                 lx[t, :nq] += w * (dj.T @ grad)
                 lxx[t, :nq, :nq] += w * (dj.T @ hess @ dj)
         return CostExpansion(l=l, lx=lx, lxx=lxx, lu=lu, luu=luu, lux=lux)
@@ -296,15 +297,16 @@ class DoorTask(MujocoTask):
         their position Jacobians in qpos (n, 4, 3, 7)."""
         model, data = self._kinematics(condition)
         n = states.shape[0]
-        pos = np.empty((n, 4, 3))
-        jac = np.zeros((n, 4, 3, model.nv)) if jacobians else None
+        ns = len(self._cost_site_ids)
+        pos = np.empty((n, ns, 3))
+        jac = np.zeros((n, ns, 3, model.nv)) if jacobians else None
         for t in range(n):
             data.qpos[:] = states[t, : model.nq]
             mujoco.mj_kinematics(model, data)
-            pos[t] = data.site_xpos[self._site_ids]
+            pos[t] = data.site_xpos[self._cost_site_ids]
             if jacobians:
                 mujoco.mj_comPos(model, data)
-                for k, sid in enumerate(self._site_ids):
+                for k, sid in enumerate(self._cost_site_ids):
                     mujoco.mj_jacSite(model, data, jac[t, k], None, sid)
         return pos, jac
 

@@ -113,7 +113,7 @@ class PegConfig(TaskConfig):
         default=0.005, metadata={"min": 0.0, "max": 0.1, "help": "with timed_path: targets lifted (m) off the floor"}
     )
     posture_weight: float = field(
-        default=1.0,
+        default=10.0,
         metadata={"min": 0.0, "help": "with timed_path: weight of 0.5 |q - q_ref(t)|^2, q_ref = IK along the path"},
     )
     psd_hessian: bool = field(
@@ -220,7 +220,7 @@ class PegTask(MujocoTask):
         n = self.config.grid_n
         xs = np.linspace(*X_RANGE, n)
         ys = np.linspace(*Y_RANGE, n)
-        return [_cond(x, y) for x in xs for y in ys]
+        return [_cond(round(float(x), 12), round(float(y), 12)) for x in xs for y in ys]
 
     @staticmethod
     def quarter(k: int) -> tuple[tuple[float, float], tuple[float, float]]:
@@ -319,6 +319,14 @@ class PegTask(MujocoTask):
         model = self.model_for(condition)
         model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
         return model
+
+    def teacher_stages(self, condition: Condition) -> list[dict[str, Any]]:
+        """Solve contact-free first (the peg tracks the path exactly, no wall-top jams), then
+        refine with contacts from those controls."""
+        return [
+            {"name": "contact_free", "model": self.teacher_gain_model(condition), "max_iter": 100},
+            {"name": "contact"},
+        ]
 
     def teacher_initial_controls(self, condition: Condition, rng: np.random.Generator) -> list[np.ndarray]:
         """iLQR starts from zero torques only (with the timed path that solved every condition in

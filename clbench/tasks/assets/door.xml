@@ -39,7 +39,7 @@
   <worldbody>
     <!-- arm base: offset by the conditions; yaw +pi/4: at the start pose the hook is 0.35 m in front of the door
          plane and clear of its free end (facing the door, the start pose would reach through it) -->
-    <body name="base" pos="0.45 -0.45 0.55" quat="0.92387953 0 0 0.38268343">
+    <body name="base" pos="0.45 -0.45 0.55" quat="0.82533561 0 0 0.56464247">
       <body name="shoulder_pan_link" pos="0 0 0">
         <joint name="shoulder_pan" type="hinge" axis="0 0 1" range="-2.2854 1.7146" damping="1"/>
         <geom name="shoulder" type="capsule" fromto="0 0 -0.35 0 0 0.15" size="0.1"/>
@@ -95,6 +95,7 @@
            only approach them by pressing the bar, so reaching for them pulls the door -->
       <site name="above_handle" pos="-0.1 -0.07 0.2" size="0.01"/>
       <site name="handle" pos="-0.1 -0.165 0.05" size="0.01"/>
+      <site name="handle_gap" pos="-0.1 -0.09 0.05" size="0.01"/>
     </body>
   </worldbody>
 

@@ -1,0 +1,181 @@
+"""PGPL (Xiong et al., ICDMW 2019): a shared VAE of state primitives, one policy head per task.
+
+The VAE (encoder 38-64-32-10 giving the mean and std of 10 state primitives, decoder mirroring
+it) is trained with the first task's head on 0.7 * reconstruction + 0.001 * KL + policy MSE,
+then frozen; every later task trains only its own head (10-32-7) on the frozen primitives, so
+earlier heads are untouched and cannot be forgotten.  At test time the task is told apart by
+reconstruction loss: the probe's mean reconstruction loss is compared with each learned task's
+stored mean training reconstruction loss, and the closest wins (the paper's equation 9).
+
+Inputs are standardised with the first task's statistics, frozen with the VAE; each head has
+its own target scale.  Primitives are sampled (mu + std * eps) in training and taken at the
+mean for acting and for the reconstruction losses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from clbench.methods.base import LearnContext, Method, MethodConfig, SequenceSpec
+from clbench.methods.learner import RunningMoments
+from clbench.methods.nets import mlp
+from clbench.registry import register_method
+
+
+@dataclass(frozen=True)
+class PGPLConfig(MethodConfig):
+    encoder: tuple[int, ...] = field(default=(64, 32), metadata={"help": "encoder hidden sizes (input: state dim)"})
+    latent: int = field(default=10, metadata={"min": 1, "help": "number of state primitives"})
+    head: tuple[int, ...] = field(default=(32,), metadata={"help": "policy head hidden sizes"})
+    rec_weight: float = field(default=0.7, metadata={"min": 0.0, "help": "alpha: weight of the reconstruction loss"})
+    kl_weight: float = field(default=0.001, metadata={"min": 0.0, "help": "beta: weight of the KL term"})
+    lr: float = field(default=1e-3, metadata={"gt": 0.0, "help": "Adam learning rate"})
+    batch_size: int = field(default=25, metadata={"min": 1})
+    epochs: int = field(default=100, metadata={"min": 1, "help": "epochs (paper: 100 peg, 150 door)"})
+    freeze_vae: bool = field(default=True, metadata={"help": "freeze the VAE after the first task (the method's point)"})
+    normalize: bool = field(default=True, metadata={"help": "standardise inputs (first task's stats) and each head's targets"})
+
+
+class VAE(nn.Module):
+    def __init__(self, state_dim: int, hidden: tuple[int, ...], latent: int) -> None:
+        super().__init__()
+        self.trunk = mlp([state_dim, *hidden])
+        self.trunk.append(nn.ReLU())
+        self.mu = nn.Linear(hidden[-1], latent)
+        self.log_std = nn.Linear(hidden[-1], latent)
+        self.decoder = mlp([latent, *reversed(hidden), state_dim])
+
+    def encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.trunk(x)
+        return self.mu(h), self.log_std(h).clamp(-10.0, 5.0)
+
+    def reconstruction_loss(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-sample squared reconstruction error from the mean primitives."""
+        mu, _ = self.encode(x)
+        return ((self.decoder(mu) - x) ** 2).sum(-1)
+
+
+@register_method("pgpl", description="PGPL: VAE of state primitives frozen after task 1, a head per task, task ID by reconstruction loss")
+class PGPL(Method):
+    """Primitives Generation Policy Learning: frozen VAE primitives + one policy head per task."""
+
+    Config = PGPLConfig
+    needs = frozenset({"teacher_data"})
+    task_defaults = {"door": {"epochs": 150}}
+
+    def __init__(self, config: PGPLConfig, spec: SequenceSpec, seed: int) -> None:
+        super().__init__(config, spec, seed)
+        self.vae = VAE(spec.state_dim, config.encoder, config.latent)
+        self.heads = nn.ModuleList()
+        self.x_stats = RunningMoments(spec.state_dim)
+        self.y_stats = nn.ModuleList()
+        self.rec_losses: list[float] = []  # mean training reconstruction loss per learned task
+        self.primitive_means: list[list[float]] = []  # mean primitive per task (Figures 5-6)
+
+    def _x(self, states: np.ndarray) -> torch.Tensor:
+        mean, std = self.x_stats.mean_std()
+        return (torch.as_tensor(states, dtype=torch.float32) - mean) / std
+
+    def learn(self, ctx: LearnContext) -> None:
+        cfg: PGPLConfig = ctx.config
+        states, actions = ctx.teacher_data().pairs()
+        first = len(self.heads) == 0
+        if first and cfg.normalize:
+            self.x_stats.update(ctx.pad_states(states))
+        y_stats = RunningMoments(self.spec.action_dim)
+        if cfg.normalize:
+            y_stats.update(ctx.pad_actions(actions))
+        self.y_stats.append(y_stats)
+        x = self._x(ctx.pad_states(states))
+        ym, ys = y_stats.mean_std()
+        y = (torch.as_tensor(ctx.pad_actions(actions), dtype=torch.float32) - ym) / ys
+        mask = torch.zeros(self.spec.action_dim)
+        mask[: actions.shape[-1]] = 1.0
+
+        head = mlp([cfg.latent, *cfg.head, self.spec.action_dim])
+        self.heads.append(head)
+        train_vae = first or not cfg.freeze_vae
+        for p in self.vae.parameters():
+            p.requires_grad_(train_vae)
+        params = list(head.parameters()) + (list(self.vae.parameters()) if train_vae else [])
+        opt = torch.optim.Adam(params, lr=cfg.lr)
+        gen = torch.Generator().manual_seed(int(ctx.rng.integers(2**31)))
+        n = x.shape[0]
+        steps = (n + cfg.batch_size - 1) // cfg.batch_size
+        for epoch in range(cfg.epochs):
+            order = torch.randperm(n, generator=gen)
+            sums = np.zeros(3)
+            for b in range(steps):
+                idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
+                xb = x[idx]
+                mu, log_std = self.vae.encode(xb)
+                z = mu + torch.exp(log_std) * torch.randn(mu.shape, generator=gen)
+                rec = ((self.vae.decoder(z) - xb) ** 2).sum(-1).mean()
+                kl = 0.5 * (mu**2 + torch.exp(2 * log_std) - 1 - 2 * log_std).sum(-1).mean()
+                policy = (((head(z) - y[idx]) ** 2) * mask).sum(-1).mean() / mask.sum()
+                loss = policy + (cfg.rec_weight * rec + cfg.kl_weight * kl if train_vae else 0.0)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                sums += [float(policy.detach()), float(rec.detach()), float(kl.detach())]
+            for name, value in zip(("policy_loss", "reconstruction_loss", "kl"), sums / steps):
+                ctx.log(f"train/{name}", float(value), epoch)
+            ctx.progress(epoch + 1, cfg.epochs)
+        for p in self.vae.parameters():
+            p.requires_grad_(False)
+        with torch.no_grad():
+            self.rec_losses.append(float(self.vae.reconstruction_loss(x).mean()))
+            self.primitive_means.append(self.vae.encode(x)[0].mean(0).tolist())
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, task_id: int) -> np.ndarray:
+        if not self.heads:  # before any task: the untrained first head's architecture, zero output
+            return np.zeros((obs.shape[0], self.spec.action_dim))
+        k = min(max(task_id, 0), len(self.heads) - 1)
+        mu, _ = self.vae.encode(self._x(obs))
+        ym, ys = self.y_stats[k].mean_std()
+        return (self.heads[k](mu) * ys + ym).double().numpy()
+
+    @torch.no_grad()
+    def probe_loss(self, probe: np.ndarray) -> float:
+        return float(self.vae.reconstruction_loss(self._x(probe.reshape(-1, probe.shape[-1]))).mean())
+
+    def infer_task(self, probe: np.ndarray, candidates: list[int]) -> int | None:
+        if not self.rec_losses:
+            return None
+        loss = self.probe_loss(probe)
+        return min(candidates, key=lambda i: (loss - self.rec_losses[i]) ** 2)
+
+    def recording_extras(self) -> list[tuple[str, Any]]:
+        return [("pgpl/primitive_means", np.asarray(self.primitive_means)), ("pgpl/reconstruction_losses", np.asarray(self.rec_losses))]
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "vae": self.vae.state_dict(),
+            "heads": [h.state_dict() for h in self.heads],
+            "x_stats": self.x_stats.state_dict(),
+            "y_stats": [s.state_dict() for s in self.y_stats],
+            "rec_losses": list(self.rec_losses),
+            "primitive_means": [list(m) for m in self.primitive_means],
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        cfg: PGPLConfig = self.config
+        self.vae.load_state_dict(state["vae"])
+        self.heads = nn.ModuleList()
+        self.y_stats = nn.ModuleList()
+        for h, s in zip(state["heads"], state["y_stats"]):
+            head = mlp([cfg.latent, *cfg.head, self.spec.action_dim])
+            head.load_state_dict(h)
+            self.heads.append(head)
+            stats = RunningMoments(self.spec.action_dim)
+            stats.load_state_dict(s)
+            self.y_stats.append(stats)
+        self.x_stats.load_state_dict(state["x_stats"])
+        self.rec_losses = [float(v) for v in state["rec_losses"]]
+        self.primitive_means = [list(map(float, m)) for m in state["primitive_means"]]

@@ -1,0 +1,254 @@
+"""The peg task: dims, condition sets, env conformance, success test, stepping, cost."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from clbench.registry import SEQUENCES, make_task
+from clbench.tasks.fast_batch import FastMujocoBatch
+from clbench.tasks.mujoco_sim import MujocoBatch
+from clbench.tasks.peg import GYM_ID, TARGET, TRAIN_OFFSETS, X_RANGE, Y_RANGE, PegConfig, PegTask
+
+
+@pytest.fixture(scope="module")
+def peg() -> PegTask:
+    return make_task("peg")
+
+
+def _xy(conds) -> np.ndarray:
+    return np.array([[c.params["x"], c.params["y"]] for c in conds])
+
+
+def test_dims_and_training_conditions(peg):
+    assert (peg.state_dim, peg.action_dim, peg.horizon) == (26, 7, 100)
+    np.testing.assert_allclose(_xy(peg.train_conditions()), TRAIN_OFFSETS)
+    for k in range(4):
+        tk = make_task(f"peg@{k}")
+        np.testing.assert_allclose(_xy(tk.train_conditions()), [TRAIN_OFFSETS[k]])
+    assert SEQUENCES.get("peg4") == ["peg@0", "peg@1", "peg@2", "peg@3"]
+    obs = peg.batch(peg.train_conditions()).reset()
+    assert obs.shape == (4, 26)
+    assert np.all(obs[:, 20:] == 0.0)  # finite-difference velocities are 0 at t = 0
+
+
+def test_grid_spans_the_rectangle(peg):
+    xy = _xy(peg.test_conditions())
+    assert xy.shape == (81, 2)
+    assert len({tuple(p) for p in xy}) == 81
+    assert tuple(xy.min(0)) == (X_RANGE[0], Y_RANGE[0]) and tuple(xy.max(0)) == (X_RANGE[1], Y_RANGE[1])
+    for col in range(2):
+        vals = np.unique(xy[:, col])
+        assert len(vals) == 9
+        np.testing.assert_allclose(np.diff(vals), np.diff(vals)[0])
+    # the 4 training conditions are grid corners
+    for p in TRAIN_OFFSETS:
+        assert np.min(np.max(np.abs(xy - p), axis=1)) < 1e-12
+
+
+def test_quarter_test_sets(peg):
+    sets = []
+    for k in range(4):
+        tk = make_task(f"peg@{k}")
+        xy = _xy(tk.test_conditions())
+        assert xy.shape == (30, 2)
+        (x0, x1), (y0, y1) = PegTask.quarter(k)
+        assert x0 <= TRAIN_OFFSETS[k][0] <= x1 and y0 <= TRAIN_OFFSETS[k][1] <= y1
+        assert np.all((xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1))
+        np.testing.assert_array_equal(xy, _xy(make_task(f"peg@{k}").test_conditions()))  # fixed seed
+        big = _xy(PegTask(f"peg@{k}", PegConfig(n_test=70), condition_index=k).test_conditions())
+        assert big.shape == (70, 2)
+        np.testing.assert_array_equal(big[:30], xy)  # Figure 4's 70 extend Table III's 30
+        sets.append(xy)
+    allxy = np.concatenate(sets)
+    assert len({tuple(p) for p in allxy}) == 120
+    # the quarters tile the rectangle
+    area = sum((q[0][1] - q[0][0]) * (q[1][1] - q[1][0]) for q in map(PegTask.quarter, range(4)))
+    assert area == pytest.approx((X_RANGE[1] - X_RANGE[0]) * (Y_RANGE[1] - Y_RANGE[0]))
+
+
+def test_validation_conditions_are_off_every_test_set(peg):
+    val = _xy(peg.validation_conditions())
+    assert len(val) == 12
+    tests = [_xy(peg.test_conditions())] + [
+        _xy(PegTask(f"peg@{k}", PegConfig(n_test=70), condition_index=k).test_conditions()) for k in range(4)
+    ]
+    for t in tests:
+        gap = np.min(np.max(np.abs(val[:, None, :] - t[None, :, :]), axis=2))
+        assert gap >= 0.005
+    assert np.all((val[:, 0] >= X_RANGE[0]) & (val[:, 0] <= X_RANGE[1]))
+    assert np.all((val[:, 1] >= Y_RANGE[0]) & (val[:, 1] <= Y_RANGE[1]))
+    assert len(make_task("peg@2").validation_conditions()) == 3
+
+
+@pytest.mark.filterwarnings("ignore:.*Box.*:UserWarning")
+def test_check_env_peg_and_peg_k():
+    for name in ("peg", "peg@3"):
+        env = make_task(name).make_env()
+        check_env(env, skip_render_check=True)
+    env = gymnasium.make(GYM_ID, task="peg@1")
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (26,)
+    np.testing.assert_allclose(env.unwrapped.condition.params["x"], TRAIN_OFFSETS[1][0])
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert np.isfinite(reward) and not terminated and not truncated
+
+
+def _ik_state(task: PegTask, cond, points) -> np.ndarray:
+    q, err = task.inverse_kinematics(cond, points)
+    assert err < 1e-5
+    return np.concatenate([q, np.zeros(7)])
+
+
+def test_success_on_constructed_states(peg):
+    for cond in peg.train_conditions():
+        model = peg.model_for(cond)
+        import mujoco
+
+        data = mujoco.MjData(model)
+        # peg in the hole: tip at the hole bottom, top 0.3 above it
+        x = _ik_state(peg, cond, TARGET)
+        data.qpos[:], data.qvel[:] = x[:7], x[7:]
+        obs = peg.observe(model, data, None)
+        np.testing.assert_allclose(obs[14:17], TARGET[:3], atol=1e-5)
+        ok, dist, ex = peg.judge(cond, obs[None])
+        assert ok and dist < 1e-4 and ex["in_hole"] == 1.0
+        # tip 4 cm above the wall top, over the opening: within 0.06? no (0.14 away), not in hole
+        up = _ik_state(peg, cond, TARGET + np.tile([0, 0, 0.14], 2))
+        data.qpos[:] = up[:7]
+        ok, dist, ex = peg.judge(cond, peg.observe(model, data, None)[None])
+        assert not ok and dist == pytest.approx(0.14, abs=1e-4) and ex["in_hole"] == 0.0
+        # the initial pose fails
+        data.qpos[:] = peg.initial_state(cond)[:7]
+        ok, dist, ex = peg.judge(cond, peg.observe(model, data, None)[None])
+        assert not ok and dist > 0.3 and ex["in_hole"] == 0.0
+
+
+def test_threshold_is_configurable(peg):
+    cond = peg.train_conditions()[0]
+    obs = np.zeros((1, 26))
+    obs[0, 14:17] = TARGET[:3] + [0.05, 0.0, 0.0]
+    assert peg.judge(cond, obs)[0]
+    assert not PegTask("peg", PegConfig(success_threshold=0.04)).judge(cond, obs)[0]
+
+
+def test_deterministic_stepping_and_same_as_reference_batch(peg):
+    conds = peg.test_conditions()[::8]
+    rng = np.random.default_rng(3)
+    acts = rng.uniform(-30, 30, (40, len(conds), 7))
+    runs = []
+    for make in (peg.batch, peg.batch, lambda c: MujocoBatch(peg, c)):
+        b = make(conds)
+        b.reset()
+        for a in acts:
+            b.step(a)
+        runs.append((b.observations(), b.outcome()))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    np.testing.assert_array_equal(runs[0][0], runs[2][0])  # FastMujocoBatch == MujocoBatch
+    np.testing.assert_allclose(runs[0][1].ret, runs[2][1].ret, rtol=1e-12)
+    assert np.all(runs[0][1].ret < 0)
+    # velocities are finite differences of the site positions
+    obs = runs[0][0]
+    np.testing.assert_allclose(obs[:, 1:, 20:], (obs[:, 1:, 14:20] - obs[:, :-1, 14:20]) / 0.05, atol=1e-9)
+    # returns are minus the sum of step costs of the clipped actions
+    i = 2
+    ret = -sum(peg.step_cost(conds[i], obs[i, t + 1], np.clip(acts[t, i], -100, 100)) for t in range(len(acts)))
+    assert runs[0][1].ret[i] == pytest.approx(ret, rel=1e-10)
+
+
+def test_env_matches_batch(peg):
+    cond = peg.train_conditions()[2]
+    env = peg.make_env(cond)
+    b = peg.batch([cond])
+    obs_b = b.reset()
+    obs_e, _ = env.reset(seed=0)
+    np.testing.assert_array_equal(obs_b[0], obs_e)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        a = rng.uniform(-20, 20, 7)
+        np.testing.assert_array_equal(b.step(a[None])[0], env.step(a)[0])
+
+
+def test_nan_action_and_unstable_sim_fail(peg):
+    conds = peg.train_conditions()
+    for b in (peg.batch(conds), FastMujocoBatch(peg, conds, backend="rollout")):
+        b.reset()
+        a = np.zeros((4, 7))
+        b.step(a)
+        a[1, 3] = np.nan
+        b.step(a)
+        b.datas[2].qvel[2] = 1e11  # MuJoCo resets the data on the next step: must not pass as fine
+        if hasattr(b, "_full"):
+            b._full[2, 1 + 7 + 2] = 1e11
+        frozen = b.step(np.zeros((4, 7)))
+        b.step(np.zeros((4, 7)))
+        out = b.outcome()
+        assert out.failure == ["", "nan_action", "unstable_sim", ""]
+        assert not out.success[1] and not out.success[2]
+        np.testing.assert_array_equal(b.observations()[1, -1], b.observations()[1, 1])
+        np.testing.assert_array_equal(b.observations()[2, -1], frozen[2])
+
+
+def test_cost_expansion_against_finite_differences(peg):
+    cond = peg.train_conditions()[1]
+    rng = np.random.default_rng(0)
+    T = peg.horizon
+    xs = np.tile(peg.initial_state(cond), (T + 1, 1))
+    xs[:, :7] += rng.normal(0, 0.2, (T + 1, 7))
+    xs[:, 7:] = rng.normal(0, 1, (T + 1, 7))
+    us = rng.normal(0, 10, (T, 7))
+    for cfg in (PegConfig(), PegConfig(timed_path=False)):
+        task = PegTask("peg", cfg)
+        ce = task.cost_expansion(cond, xs, us)
+        assert ce.l.shape == (T + 1,) and ce.lxx.shape == (T + 1, 14, 14) and ce.lux.shape == (T, 7, 14)
+        np.testing.assert_allclose(ce.l, task.cost_terms(cond, xs, us))
+        assert task.trajectory_cost(cond, xs, us) == pytest.approx(ce.l.sum())
+        wu = 1e-3 / np.array([3.09, 1.08, 0.393, 0.674, 0.111, 0.152, 0.098])
+        np.testing.assert_allclose(ce.lu, wu * us)  # exact torque term
+        np.testing.assert_allclose(ce.luu, np.broadcast_to(np.diag(wu), (T, 7, 7)))
+        assert not ce.lux.any() and not ce.lx[:, 7:].any() and not ce.lxx[:, 7:, :].any()
+        np.testing.assert_allclose(ce.lxx, np.swapaxes(ce.lxx, 1, 2), atol=1e-9)
+        eps = 1e-6
+        for t in (1, 37, T):
+            for j in range(7):
+                xp, xm = xs.copy(), xs.copy()
+                xp[t, j] += eps
+                xm[t, j] -= eps
+                fd = (task.cost_terms(cond, xp, us)[t] - task.cost_terms(cond, xm, us)[t]) / (2 * eps)
+                assert ce.lx[t, j] == pytest.approx(fd, rel=1e-5, abs=1e-6)
+    # with psd_hessian the Gauss-Newton Hessian is positive semi-definite
+    ce = PegTask("peg", PegConfig(psd_hessian=True)).cost_expansion(cond, xs, us)
+    assert np.min(np.linalg.eigvalsh(ce.lxx[1:, :7, :7])) > -1e-9
+
+
+def test_step_cost_is_running_cost_without_path(peg):
+    cond = peg.train_conditions()[0]
+    rng = np.random.default_rng(1)
+    xs = np.tile(peg.initial_state(cond), (3, 1))
+    xs[:, :7] += rng.normal(0, 0.1, (3, 7))
+    us = rng.normal(0, 5, (2, 7))
+    plain = PegTask("peg", PegConfig(timed_path=False))
+    l = plain.cost_terms(cond, xs, us)
+    ee, _ = plain.ee_points(cond, xs)
+    obs = np.concatenate([xs, ee, np.zeros((3, 6))], axis=1)
+    assert plain.step_cost(cond, obs[1], us[0]) == pytest.approx(l[0] + l[1] - 0.5 * np.sum(plain.torque_weights * us[1] ** 2))
+
+
+def test_model_variants_shift_the_base_only(peg):
+    import mujoco
+
+    a, b = peg.train_conditions()[0], peg.train_conditions()[2]
+    ma, mb = peg.model_for(a), peg.model_for(b)
+    body = mujoco.mj_name2id(ma, mujoco.mjtObj.mjOBJ_BODY, "r_shoulder_pan_link")
+    np.testing.assert_allclose(mb.body_pos[body] - ma.body_pos[body], [0.24, 0.20, 0.0])
+    np.testing.assert_allclose(np.delete(mb.body_pos, body, 0), np.delete(ma.body_pos, body, 0))
+    assert ma.opt.timestep == 0.01 and tuple(ma.opt.gravity) == (0, 0, 0)
+    assert ma.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+    # the peg is the only geom that collides with the hole
+    assert int(np.sum(ma.geom_contype == 2)) == 1
+    fp = peg.fingerprint()
+    assert fp["model_sha256"] and dataclasses.asdict(peg.config) == fp["config"]
