@@ -131,7 +131,8 @@ def main() -> None:
         pool.close()
     fast_ro.close()
 
-    print(f"peg: {n} conditions x {T} control steps x {fs} substeps, {args.actions} actions, best of {args.repeats}")
+    print(f"peg: {n} conditions x {T} control steps x {fs} substeps, {args.actions} actions, "
+          f"best of {args.repeats} interleaved rounds")
     width = max(map(len, results))
     for name, t in results.items():
         print(f"  {name:<{width}}  {work / t:9.0f} steps/s  ({t * 1e3:7.1f} ms per episode)")

@@ -117,7 +117,7 @@ def test_success_on_constructed_states(peg):
         np.testing.assert_allclose(obs[14:17], TARGET[:3], atol=1e-5)
         ok, dist, ex = peg.judge(cond, obs[None])
         assert ok and dist < 1e-4 and ex["in_hole"] == 1.0
-        # tip 4 cm above the wall top, over the opening: within 0.06? no (0.14 away), not in hole
+        # tip 4 cm above the wall top, over the opening: 0.14 from the target, not in the hole
         up = _ik_state(peg, cond, TARGET + np.tile([0, 0, 0.14], 2))
         data.qpos[:] = up[:7]
         ok, dist, ex = peg.judge(cond, peg.observe(model, data, None)[None])
@@ -156,7 +156,8 @@ def test_deterministic_stepping_and_same_as_reference_batch(peg):
     np.testing.assert_allclose(obs[:, 1:, 20:], (obs[:, 1:, 14:20] - obs[:, :-1, 14:20]) / 0.05, atol=1e-9)
     # returns are minus the sum of step costs of the clipped actions
     i = 2
-    ret = -sum(peg.step_cost(conds[i], obs[i, t + 1], np.clip(acts[t, i], -100, 100)) for t in range(len(acts)))
+    u = np.clip(acts[:, i], -100, 100)
+    ret = -sum(peg.step_cost(conds[i], obs[i, t + 1], u[t]) for t in range(len(acts)))
     assert runs[0][1].ret[i] == pytest.approx(ret, rel=1e-10)
 
 
@@ -201,7 +202,7 @@ def test_cost_expansion_against_finite_differences(peg):
     xs[:, :7] += rng.normal(0, 0.2, (T + 1, 7))
     xs[:, 7:] = rng.normal(0, 1, (T + 1, 7))
     us = rng.normal(0, 10, (T, 7))
-    for cfg in (PegConfig(), PegConfig(timed_path=False)):
+    for cfg in (PegConfig(), PegConfig(timed_path=False), PegConfig(psd_hessian=False)):
         task = PegTask("peg", cfg)
         ce = task.cost_expansion(cond, xs, us)
         assert ce.l.shape == (T + 1,) and ce.lxx.shape == (T + 1, 14, 14) and ce.lux.shape == (T, 7, 14)
@@ -220,8 +221,8 @@ def test_cost_expansion_against_finite_differences(peg):
                 xm[t, j] -= eps
                 fd = (task.cost_terms(cond, xp, us)[t] - task.cost_terms(cond, xm, us)[t]) / (2 * eps)
                 assert ce.lx[t, j] == pytest.approx(fd, rel=1e-5, abs=1e-6)
-    # with psd_hessian the Gauss-Newton Hessian is positive semi-definite
-    ce = PegTask("peg", PegConfig(psd_hessian=True)).cost_expansion(cond, xs, us)
+    # by default (psd_hessian) the Gauss-Newton Hessian is positive semi-definite
+    ce = peg.cost_expansion(cond, xs, us)
     assert np.min(np.linalg.eigvalsh(ce.lxx[1:, :7, :7])) > -1e-9
 
 
@@ -235,7 +236,9 @@ def test_step_cost_is_running_cost_without_path(peg):
     l = plain.cost_terms(cond, xs, us)
     ee, _ = plain.ee_points(cond, xs)
     obs = np.concatenate([xs, ee, np.zeros((3, 6))], axis=1)
-    assert plain.step_cost(cond, obs[1], us[0]) == pytest.approx(l[0] + l[1] - 0.5 * np.sum(plain.torque_weights * us[1] ** 2))
+    # l[0] = torque(u_0); l[1] = torque(u_1) + running FK(x_1); step_cost(obs_1, u_0) = torque(u_0) + FK(x_1)
+    torque_1 = 0.5 * np.sum(plain.torque_weights * us[1] ** 2)
+    assert plain.step_cost(cond, obs[1], us[0]) == pytest.approx(l[0] + l[1] - torque_1)
 
 
 def test_model_variants_shift_the_base_only(peg):

@@ -97,6 +97,7 @@ class DoorConfig(TaskConfig):
     torque_weight: float = _opt(10.0, 0.0, 1e4, "torque cost weight (GPS door: 0.1)")
     door_weight: float = _opt(5.0, 0.0, 1e4, "door-angle cost weight (quadratic ramp)")
     waypoint_weight: float = _opt(30.0, 0.0, 1e4, "hook-to-handle waypoint cost weight")
+    velocity_weight: float = _opt(0.0, 0.0, 1e3, "arm joint-velocity cost weight")
     reach_steps: int = _opt(25, 0, 100, "steps aiming the hook bottom above the handle")
     hinge_damping: float = _opt(5.0, 0.0, 100.0, "door hinge damping (N m s / rad)")
 
@@ -264,6 +265,12 @@ class DoorTask(MujocoTask):
         lu = self.wu * controls
         luu = np.tile(np.diag(self.wu), (horizon, 1, 1))
         lux = np.zeros((horizon, nu, nx))
+        # arm joint velocities (keeps contact gentle)
+        if cfg.velocity_weight > 0:
+            qd = states[:, 7:13]
+            l += 0.5 * cfg.velocity_weight * np.sum(qd * qd, axis=1)
+            lx[:, 7:13] += cfg.velocity_weight * qd
+            lxx[:, np.arange(7, 13), np.arange(7, 13)] += cfg.velocity_weight
         # door angle with the quadratic ramp (t / T)^2 over x_0..x_T
         if door_on and cfg.door_weight > 0:
             ramp = cfg.door_weight * (np.arange(n_t) / max(horizon, 1)) ** 2
@@ -333,8 +340,15 @@ class DoorTask(MujocoTask):
         ]
 
     def teacher_initial_controls(self, condition: Condition, rng: np.random.Generator) -> list[np.ndarray]:
-        """Zero torques: the contact-free reach stage needs no symmetry breaking."""
-        return [np.zeros((self.horizon, self.action_dim))]
+        """Zero torques and two smooth random sequences (std = the PR2 gains, N m).
+
+        Through contact iLQR ends in local minima that depend on the initial guess; the
+        lowest-cost solution of three was a sustained hook-and-pull far more often than one.
+        """
+        guesses = [np.zeros((self.horizon, self.action_dim))]
+        for _ in range(2):
+            guesses.append(PR2_GAINS * _smooth_noise(rng, self.horizon, self.action_dim, 5.0))
+        return guesses
 
     def teacher_gain_model(self, condition: Condition) -> mujoco.MjModel:
         """Feedback gains from a contact-free linearisation (contact gains reach 1e5-1e6)."""
@@ -353,6 +367,15 @@ class DoorTask(MujocoTask):
 
 def _cond(x: float, y: float) -> Condition:
     return Condition({"x": round(float(x), 10), "y": round(float(y), 10)})
+
+
+def _smooth_noise(rng: np.random.Generator, n_t: int, dim: int, sigma: float) -> np.ndarray:
+    """Unit-variance Gaussian noise (n_t, dim) smoothed along time by a Gaussian kernel."""
+    radius = int(np.ceil(4.0 * sigma))
+    kernel = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
+    kernel /= np.sqrt(np.sum(kernel**2))
+    raw = rng.standard_normal((n_t + 2 * radius, dim))
+    return np.stack([np.convolve(raw[:, j], kernel, mode="valid") for j in range(dim)], axis=1)
 
 
 def _waypoint(d: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:

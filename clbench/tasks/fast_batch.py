@@ -46,7 +46,9 @@ _RESET_WARNINGS = np.array(
         int(mujoco.mjtWarning.mjWARN_BADQACC),
     ]
 )
-_TIME_QPOS_QVEL = int(mujoco.mjtState.mjSTATE_TIME | mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL)
+_TIME_QPOS_QVEL = int(
+    mujoco.mjtState.mjSTATE_TIME | mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL
+)
 _FULL = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
 
 

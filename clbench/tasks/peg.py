@@ -25,7 +25,7 @@ is fixed in the world: peg tip at the hole bottom (0, 0.3, -0.5), peg top 0.3 ab
 Success: final peg-tip distance to the target < ``success_threshold`` (0.06); score = that
 distance; extra ``in_hole`` = the final tip is below the wall tops and inside the opening.
 
-Cost (GPS peg examples, ``cost_expansion`` / ``cost`` / ``step_cost``), with d = ee - target
+Cost (GPS peg examples; ``cost_expansion``, ``step_cost``), with d = ee - target
 (6 = tip and top) and wp = [2, 2, 1, 2, 2, 1]:
 
 - torque ``0.5 sum wu u^2`` with wu = 1e-3 / PR2_GAINS, on u_0..u_{T-1};
@@ -34,17 +34,27 @@ Cost (GPS peg examples, ``cost_expansion`` / ``cost`` / ``step_cost``), with d =
 - final FK with wp x 10, l1 1, l2 0, on x_T.
 
 ``step_cost`` is torque + running FK to the fixed target: returns are the same number for
-every method.  The teacher's cost (``cost`` / ``cost_expansion``) may add a *timed path*
-(``timed_path``, default on): the running FK target follows a smooth path from the initial peg
-points up to ``path_height`` above the hole (by 35 % of the horizon), holds (to 45 %), descends
-into the hole (by 80 %) and holds; the path end and the final target are lifted by
-``path_target_lift`` so the tip is not pressed into the floor.  Without it iLQR from zero
-controls often ends with the peg resting on a wall top (``reference/peg-feasibility.md``).
+every method.  The teacher's cost (``cost_expansion`` / ``cost_terms`` / ``trajectory_cost``)
+adds, with ``timed_path`` (default on), what plain iLQR needs to avoid the wall-top minima
+(``reference/peg-feasibility.md``):
+
+- the running FK target follows a smooth (minimum-jerk) path from the initial peg points to
+  ``path_height`` (0.2 m) above the target by 35 % of the horizon, holds to 45 %, descends into
+  the hole by 80 % and holds; the path end and the final target are lifted by
+  ``path_target_lift`` (5 mm) so the tip is not pressed into the floor;
+- a posture term 0.5 ``posture_weight`` |q - q_ref(t)|^2, q_ref = IK along that path warm
+  started from the initial pose, which keeps iLQR off the elbow / wrist-flex joint limits
+  that otherwise stall it (the IK path is consistent with the FK path, so the terms agree).
 
 Derivatives are over the physical state x = (qpos, qvel): FK gradients and Gauss-Newton
 Hessians ``J^T H_d J`` through the site Jacobians (``mj_jacSite``), with no second-order
-Jacobian terms.  ``H_d`` is the exact Hessian in d (the log term has negative curvature
-radially); ``psd_hessian`` drops that part so lxx is positive semi-definite.
+Jacobian terms; lx is exact.  With ``psd_hessian`` (default) H_d drops the log term's negative
+outer-product part (the exact H_d is indefinite once |wp d| > sqrt(alpha); with it the LQR
+backward pass loses positive definiteness and the feedback gains are useless).
+
+Teacher hooks (``clbench.control.teacher``): ``teacher_noise_scale`` (the PR2 gains),
+``teacher_gain_model`` (contact-free model for the gains), ``teacher_stages`` (contact-free
+solve, then with contacts) and ``teacher_initial_controls`` (zero torques only).
 """
 
 from __future__ import annotations
@@ -92,7 +102,8 @@ class PegConfig(TaskConfig):
     horizon: int = field(default=100, metadata={"min": 1, "max": 10000, "help": "control steps per episode"})
     grid_n: int = field(default=9, metadata={"min": 2, "max": 50, "help": "peg test grid is grid_n x grid_n"})
     n_test: int = field(
-        default=30, metadata={"min": 1, "max": 10000, "help": "peg@k test positions (30 Table III, 70 Figure 4)"}
+        default=30,
+        metadata={"min": 1, "max": 10000, "help": "peg@k test positions (30 Table III, 70 Figure 4)"},
     )
     torque_weight: float = field(
         default=1e-3, metadata={"min": 0.0, "help": "torque cost wu = torque_weight / PR2_GAINS"}
@@ -104,20 +115,23 @@ class PegConfig(TaskConfig):
         default=True, metadata={"help": "teacher cost: running FK target follows a timed path above the hole"}
     )
     path_height: float = field(
-        default=0.20, metadata={"min": 0.0, "max": 1.0, "help": "height (m) above the hole of the path's hold"}
+        default=0.20,
+        metadata={"min": 0.0, "max": 1.0, "help": "height (m) above the target of the path's hold"},
     )
     path_rise_end: float = field(default=0.35, metadata={"min": 0.0, "max": 1.0, "help": "fraction of T"})
     path_hold_end: float = field(default=0.45, metadata={"min": 0.0, "max": 1.0, "help": "fraction of T"})
     path_descend_end: float = field(default=0.80, metadata={"min": 0.0, "max": 1.0, "help": "fraction of T"})
     path_target_lift: float = field(
-        default=0.005, metadata={"min": 0.0, "max": 0.1, "help": "with timed_path: targets lifted (m) off the floor"}
+        default=0.005,
+        metadata={"min": 0.0, "max": 0.1, "help": "with timed_path: targets lifted (m) off the floor"},
     )
     posture_weight: float = field(
         default=10.0,
-        metadata={"min": 0.0, "help": "with timed_path: weight of 0.5 |q - q_ref(t)|^2, q_ref = IK along the path"},
+        metadata={"min": 0.0, "help": "with timed_path: weight of 0.5 |q - q_ref(t)|^2 (IK on the path)"},
     )
     psd_hessian: bool = field(
-        default=False, metadata={"help": "drop the log term's negative curvature so lxx is PSD"}
+        default=True,
+        metadata={"help": "drop the log term's negative curvature so lxx is PSD (False: exact in d)"},
     )
 
 
@@ -152,7 +166,9 @@ def _smooth(s: float) -> float:
     return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))  # minimum-jerk profile
 
 
-def logl2(d: np.ndarray, wp: np.ndarray, l1: float, l2: float, alpha: float, psd: bool = False, derivs: bool = True):
+def logl2(
+    d: np.ndarray, wp: np.ndarray, l1: float, l2: float, alpha: float, psd: bool = False, derivs: bool = True
+):
     """GPS ``evallogl2term`` for rows d (n, 6): values (n,), gradients (n, 6), Hessians (n, 6, 6).
 
     l = 0.5 l2 sum(wp d^2) + 0.5 l1 log(alpha + sum((wp d)^2)).  With ``psd`` the Hessian
@@ -182,7 +198,9 @@ class PegTask(MujocoTask):
     Config: ClassVar[type[TaskConfig]] = PegConfig
     frame_skip: ClassVar[int] = 5
 
-    def __init__(self, name: str = "peg", config: PegConfig | None = None, condition_index: int | None = None) -> None:
+    def __init__(
+        self, name: str = "peg", config: PegConfig | None = None, condition_index: int | None = None
+    ) -> None:
         super().__init__(name, config)
         if condition_index is not None and not 0 <= condition_index < len(TRAIN_OFFSETS):
             raise ValueError(f"condition_index must be in 0..{len(TRAIN_OFFSETS) - 1}")
@@ -438,7 +456,9 @@ class PegTask(MujocoTask):
         """Total cost of a trajectory (the iLQR line search uses this)."""
         return float(np.sum(self.cost_terms(condition, states, controls)))
 
-    def _expand(self, condition: Condition, states: np.ndarray, controls: np.ndarray, derivs: bool) -> CostExpansion:
+    def _expand(
+        self, condition: Condition, states: np.ndarray, controls: np.ndarray, derivs: bool
+    ) -> CostExpansion:
         cfg = self.config
         T1, nx = states.shape
         T, nu = controls.shape
@@ -481,9 +501,12 @@ class PegTask(MujocoTask):
 
     def step_cost(self, condition: Condition, obs: np.ndarray, action: np.ndarray) -> float:
         """Torque + running FK cost (fixed target, no path) of the step that led to ``obs``."""
-        return float(self.step_cost_batch([condition], np.asarray(obs, float)[None], np.asarray(action, float)[None])[0])
+        obs_row, act_row = np.asarray(obs, float)[None], np.asarray(action, float)[None]
+        return float(self.step_cost_batch([condition], obs_row, act_row)[0])
 
-    def step_cost_batch(self, conditions: list[Condition], obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    def step_cost_batch(
+        self, conditions: list[Condition], obs: np.ndarray, actions: np.ndarray
+    ) -> np.ndarray:
         """``step_cost`` for rows of obs (n, 26) and actions (n, 7) -> (n,)."""
         fk, _, _ = logl2(obs[:, 14:20] - TARGET, FK_WP, 0.1, 10.0, 1e-5, derivs=False)
         return 0.5 * np.sum(self.torque_weights * actions * actions, axis=1) + fk
@@ -493,7 +516,9 @@ class PegTask(MujocoTask):
         tip = np.asarray(obs)[-1, 14:17]
         dist = float(np.linalg.norm(tip - TARGET_TIP))
         in_hole = bool(
-            tip[2] < WALL_TOP and abs(tip[0] - TARGET_TIP[0]) < HOLE_HALF and abs(tip[1] - TARGET_TIP[1]) < HOLE_HALF
+            tip[2] < WALL_TOP
+            and abs(tip[0] - TARGET_TIP[0]) < HOLE_HALF
+            and abs(tip[1] - TARGET_TIP[1]) < HOLE_HALF
         )
         return dist < self.config.success_threshold, dist, {"in_hole": float(in_hole)}
 
@@ -514,7 +539,9 @@ for _k in range(len(TRAIN_OFFSETS)):
         condition_index=_k,
         description=f"peg insertion at base offset {TRAIN_OFFSETS[_k]}; 30 test offsets in its quarter",
     )
-register_sequence("peg4", [f"peg@{k}" for k in range(len(TRAIN_OFFSETS))], description="peg@0..peg@3 (SMT-GPS)")
+register_sequence(
+    "peg4", [f"peg@{k}" for k in range(len(TRAIN_OFFSETS))], description="peg@0..peg@3 (SMT-GPS)"
+)
 
 
 def make_peg_env(

@@ -257,6 +257,19 @@ class PendulumTask(MujocoTask):
         c = self._state_cost(states[1:, 0], states[1:, 1])
         return float(0.5 * cfg.w_u * np.sum(controls**2) + np.sum(c) + cfg.final_weight * c[-1])
 
+    def teacher_config(self) -> Any:
+        """iLQR teacher with exploration noise 0.2 x the torque limit.
+
+        Measured (finetune, 100 epochs, one task at a time, 50 test starts each): noise 0.1
+        gave clones succeeding 0 / 96 / 48 / 42 % on pendulum@0..3, 0.2 gave 100 / 92 / 90 /
+        76 %, 0.3 gave 100 / 100 / 74 / 68 %; the noisy teacher itself succeeds 100 / 100 / 94
+        / 92 % at 0.2 (50 rollouts).  Too little noise leaves the clone no data off the
+        nominal path; too much and the data is mostly recovery from failure.
+        """
+        from clbench.control.teacher import TeacherConfig
+
+        return TeacherConfig(noise_std=0.2)
+
     def judge(self, condition: Condition, obs: np.ndarray) -> tuple[bool, float, dict[str, float]]:
         obs = np.asarray(obs)
         theta = np.arctan2(obs[:, 1], obs[:, 0])

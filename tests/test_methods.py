@@ -1,0 +1,134 @@
+"""The CL methods' own mechanics, on real teacher data of the pendulum, with small budgets."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from clbench.methods.fisher import diagonal_fisher
+from clbench.methods.nets import mlp
+from clbench.protocol import RunRequest, execute, resolve, run
+
+from .conftest import SEQ
+
+TINY = ["epochs=3", "protocol.eval_limit=4"]
+
+
+def _method_after(name: str, tmp_path: Path, extra: list[str] | None = None):
+    """Run a method on the 2-task sequence and return (run result, the method restored)."""
+    res = run(name, SEQ, seed=0, out=tmp_path, overrides=TINY + (extra or []))
+    resolved = resolve(RunRequest(method=name, seq=SEQ, out=tmp_path, overrides=TINY + (extra or []), resume=True))
+    method = resolved.method_cls(resolved.method_config, resolved.spec, 0)
+    from clbench.protocol import load_checkpoint
+
+    method.load_state_dict(load_checkpoint(res.path / "checkpoints" / "after-task-1.pt")["method"])
+    first = resolved.method_cls(resolved.method_config, resolved.spec, 0)
+    first.load_state_dict(load_checkpoint(res.path / "checkpoints" / "after-task-0.pt")["method"])
+    return res, first, method
+
+
+@pytest.mark.parametrize("name", ["finetune", "ewc", "imm", "pgpl"])
+def test_every_method_is_deterministic_and_seed_sensitive(name: str, tmp_path: Path):
+    a = run(name, SEQ, seed=0, out=tmp_path / "a", overrides=TINY)
+    b = run(name, SEQ, seed=0, out=tmp_path / "b", overrides=TINY)
+    c = run(name, SEQ, seed=1, out=tmp_path / "c", overrides=TINY)
+    for f in ("metrics.json", "grids.csv"):
+        assert (a.path / f).read_bytes() == (b.path / f).read_bytes(), f
+    assert (a.path / "curves.csv").read_bytes() != (c.path / "curves.csv").read_bytes()
+
+
+def test_pgpl_freezes_the_vae_and_keeps_earlier_heads(tmp_path: Path):
+    res, first, second = _method_after("pgpl", tmp_path)
+    for k, v in first.vae.state_dict().items():
+        assert torch.equal(v, second.vae.state_dict()[k]), k
+    for k, v in first.heads[0].state_dict().items():
+        assert torch.equal(v, second.heads[0].state_dict()[k])
+    assert len(second.heads) == 2 and len(second.rec_losses) == 2
+    # the paper's equation 9: the candidate whose stored loss is closest to the probe's
+    second.rec_losses = [1.0, 5.0]
+    second.probe_loss = lambda probe: 4.0  # type: ignore[method-assign]
+    assert second.infer_task(np.zeros((5, 11, 3)), [0, 1]) == 1
+    assert second.infer_task(np.zeros((5, 11, 3)), [0]) == 0
+    tid = json.loads((res.path / "metrics.json").read_text())["task_id_accuracy"]
+    assert tid is not None and 0.0 <= tid <= 1.0
+
+
+def test_pgpl_paper_defaults_and_per_task_epochs(tmp_path: Path):
+    r = resolve(RunRequest(method="pgpl", seq="pendulum@0", out=tmp_path))
+    c = r.method_configs[0]
+    assert (c.encoder, c.latent, c.head, c.rec_weight, c.kl_weight, c.lr, c.batch_size, c.epochs) == ((64, 32), 10, (32,), 0.7, 0.001, 1e-3, 25, 100)
+    from clbench.methods.pgpl import PGPL
+
+    assert PGPL.task_defaults["door"]["epochs"] == 150
+    r2 = resolve(RunRequest(method="pgpl", seq=SEQ, out=tmp_path, overrides=["epochs=7", "epochs@pendulum@1=9"]))
+    assert [c.epochs for c in r2.method_configs] == [7, 9]
+
+
+def test_ewc_penalty_is_zero_at_the_anchor_and_pulls_back(tmp_path: Path):
+    _, _, ewc = _method_after("ewc", tmp_path, ["ewc_lambda=10"])
+    assert len(ewc.anchors) == 2 and all(float(f.sum()) > 0 for f in ewc.fishers[0].values())
+    ewc._lambda = 10.0
+    ewc.anchors = ewc.anchors[:1]
+    ewc.fishers = ewc.fishers[:1]
+    ewc.net.load_state_dict({k: v for k, v in ewc.anchors[0].items()}, strict=False)
+    assert float(ewc.penalty().detach()) == pytest.approx(0.0, abs=1e-9)
+    with torch.no_grad():
+        for p in ewc.net.parameters():
+            p.add_(0.1)
+    assert float(ewc.penalty().detach()) > 0
+
+
+def test_expected_fisher_matches_a_per_sample_loop():
+    torch.manual_seed(0)
+    net = mlp([3, 5, 2])
+    x, y = torch.randn(7, 3), torch.randn(7, 2)
+    mask = torch.tensor([1.0, 0.0])
+    fast = diagonal_fisher(net, x, y, mask, "expected")
+    emp = diagonal_fisher(net, x, y, mask, "empirical")
+    slow = {k: torch.zeros_like(v) for k, v in net.named_parameters()}
+    slow_emp = {k: torch.zeros_like(v) for k, v in net.named_parameters()}
+    for i in range(7):
+        out = net(x[i : i + 1])[0, 0]  # only the first output is in the mask
+        grads = torch.autograd.grad(out, list(net.parameters()))
+        resid = float(y[i, 0] - out)
+        for (k, _), g in zip(net.named_parameters(), grads):
+            slow[k] += g**2 / 7
+            slow_emp[k] += (resid * g) ** 2 / 7
+    for k in slow:
+        torch.testing.assert_close(fast[k], slow[k])
+        torch.testing.assert_close(emp[k], slow_emp[k])
+
+
+def test_imm_mean_and_mode_merges():
+    from clbench.methods.base import SequenceSpec
+    from clbench.methods.imm import IMM, IMMConfig
+
+    spec = SequenceSpec(("a", "b"), 3, 1, (3, 3), (1, 1))
+    imm = IMM(IMMConfig(hidden=(2,)), spec, 0)
+    p1 = {k: torch.zeros_like(v) for k, v in imm.net.state_dict().items()}
+    p2 = {k: torch.ones_like(v) for k, v in imm.net.state_dict().items()}
+    imm.task_params = [p1, p2]
+    merged = imm.merged(IMMConfig(alpha=0.25))
+    assert all(torch.allclose(v, torch.full_like(v, 0.25)) for v in merged.values())
+    imm.fishers = [{k: torch.full_like(v, 3.0) for k, v in p1.items()}, {k: torch.full_like(v, 1.0) for k, v in p1.items()}]
+    mode = imm.merged(IMMConfig(alpha=0.5, merge="mode"))
+    # (0.5*3*0 + 0.5*1*1) / (0.5*3 + 0.5*1) = 0.25
+    assert all(torch.allclose(v, torch.full_like(v, 0.25), atol=1e-6) for v in mode.values())
+
+
+def test_imm_drop_transfer_is_unbiased_and_removed_after_training(tmp_path: Path):
+    from clbench.methods.imm import _DropTransfer
+
+    base = torch.zeros(20000)
+    theta = torch.ones(20000)
+    drop = _DropTransfer(base, keep=0.5, gen=torch.Generator().manual_seed(0))
+    sample = drop(theta)
+    assert set(torch.unique(sample).tolist()) == {0.0, 2.0}
+    assert float(sample.mean()) == pytest.approx(1.0, abs=0.03)
+    _, _, imm = _method_after("imm", tmp_path, ["drop_transfer=0.5", "merge=mode"])
+    assert not any("parametrizations" in k for k in imm.net.state_dict())
+    assert len(imm.task_params) == 2 and len(imm.fishers[1]) > 0
