@@ -94,7 +94,7 @@ def test_expected_fisher_matches_a_per_sample_loop():
     for i in range(7):
         out = net(x[i : i + 1])[0, 0]  # only the first output is in the mask
         grads = torch.autograd.grad(out, list(net.parameters()))
-        resid = float(y[i, 0] - out)
+        resid = float((y[i, 0] - out).detach())
         for (k, _), g in zip(net.named_parameters(), grads):
             slow[k] += g**2 / 7
             slow_emp[k] += (resid * g) ** 2 / 7
