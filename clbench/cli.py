@@ -70,6 +70,18 @@ def build_parser() -> argparse.ArgumentParser:
     rend = bsub.add_parser("render", help="write index.md and index.html with figures")
     rend.add_argument("--dir", type=Path, default=Path("leaderboards"))
 
+    sw = sub.add_parser("sweep", help="run methods x sequences x seeds x variations; skip finished, resume broken")
+    sw.add_argument("--methods", required=True, help="comma list of methods")
+    sw.add_argument("--seq", action="append", required=True, help="a sequence (repeat for several; each may be a comma list)")
+    sw.add_argument("--seeds", default="0:5", help="START:STOP or a comma list (default 0:5)")
+    sw.add_argument("--vary", action="append", default=[], metavar="KEY=V1,V2", help="alternatives to sweep over (repeatable)")
+    sw.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    sw.add_argument("--executor", choices=("local", "ray"), default="local")
+    sw.add_argument("--workers", type=int, default=1)
+    sw.add_argument("--ray-address", default=None, help="an existing Ray cluster (default: a private local one)")
+    sw.add_argument("--out", type=Path, default=Path("runs"))
+    sw.add_argument("--task-aware", action="store_true")
+
     view = sub.add_parser("view", help="open a run's recording in the rerun viewer")
     view.add_argument("run", type=Path)
     return parser
@@ -87,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_teacher(args)
         if args.command == "leaderboard":
             return _cmd_leaderboard(args)
+        if args.command == "sweep":
+            return _cmd_sweep(args)
         if args.command == "view":
             return _cmd_view(args)
     except ClbenchError as exc:
@@ -199,6 +213,32 @@ def _cmd_leaderboard(args: argparse.Namespace) -> int:
         return 0
     md, page = lb.render(args.dir)
     print(f"wrote {md} and {page}")
+    return 0
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from rich.progress import Progress
+
+    from clbench import sweep as sw
+
+    if args.workers < 1:
+        raise ClbenchError(f"--workers must be >= 1, got {args.workers}")
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    if not methods:
+        raise ClbenchError("--methods is empty")
+    spec = sw.SweepSpec(methods=methods, sequences=tuple(args.seq), seeds=sw.parse_seeds(args.seeds), out=args.out,
+                        overrides=tuple(args.overrides), vary=tuple(args.vary), task_aware=args.task_aware)
+    requests = sw.jobs(spec)
+    with Progress() as progress:
+        bar = progress.add_task(f"sweep ({args.executor}, {args.workers} workers)", total=len(requests))
+
+        def done(r: sw.JobResult) -> None:
+            progress.advance(bar)
+            state = "skipped (finished)" if r.skipped else f"{r.seconds:.1f}s"
+            progress.console.print(f"{r.request.method} {r.request.seq} seed {r.request.seed}: {r.average_success:.3f} [{state}]")
+
+        results = sw.sweep(spec, args.executor, args.workers, args.ray_address, done, requests)
+    print(f"{len(results)} runs; leaderboards in {args.out / 'leaderboards'}")
     return 0
 
 
