@@ -146,13 +146,18 @@ def resolve(req: RunRequest) -> ResolvedRun:
 # --------------------------------------------------------------------------------------------
 def teacher_dataset(task: Task, teacher_config: Any, message: Callable[[str], None] = print) -> datamod.TeacherDataset:
     """The task's teacher dataset, from the cache or generated (and cached) now."""
-    from clbench.control.teacher import generate
+    import sys
 
-    key = datamod.dataset_key(task.fingerprint(), {"config": cfg.to_jsonable(teacher_config)})
+    version = getattr(sys.modules[type(teacher_config).__module__], "TEACHER_VERSION", None)
+    key = datamod.dataset_key(
+        task.fingerprint(),
+        {"config": cfg.to_jsonable(teacher_config), "class": type(teacher_config).__qualname__, "version": version},
+    )
 
     def make() -> datamod.TeacherDataset:
         message(f"generating teacher data for {task.name} (cached afterwards)")
-        return generate(task, teacher_config, seed=int(getattr(teacher_config, "seed", 0)))
+        # one fixed teacher seed: every run seed of a task learns from the same dataset
+        return task.generate_teacher(teacher_config, seed=int(getattr(teacher_config, "seed", 0)))
 
     dataset, _ = datamod.get_or_create(key, task.name, make)
     return dataset

@@ -64,7 +64,7 @@ from clbench.control.ilqr import (
     initial_guesses,
     smooth_noise,
 )
-from clbench.data import TeacherDataset, dataset_key, get_or_create
+from clbench.data import TeacherDataset
 from clbench.errors import ClbenchError
 from clbench.tasks.base import Condition, MujocoTask
 from clbench.tasks.mujoco_sim import physical_state
@@ -286,14 +286,3 @@ def generate(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherDatas
         success=np.concatenate(all_succ),
         metadata=metadata,
     )
-
-
-def teacher_key(task: MujocoTask, config: TeacherConfig, seed: int) -> str:
-    """The cache key of ``generate(task, config, seed)`` (see ``clbench.data.dataset_key``)."""
-    spec = {"config": dataclasses.asdict(config), "seed": int(seed), "version": TEACHER_VERSION}
-    return dataset_key(task.fingerprint(), spec)
-
-
-def get_or_generate(task: MujocoTask, config: TeacherConfig, seed: int) -> tuple[TeacherDataset, bool]:
-    """The cached dataset or a freshly generated (and stored) one; (dataset, cache hit)."""
-    return get_or_create(teacher_key(task, config, seed), task.name, lambda: generate(task, config, seed))

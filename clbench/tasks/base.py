@@ -134,6 +134,16 @@ class Task(ABC):
     def make_env(self, condition: Condition | None = None) -> Any:
         """A Gymnasium env for one condition (the first training condition by default)."""
 
+    # -- teachers --------------------------------------------------------------------------
+    def teacher_config(self) -> Any:
+        """The configuration (a frozen dataclass) of this task's teacher; tasks with
+        ``teacher_data`` in ``provides`` override it and ``generate_teacher``."""
+        raise NotImplementedError(f"task {self.name} has no teacher")
+
+    def generate_teacher(self, config: Any, seed: int) -> Any:
+        """Make the teacher dataset (a ``clbench.data.TeacherDataset``); cached by the caller."""
+        raise NotImplementedError(f"task {self.name} has no teacher")
+
     # -- identity --------------------------------------------------------------------------
     def fingerprint(self) -> dict[str, Any]:
         """Everything that defines the task's data: cache keys and run configs hash this."""
@@ -156,6 +166,12 @@ class MujocoTask(Task):
         from clbench.control.teacher import TeacherConfig
 
         return TeacherConfig()
+
+    def generate_teacher(self, config: Any, seed: int) -> Any:
+        """Trajectory-optimisation teachers of ``clbench.control`` (dispatching on config.algo)."""
+        from clbench.control.teacher import generate
+
+        return generate(self, config, seed)
 
     @abstractmethod
     def model_for(self, condition: Condition) -> Any:
