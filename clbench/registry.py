@@ -28,6 +28,7 @@ BUILTIN_MODULES = (
     "clbench.methods.pgpl",
     "clbench.methods.ewc",
     "clbench.methods.imm",
+    "clbench.methods.ddpg",
 )
 
 

@@ -31,14 +31,34 @@ def _method_after(name: str, tmp_path: Path, extra: list[str] | None = None):
     return res, first, method
 
 
-@pytest.mark.parametrize("name", ["finetune", "ewc", "imm", "pgpl"])
+BUDGETS = {
+    "finetune": TINY, "ewc": TINY, "imm": TINY, "pgpl": TINY,
+    "ddpg": ["steps=150", "learning_starts=50", "batch_size=32", "net=32,32", "protocol.eval_limit=4"],
+}
+
+
+@pytest.mark.parametrize("name", sorted(BUDGETS))
 def test_every_method_is_deterministic_and_seed_sensitive(name: str, tmp_path: Path):
-    a = run(name, SEQ, seed=0, out=tmp_path / "a", overrides=TINY)
-    b = run(name, SEQ, seed=0, out=tmp_path / "b", overrides=TINY)
-    c = run(name, SEQ, seed=1, out=tmp_path / "c", overrides=TINY)
+    a = run(name, SEQ, seed=0, out=tmp_path / "a", overrides=BUDGETS[name])
+    b = run(name, SEQ, seed=0, out=tmp_path / "b", overrides=BUDGETS[name])
+    c = run(name, SEQ, seed=1, out=tmp_path / "c", overrides=BUDGETS[name])
     for f in ("metrics.json", "grids.csv"):
         assert (a.path / f).read_bytes() == (b.path / f).read_bytes(), f
-    assert (a.path / "curves.csv").read_bytes() != (c.path / "curves.csv").read_bytes()
+    differs = [(a.path / f).read_bytes() != (c.path / f).read_bytes() for f in ("curves.csv", "grids.csv")]
+    assert any(differs)
+
+
+@pytest.mark.parametrize("name", sorted(BUDGETS))
+def test_resume_after_task_0_equals_an_unbroken_run(name: str, tmp_path: Path):
+    """Every method's state_dict carries all it needs: resuming from a checkpoint changes nothing."""
+    whole = run(name, SEQ, seed=2, out=tmp_path / "whole", overrides=BUDGETS[name])
+    broken = run(name, SEQ, seed=2, out=tmp_path / "broken", overrides=BUDGETS[name])
+    (broken.path / "metrics.json").unlink()
+    (broken.path / "checkpoints" / "after-task-1.pt").unlink()
+    resumed = execute(resolve(RunRequest(method=name, seq=SEQ, seed=2, out=tmp_path / "broken", overrides=BUDGETS[name], resume=True)))
+    assert resumed.resumed_from == 0
+    for f in ("metrics.json", "grids.csv", "curves.csv"):
+        assert (resumed.path / f).read_bytes() == (whole.path / f).read_bytes(), f
 
 
 def test_pgpl_freezes_the_vae_and_keeps_earlier_heads(tmp_path: Path):

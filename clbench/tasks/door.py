@@ -1,53 +1,70 @@
 """Door opening: a 6-motor arm hooks a door handle and pulls the door open (PGPL's 38-D task).
 
 Model (``assets/door.xml``, written for clbench): the PR2-like arm of the peg task without the
-forearm roll joint (6 hinges, 6 motors of +-100 N m, gravity 0, Euler, timestep 0.01, 5
-substeps per control step, T = 100), an L-shaped hook (finger 0.15 m plus tip 0.15 m down),
-and a door on a z hinge (range [-2, 0], damping 5; negative angles swing the door toward the
-robot).  The public door geometry makes pulling ill-posed, so the door follows the redesign
-of the feasibility study: a 4.8 kg door, a bar handle on two posts with a 0.10 m gap for the
-hook tip, friction (condim 3) on hook and bar, and target sites 0.03 m past the bar axis on the
-robot side, so the hook behind the bar can only approach them by pulling.  The arm base is
-yawed 45 degrees (see the XML) so that the paper's start pose does not reach through the door.
+forearm roll joint (6 hinges with the PR2 ranges and damping, shoulder pan damping 1, wrist roll
++-0.04 with damping 10; 6 motors of +-100 N m; gravity 0, Euler, timestep 0.01, 5 substeps per
+control step, T = 100), an L-shaped hook (finger 0.15 m, tip 0.15 m down; sites ``link_top`` at
+the bend, ``link_bottom`` at the tip end) and a door on a z hinge (range [-2, 0]; negative angles
+swing it toward the robot).  The public door geometry makes pulling ill-posed, so the door
+follows the feasibility study's redesign: a 1.0 x 0.04 x 1.2 m door of 4.8 kg, hinge damping 5,
+a bar handle (radius 0.015) on two posts 0.40 m from the hinge with a 0.10 m gap to the door
+face, friction (condim 3, 1.0) on hook, bar and posts.  Changes of our own, each needed for iLQR
+to hook and pull at all four training conditions (the XML comments say more):
+  * arm base at (0.45, -0.45, 0.55), yawed 1.2 rad (69 deg) toward the door (the GPS base is
+    (0.35, -0.35, 0.5)): the handle stays reachable with margin on every joint over door angles
+    0 to -1.3, and the paper's start pose does not reach into the door;
+  * the hook is mounted pitched 0.9 rad down on the wrist: the PR2 wrist flex only bends up, and
+    with a level hook the tip could not hang vertically behind the bar;
+  * ``above_handle`` sits in the gap 0.05 m above the bar axis, ``handle`` 0.10 m below the axis
+    and 0.03 m past it on the robot side (0.06 m "through" the bar).  The hook tip reaching for
+    both from behind the bar presses on it; with both sites on the robot side (the study's
+    placement) iLQR parked the tip *in front of* the bar, touching it, door shut;
+  * a cost-only site ``handle_gap`` (not observed) 0.075 m behind ``handle``, the lower target of
+    the contact-free reach stage, so that stage ends with the tip hanging in the gap;
+  * a small arm joint-velocity cost (``velocity_weight`` 0.02): without it, contact made the
+    solve chaotic (joint speeds over 20 rad/s) and 1 of 4 conditions failed.
 
-State (38) = 7 qpos (6 arm joints, door hinge) + 7 qvel + world positions of the sites
-``link_top``, ``link_bottom`` (hook tip, top and bottom), ``above_handle``, ``handle`` (12) +
-their finite-difference velocities (cur - prev) / 0.05 (12, zero at t = 0).  Action: 6 torques.
-Start: qpos (0, 0.5, 0, -0.6, -0.2, 0, door 0), qvel 0.
+State (38) = 7 qpos (6 arm joints, door hinge) + 7 qvel + world positions of ``link_top``,
+``link_bottom``, ``above_handle``, ``handle`` (12) + their finite-difference velocities
+(cur - prev) / 0.05 (12, zero at t = 0).  Action: 6 torques.  Start: qpos (0, 0.5, 0, -0.6,
+-0.2, 0, door 0), qvel 0 (the GPS door's x0).
 
 Conditions move the arm base by (x, y): training at the corners of the 0.1 m square
-(0, 0), (0, 0.1), (0.1, 0), (0.1, 0.1) as in the PGPL / GPS door setup (the square is
-[0, 0.1]^2, not centred); test set 11 x 11 = 121 offsets uniform on that square (spacing
-0.01); validation offsets are odd multiples of 0.005, so never on the test grid.
+(0, 0), (0, 0.1), (0.1, 0), (0.1, 0.1) as in the GPS door setup (the square is [0, 0.1]^2, not
+centred); test set 11 x 11 = 121 offsets on that square (spacing 0.01, x outer, y inner,
+ascending); validation offsets are odd multiples of 0.005, so never on the test grid.
 
 Success: door angle <= ``success_angle`` (-0.8 rad) at each of the last ``hold_steps`` (10)
-observations.  The cost's target is ``target_angle`` = -1.0 (the GPS door cost's): aiming past
-the threshold gives margin, while a threshold of -1.0 would fail nominals that open the door
-steadily to -0.85 (the feasibility study's solutions settled at -0.84 to -1.01).  ``judge``'s
-score is the *largest* (least open) angle over those last steps, so success <=> score <=
-success_angle; extras: ``max_open`` (most negative angle of the episode), ``final_angle``.
+observations.  The cost's target is ``target_angle`` = -1.0, the GPS door cost's: aiming past
+the threshold gives margin, and a threshold of -1.0 would fail steady pulls that settle just
+short of it (the study's solutions settled at -0.84 to -1.01).  ``judge``'s score is the
+*largest* (least open) angle over those last steps, so success <=> score <= success_angle;
+extras: ``max_open`` (most negative angle of the episode) and ``final_angle``.
 
 Cost over the physical state x = (qpos, qvel), states x_0..x_T, controls u_0..u_{T-1}:
   torque    0.5 sum_j wu_j u_j^2 with wu = torque_weight * 5e-5 / PR2_GAINS (6 gains; the
             default torque_weight 10 is the GPS door's 0.1 times 100, which stops slamming);
-  door      door_weight * 0.5 * (t / T)^2 * (angle - target_angle)^2 (quadratic ramp);
-  waypoints waypoint_weight * (0.5 |d|^2 + 0.1 sqrt(1e-5 + |d|^2)) with
-            d = link_bottom - above_handle for t < reach_steps (25), and
-            d = [link_top - above_handle; link_bottom - handle] afterwards.
+  velocity  0.5 velocity_weight |qvel_arm|^2 on x_0..x_T;
+  door      door_weight * 0.5 * (t / T)^2 * (angle - target_angle)^2 (quadratic ramp, weight 5);
+  waypoints waypoint_weight * (0.5 |d|^2 + 0.1 sqrt(1e-5 + |d|^2)) (GPS CostLinWP, weight 30)
+            with d = link_bottom - above_handle for t < reach_steps (25), then
+            d = [link_top - above_handle; link_bottom - handle].
 Site derivatives go through ``mj_jacSite`` (Gauss-Newton: no second derivatives of the
-kinematics), so lx is exact and lxx is positive semi-definite.  ``step_cost`` (whose negative
-sum is every method's return) is the time-invariant version computed from the observation:
-torque + unramped door term + second-phase waypoint term.
+kinematics), so lx is exact and lxx positive semi-definite.  ``step_cost`` (whose negative sum
+is every method's return) is the time-invariant version read off the observation: torque +
+velocity + unramped door term + second-phase waypoint term.
 
 Hooks for ``clbench.control.teacher`` (looked up with ``getattr``):
-  ``teacher_stages(cond)``  the staged solve that worked in the feasibility study: iLQR on a
-        contact-free variant (``model_for(cond, contacts=False)``) with the door term off
-        (``reach_cost_expansion``, <= 40 iterations), then the full cost and model (<= 150),
-        each stage warm-started from the previous one's controls;
-  ``teacher_initial_controls``  zero torques only (the reach stage needs no symmetry breaking);
-  ``teacher_gain_model(cond)``  the contact-free variant, whose LQR gains made noisy rollouts
+  ``teacher_stages(cond)``  the staged solve of the study: iLQR on a contact-free variant
+        (``model_for(cond, contacts=False)``) with the door term off and ``handle_gap`` as the
+        lower target (``reach_cost_expansion``, <= 40 iterations), then the full cost and
+        model (<= 150), warm-started from the reach;
+  ``teacher_initial_controls``  zero torques and one smooth random sequence (the teacher keeps
+        the lower-cost chain);
+  ``teacher_gain_model(cond)``  the contact-free variant: its LQR gains made noisy rollouts
         far more robust than open loop or contact-linearised gains in the study;
-  ``teacher_noise_scale(cond)``  per-motor noise std (N m) at noise level 1.
+  ``teacher_noise_scale(cond)``  per-motor noise std (N m) at noise level 1: 5 x the PR2 gains
+        (15.5 N m on the shoulder pan ... 0.5 N m on the wrist roll).
 ``trajectory_cost`` (no Jacobians) serves the line search; ``site_positions`` gives the sites and
 their Jacobians; ``obs_sites`` / ``observe_arrays`` / ``step_cost_batch`` feed FastMujocoBatch.
 """
@@ -76,6 +93,7 @@ ENV_ID = "clbench/DoorOpening-v0"
 
 # PR2 motor gains of the peg task without the forearm roll (0.111), one per door motor.
 PR2_GAINS = np.array([3.09, 1.08, 0.393, 0.674, 0.152, 0.098])
+NOISE_GAIN = 5.0  # teacher_noise_scale = NOISE_GAIN * PR2_GAINS
 X0_QPOS = np.array([0.0, 0.5, 0.0, -0.6, -0.2, 0.0, 0.0])
 SITES = ("link_top", "link_bottom", "above_handle", "handle")
 HINGE = 6  # qpos / qvel index of the door hinge
@@ -97,7 +115,7 @@ class DoorConfig(TaskConfig):
     torque_weight: float = _opt(10.0, 0.0, 1e4, "torque cost weight (GPS door: 0.1)")
     door_weight: float = _opt(5.0, 0.0, 1e4, "door-angle cost weight (quadratic ramp)")
     waypoint_weight: float = _opt(30.0, 0.0, 1e4, "hook-to-handle waypoint cost weight")
-    velocity_weight: float = _opt(0.0, 0.0, 1e3, "arm joint-velocity cost weight")
+    velocity_weight: float = _opt(0.02, 0.0, 1e3, "arm joint-velocity cost weight")
     reach_steps: int = _opt(25, 0, 100, "steps aiming the hook bottom above the handle")
     hinge_damping: float = _opt(5.0, 0.0, 100.0, "door hinge damping (N m s / rad)")
 
@@ -210,7 +228,7 @@ class DoorTask(MujocoTask):
 
     # -- cost ----------------------------------------------------------------------------
     def step_cost(self, condition: Condition, obs: np.ndarray, action: np.ndarray) -> float:
-        """Torque + unramped door term + second-phase waypoints of the step that led to ``obs``."""
+        """Torque + velocity + unramped door + second-phase waypoint cost of the step to ``obs``."""
         o, a = np.asarray(obs, float)[None], np.asarray(action, float)[None]
         return float(self.step_cost_batch([condition], o, a)[0])
 
@@ -219,10 +237,11 @@ class DoorTask(MujocoTask):
         cfg = self.config
         torque = 0.5 * np.sum(self.wu * actions * actions, axis=1)
         door = cfg.door_weight * 0.5 * (obs[:, HINGE] - cfg.target_angle) ** 2
+        velocity = 0.5 * cfg.velocity_weight * np.sum(obs[:, 7:13] ** 2, axis=1)
         s = obs[:, 14:26]
         d = np.concatenate([s[:, 0:3] - s[:, 6:9], s[:, 3:6] - s[:, 9:12]], axis=1)
         dd = np.sum(d * d, axis=1)
-        return torque + door + cfg.waypoint_weight * (0.5 * dd + _L1 * np.sqrt(_ALPHA + dd))
+        return torque + velocity + door + cfg.waypoint_weight * (0.5 * dd + _L1 * np.sqrt(_ALPHA + dd))
 
     def cost_expansion(
         self, condition: Condition, states: np.ndarray, controls: np.ndarray
@@ -340,13 +359,14 @@ class DoorTask(MujocoTask):
         ]
 
     def teacher_initial_controls(self, condition: Condition, rng: np.random.Generator) -> list[np.ndarray]:
-        """Zero torques and two smooth random sequences (std = the PR2 gains, N m).
+        """Zero torques and one smooth random sequence (std = the PR2 gains, N m).
 
-        Through contact iLQR ends in local minima that depend on the initial guess; the
-        lowest-cost solution of three was a sustained hook-and-pull far more often than one.
+        Through contact iLQR ends in local minima that depend on the initial guess; a second
+        guess is insurance (the teacher keeps the lower cost, and cost separated success from
+        failure in every solve we looked at: about 30-50 vs 95-250).
         """
         guesses = [np.zeros((self.horizon, self.action_dim))]
-        for _ in range(2):
+        for _ in range(1):
             guesses.append(PR2_GAINS * _smooth_noise(rng, self.horizon, self.action_dim, 5.0))
         return guesses
 
@@ -355,8 +375,8 @@ class DoorTask(MujocoTask):
         return self.model_for(condition, contacts=False)
 
     def teacher_noise_scale(self, condition: Condition | None = None) -> np.ndarray:
-        """Absolute noise std per motor at noise level 1 (N m): the PR2 gains, shoulder first."""
-        return PR2_GAINS.copy()
+        """Noise std per motor (N m) at noise level 1: 5 x the PR2 gains, shoulder pan first."""
+        return NOISE_GAIN * PR2_GAINS
 
     # -- identity ------------------------------------------------------------------------
     def fingerprint(self) -> dict[str, Any]:

@@ -5,7 +5,8 @@
   redesigned door of the feasibility study (light door, handle bar on posts with a clear gap
   for the hook tip, target sites through the bar, friction on hook and bar).
 
-  Frames: world z up; the robot stands at y = -0.35 and faces +y, the door is at y ~ 0.6.
+  Frames: world z up; the arm base stands at (0.45, -0.45, 0.55) yawed 1.2 rad toward the
+  door, whose closed face is at y ~ 0.58 (door centre (0.35, 0.6, 0.3), yawed 0.2 rad).
   Negative hinge angles swing the free end of the door toward the robot (opening = pulling).
   The body `base` is the arm base that the task conditions offset (body_pos += (x, y, 0)).
 
@@ -37,8 +38,11 @@
   </default>
 
   <worldbody>
-    <!-- arm base: offset by the conditions; yaw +pi/4: at the start pose the hook is 0.35 m in front of the door
-         plane and clear of its free end (facing the door, the start pose would reach through it) -->
+    <!-- arm base, offset by the conditions.  Moved from the GPS (0.35, -0.35, 0.5) and yawed
+         1.2 rad so that the hooked pose behind the bar is reachable with margin on every joint
+         (the shoulder pan stays below its 1.71 limit) for door angles 0 to -1.3 at all four
+         training offsets, while the start pose keeps the hook 0.1-0.3 m in front of the door
+         (facing the door squarely, the start pose would reach through it) -->
     <body name="base" pos="0.45 -0.45 0.55" quat="0.82533561 0 0 0.56464247">
       <body name="shoulder_pan_link" pos="0 0 0">
         <joint name="shoulder_pan" type="hinge" axis="0 0 1" range="-2.2854 1.7146" damping="1"/>
@@ -91,8 +95,11 @@
             size="0.01 0.0575 0.015" density="100"/>
       <geom name="handle_post_b" class="handle" type="box" pos="0.0 -0.0775 0.15"
             size="0.01 0.0575 0.015" density="100"/>
-      <!-- targets 0.03 m past the bar axis on the robot side: the hook tip behind the bar can
-           only approach them by pressing the bar, so reaching for them pulls the door -->
+      <!-- cost targets.  above_handle: in the gap, 0.05 above the bar axis (hook bend, and the
+           tip end during the approach).  handle: 0.10 below the bar axis and 0.03 past it on the
+           robot side, 0.06 "through" the bar: a tip hanging behind the bar can approach it only
+           by pressing the bar, so reaching for it pulls the door.  handle_gap (not observed):
+           0.075 behind handle, in the gap; the lower target of the contact-free reach stage -->
       <site name="above_handle" pos="-0.1 -0.07 0.2" size="0.01"/>
       <site name="handle" pos="-0.1 -0.165 0.05" size="0.01"/>
       <site name="handle_gap" pos="-0.1 -0.09 0.05" size="0.01"/>

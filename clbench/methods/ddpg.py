@@ -1,0 +1,158 @@
+"""DDPG (stable-baselines3) trained on the tasks of a sequence in turn, without replay.
+
+One agent learns every task: at each task start the replay buffer is emptied (no replay of
+earlier tasks — that is what makes it a continual baseline), the environment is switched to
+the new task's training conditions, and training runs for ``steps`` environment steps.
+Defaults follow the RL Zoo's Pendulum settings (gamma 0.98, buffer 200000, learning_starts
+10000, Gaussian action noise 0.1, train_freq 1, gradient_steps 1, lr 1e-3, net [400, 300],
+20000 steps).  Observations are zero-padded to the sequence's state dim; the agent acts in
+[-1, 1]^A and each task scales the first ``action_dim`` outputs to its own control range.
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from clbench.methods.base import LearnContext, Method, MethodConfig, SequenceSpec, pad_to
+from clbench.registry import register_method
+
+
+@dataclass(frozen=True)
+class DDPGConfig(MethodConfig):
+    steps: int = field(default=20000, metadata={"min": 1, "help": "environment steps per task"})
+    learning_starts: int = field(default=10000, metadata={"min": 0, "help": "random steps before learning, per task"})
+    buffer_size: int = field(default=200000, metadata={"min": 1})
+    batch_size: int = field(default=256, metadata={"min": 1})
+    gamma: float = field(default=0.98, metadata={"min": 0.0, "max": 1.0})
+    tau: float = field(default=0.005, metadata={"gt": 0.0, "max": 1.0})
+    lr: float = field(default=1e-3, metadata={"gt": 0.0})
+    noise_std: float = field(default=0.1, metadata={"min": 0.0, "help": "Gaussian action noise (in [-1, 1] units)"})
+    net: tuple[int, ...] = field(default=(400, 300), metadata={"help": "actor and critic hidden sizes"})
+    train_freq: int = field(default=1, metadata={"min": 1})
+    gradient_steps: int = field(default=1, metadata={"min": 1})
+
+
+class _TaskEnv(gym.Env):
+    """A task's training conditions as one env: padded observations, actions in [-1, 1]."""
+
+    def __init__(self, task: Any, state_dim: int, action_dim: int, rng: np.random.Generator) -> None:
+        self.task = task
+        self.conditions = task.train_conditions()
+        self.envs = [task.make_env(c) for c in self.conditions]
+        self.rng = rng
+        self.state_dim, self.action_dim = state_dim, action_dim
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (state_dim,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (action_dim,), np.float32)
+        space = self.envs[0].action_space
+        self.lo, self.hi = space.low.astype(np.float64), space.high.astype(np.float64)
+        self.current = self.envs[0]
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.current = self.envs[int(self.rng.integers(len(self.envs)))]
+        obs, info = self.current.reset()
+        return pad_to(obs, self.state_dim).astype(np.float32), info
+
+    def step(self, action):
+        a = np.asarray(action, dtype=np.float64)[: self.task.action_dim]
+        u = self.lo + (np.clip(a, -1, 1) + 1.0) * 0.5 * (self.hi - self.lo)
+        obs, reward, terminated, truncated, info = self.current.step(u)
+        return pad_to(obs, self.state_dim).astype(np.float32), float(reward), terminated, truncated, info
+
+
+@register_method("ddpg", description="stable-baselines3 DDPG trained on each task in turn (replay buffer emptied per task)")
+class DDPG(Method):
+    """SB3's DDPG on the tasks of the sequence in turn, with no replay of earlier tasks."""
+
+    Config = DDPGConfig
+    needs = frozenset({"env"})
+
+    def __init__(self, config: DDPGConfig, spec: SequenceSpec, seed: int) -> None:
+        super().__init__(config, spec, seed)
+        self.model: Any = None
+        self.scales: list[tuple[list[float], list[float]]] = []  # per learned task: control lo, hi
+
+    def _build(self, env: gym.Env, cfg: DDPGConfig, seed: int) -> Any:
+        from stable_baselines3 import DDPG as SB3DDPG
+        from stable_baselines3.common.noise import NormalActionNoise
+
+        noise = NormalActionNoise(np.zeros(self.spec.action_dim), cfg.noise_std * np.ones(self.spec.action_dim))
+        return SB3DDPG(
+            "MlpPolicy", env, learning_rate=cfg.lr, buffer_size=cfg.buffer_size, learning_starts=cfg.learning_starts,
+            batch_size=cfg.batch_size, tau=cfg.tau, gamma=cfg.gamma, train_freq=cfg.train_freq,
+            gradient_steps=cfg.gradient_steps, action_noise=noise, policy_kwargs={"net_arch": list(cfg.net)},
+            seed=seed, device="cpu", verbose=0,
+        )
+
+    def learn(self, ctx: LearnContext) -> None:
+        cfg: DDPGConfig = ctx.config
+        seed = int(ctx.rng.integers(2**31))
+        env = _TaskEnv(ctx.task, self.spec.state_dim, self.spec.action_dim, np.random.default_rng(seed))
+        if self.model is None:
+            self.model = self._build(env, cfg, seed)
+        else:
+            self.model.set_env(env)
+            self.model.set_random_seed(seed)
+            self.model.learning_starts = cfg.learning_starts
+            self.model.replay_buffer.reset()  # no replay of earlier tasks
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        outer = ctx
+
+        class _Progress(BaseCallback):
+            def _on_step(self) -> bool:
+                if self.n_calls % 100 == 0 or self.n_calls == cfg.steps:
+                    outer.progress(min(self.n_calls, cfg.steps), cfg.steps)
+                return True
+
+            def _on_rollout_end(self) -> None:
+                ep = self.model.ep_info_buffer
+                if ep:
+                    outer.log("train/episode_return", float(ep[-1]["r"]), self.num_timesteps)
+
+        self.model.learn(total_timesteps=cfg.steps, reset_num_timesteps=True, callback=_Progress(), progress_bar=False)
+        self.scales.append((env.lo.tolist(), env.hi.tolist()))
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, task_id: int) -> np.ndarray:
+        n = obs.shape[0]
+        if self.model is None:
+            return np.zeros((n, self.spec.action_dim))
+        a = self.model.actor(torch.as_tensor(obs, dtype=torch.float32)).double().numpy()
+        lo, hi = (np.asarray(v) for v in self.scales[min(max(task_id, 0), len(self.scales) - 1)])
+        out = np.zeros((n, self.spec.action_dim))
+        d = lo.size
+        out[:, :d] = lo + (np.clip(a[:, :d], -1, 1) + 1.0) * 0.5 * (hi - lo)
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        if self.model is None:
+            return {"scales": [], "policy": None}
+        return {
+            "scales": [list(map(list, s)) for s in self.scales],
+            "policy": self.model.policy.state_dict(),
+            "actor_opt": self.model.actor.optimizer.state_dict(),
+            "critic_opt": self.model.critic.optimizer.state_dict(),
+            "n_updates": int(self.model._n_updates),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.scales = [(list(lo), list(hi)) for lo, hi in state["scales"]]
+        if state["policy"] is None:
+            return
+        # rebuild the agent on the first task's env shape; learn() switches envs as usual
+        from clbench.registry import make_task
+
+        task = make_task(self.spec.tasks[0])
+        env = _TaskEnv(task, self.spec.state_dim, self.spec.action_dim, np.random.default_rng(0))
+        self.model = self._build(env, self.config, 0)
+        self.model.policy.load_state_dict(state["policy"])
+        self.model.actor.optimizer.load_state_dict(state["actor_opt"])
+        self.model.critic.optimizer.load_state_dict(state["critic_opt"])
+        self.model._n_updates = int(state["n_updates"])
