@@ -82,6 +82,17 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", type=Path, default=Path("runs"))
     sw.add_argument("--task-aware", action="store_true")
 
+    rep = sub.add_parser("reproduce", help="reproduce a seed paper's table (writes leaderboards/)")
+    rep.add_argument("target", help="pgpl-table2, pgpl-table1, smtgps-table2, smtgps-table3, smtgps-fig4")
+    rep.add_argument("--seeds", default="0:5", help="START:STOP or a comma list (default 0:5, the published budget)")
+    rep.add_argument("--methods", default=None, help="only these methods of the target (comma list)")
+    rep.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                     help="passed to every run; the report then says it is not the paper's budget")
+    rep.add_argument("--runs", type=Path, default=Path("runs"), help="root of the run dirs (default runs/)")
+    rep.add_argument("--leaderboards", type=Path, default=Path("leaderboards"))
+    rep.add_argument("--executor", choices=("local", "ray"), default="local")
+    rep.add_argument("--workers", type=int, default=1)
+
     view = sub.add_parser("view", help="open a run's recording in the rerun viewer")
     view.add_argument("run", type=Path)
     return parser
@@ -101,6 +112,8 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_leaderboard(args)
         if args.command == "sweep":
             return _cmd_sweep(args)
+        if args.command == "reproduce":
+            return _cmd_reproduce(args)
         if args.command == "view":
             return _cmd_view(args)
     except ClbenchError as exc:
@@ -239,6 +252,26 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
         results = sw.sweep(spec, args.executor, args.workers, args.ray_address, done, requests)
     print(f"{len(results)} runs; leaderboards in {args.out / 'leaderboards'}")
+    return 0
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from clbench import sweep as sw
+    from clbench.reproduce import reproduce
+
+    _one_line_warnings()
+    if args.workers < 1:
+        raise ClbenchError(f"--workers must be >= 1, got {args.workers}")
+    methods = tuple(m.strip() for m in args.methods.split(",")) if args.methods else None
+
+    def done(r: sw.JobResult) -> None:
+        state = "reused" if r.skipped else f"{r.seconds:.1f}s"
+        print(f"{r.request.method} {r.request.seq} seed {r.request.seed}: average success {r.average_success:.3f} [{state}]", flush=True)
+
+    report = reproduce(args.target, sw.parse_seeds(args.seeds), args.runs, args.leaderboards, tuple(args.overrides), methods,
+                       args.executor, args.workers, done)
+    print(report.read_text())
+    print(f"wrote {report}")
     return 0
 
 

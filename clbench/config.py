@@ -27,7 +27,11 @@ class ProtocolConfig:
 
     probe_rollouts: int = field(default=5, metadata={"min": 1, "help": "zero-action probe rollouts per evaluated task"})
     probe_steps: int = field(default=10, metadata={"min": 1, "help": "steps of each probe rollout"})
-    eval_limit: int = field(default=0, metadata={"min": 0, "help": "evaluate only the first N test conditions (0 = all)"})
+    eval_limit: int = field(default=0, metadata={"min": 0, "help": "evaluate only the first N conditions (0 = all)"})
+    eval_set: str = field(
+        default="test",
+        metadata={"choices": ("test", "validation"), "help": "evaluate on the test sets, or on the validation conditions (hyper-parameter selection)"},
+    )
 
 
 @dataclass(frozen=True)

@@ -193,7 +193,9 @@ def _evaluate_all(run: ResolvedRun, method: Method, after: int, results: _Result
             results.taskid.append(
                 {"after_task": after_name, "eval_task": task.name, "true_id": j, "inferred_id": inferred, "counted": j <= after}
             )
-        conditions = task.test_conditions()
+        conditions = task.test_conditions() if run.protocol.eval_set == "test" else task.validation_conditions()
+        if not conditions:
+            raise ClbenchError(f"task {task.name} has no {run.protocol.eval_set} conditions")
         if run.protocol.eval_limit:
             conditions = conditions[: run.protocol.eval_limit]
         ev = rollout(method, task, task_id, conditions, run.spec.state_dim)
@@ -315,6 +317,14 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
         def log(name: str, value: float, step: int, _task: str = task.name) -> None:
             results.curves.append({"task": _task, "name": name, "step": int(step), "value": float(value)})
 
+        def evaluate_now(task_index: int, head: int, _i: int = i) -> float:
+            """Success on a task's evaluation set with the method as it is now (for curves)."""
+            other = run.tasks[task_index]
+            conds = other.test_conditions() if run.protocol.eval_set == "test" else other.validation_conditions()
+            if run.protocol.eval_limit:
+                conds = conds[: run.protocol.eval_limit]
+            return rollout(method, other, head, conds, run.spec.state_dim).success_rate
+
         ctx = LearnContext(
             task=task,
             task_index=i,
@@ -325,6 +335,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
             teacher_data=lambda _t=task, _c=teacher_config: teacher_dataset(_t, _c, message),
             log=log,
             progress=reporter.progress,
+            evaluate=evaluate_now,
         )
         t0 = time.perf_counter()
         method.learn(ctx)

@@ -51,6 +51,8 @@ class LearnContext:
     teacher_data: Callable[[], Any]  # -> TeacherDataset (unpadded); generated or cached on demand
     log: Callable[[str, float, int], None]  # (name, value, step): losses, curves
     progress: Callable[[int, int], None]  # (done, total) for the progress bar
+    # (task index in the sequence, head/task id) -> success now; for learning curves only
+    evaluate: Callable[[int, int], float] = lambda task_index, head: float("nan")
 
     def pad_states(self, states: np.ndarray) -> np.ndarray:
         """Zero-pad states at the end to the sequence's largest state dim."""

@@ -39,6 +39,7 @@ class PGPLConfig(MethodConfig):
     epochs: int = field(default=100, metadata={"min": 1, "help": "epochs (paper: 100 peg, 150 door)"})
     freeze_vae: bool = field(default=True, metadata={"help": "freeze the VAE after the first task (the method's point)"})
     normalize: bool = field(default=True, metadata={"help": "standardise inputs (first task's stats) and each head's targets"})
+    curve_every: int = field(default=0, metadata={"min": 0, "help": "every N epochs, evaluate the current and earlier tasks (the paper's Figure 7; 0 = off)"})
 
 
 class VAE(nn.Module):
@@ -125,6 +126,9 @@ class PGPL(Method):
                 sums += [float(policy.detach()), float(rec.detach()), float(kl.detach())]
             for name, value in zip(("policy_loss", "reconstruction_loss", "kl"), sums / steps):
                 ctx.log(f"train/{name}", float(value), epoch)
+            if cfg.curve_every and ((epoch + 1) % cfg.curve_every == 0 or epoch + 1 == cfg.epochs):
+                for j in range(ctx.task_index + 1):  # each learned task with its own head
+                    ctx.log(f"eval/success/{ctx.spec.tasks[j]}", ctx.evaluate(j, j), epoch + 1)
             ctx.progress(epoch + 1, cfg.epochs)
         for p in self.vae.parameters():
             p.requires_grad_(False)

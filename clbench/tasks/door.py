@@ -214,7 +214,7 @@ class DoorTask(MujocoTask):
         return FastMujocoBatch(self, conditions)
 
     def make_env(self, condition: Condition | None = None) -> MujocoConditionEnv:
-        return MujocoConditionEnv(self, condition or self.train_conditions()[0])
+        return MujocoConditionEnv(self, condition if condition is not None else self.train_conditions()[0])
 
     # -- success -------------------------------------------------------------------------
     def judge(self, condition: Condition, obs: np.ndarray) -> tuple[bool, float, dict[str, float]]:
@@ -255,7 +255,8 @@ class DoorTask(MujocoTask):
     def reach_cost_expansion(
         self, condition: Condition, states: np.ndarray, controls: np.ndarray
     ) -> CostExpansion:
-        """The cost without the door term: the contact-free reach stage of the teacher."""
+        """The contact-free reach stage's cost: no door term, and ``handle_gap`` (in the gap
+        behind the bar) instead of ``handle`` as the target of ``link_bottom``."""
         return self._expand(condition, states, controls, door_on=False, derivs=True, reach=True)
 
     def _expand(

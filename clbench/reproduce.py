@@ -1,0 +1,240 @@
+"""``clbench reproduce TARGET``: the seed papers' tables, from our code on our tasks.
+
+A target is a set of runs (method x sequence x seeds, with the paper's settings) and a report
+that puts our numbers — mean and 90 % bootstrap CI across seeds — beside the paper's.  Runs go
+to ``<runs>/reproduce/`` and are ordinary run dirs, so a repeated call skips finished runs and
+resumes broken ones; targets that share runs (PGPL's Tables I and II) share them.  Each target
+publishes its runs to ``<leaderboards>/<sequence>.csv`` and writes ``<leaderboards>/<target>.md``.
+Only ``reproduce`` writes the CSVs under ``leaderboards/``.  ``--set`` values are passed to every
+run; a report made with any of them says so at the top, because it is then not the paper's
+budget.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from clbench import leaderboard as lb
+from clbench import metrics
+from clbench.atomic import atomic_write_text
+from clbench.errors import ClbenchError, did_you_mean
+from clbench.sweep import SweepSpec, jobs, sweep
+
+
+@dataclass(frozen=True)
+class RunGroup:
+    method: str
+    sequence: str
+    overrides: tuple[str, ...] = ()
+    label: str = ""  # shown in reports (default: the method name)
+
+    @property
+    def name(self) -> str:
+        return self.label or self.method
+
+
+@dataclass(frozen=True)
+class Target:
+    name: str
+    description: str
+    groups: tuple[RunGroup, ...]
+    report: Callable[[Target, dict[str, list[Path]], dict[str, Any]], str]
+    paper: dict[str, Any] = field(default_factory=dict)
+
+
+def _fmt(values: list[float], scale: float = 1.0, digits: int = 3) -> str:
+    if not values:
+        return "n/a"
+    mean, lo, hi = metrics.bootstrap_ci(np.asarray(values, float) * scale)
+    return f"{mean:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def _metrics(dirs: list[Path]) -> list[dict[str, Any]]:
+    return [json.loads((d / "metrics.json").read_text()) for d in dirs]
+
+
+def _grids(dirs: list[Path]) -> list[pd.DataFrame]:
+    return [pd.read_csv(d / "grids.csv", keep_default_na=False, na_values=[""]) for d in dirs]
+
+
+# -- PGPL paper -------------------------------------------------------------------------------
+def _pgpl_table2(target: Target, runs: dict[str, list[Path]], info: dict[str, Any]) -> str:
+    lines = [
+        "| method | seeds | peg success after door (%) | door success (%) | peg forgetting (%) | task-ID accuracy | paper peg / door (%) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for group in target.groups:
+        ms = _metrics(runs[group.name])
+        peg = [m["final_success_per_task"][0] for m in ms]
+        door = [m["final_success_per_task"][1] for m in ms]
+        forget = [m["forgetting_per_task"][0] for m in ms]
+        tid = [m["task_id_accuracy"] for m in ms if m.get("task_id_accuracy") is not None]
+        paper = target.paper.get(group.name, "forgets peg (no number given)")
+        lines.append(
+            f"| {group.name} | {len(ms)} | {_fmt(peg, 100, 1)} | {_fmt(door, 100, 1)} | {_fmt(forget, 100, 1)} "
+            f"| {_fmt(tid) if tid else 'n/a (single network)'} | {paper} |"
+        )
+    return "\n".join(lines)
+
+
+def _pgpl_table1(target: Target, runs: dict[str, list[Path]], info: dict[str, Any]) -> str:
+    """Reconstruction loss of each task's probe under the frozen VAE, beside the stored losses."""
+    import torch
+
+    from clbench.evaluation import probe
+    from clbench.protocol import RunRequest, load_checkpoint, resolve
+
+    rows = []
+    for d in runs["pgpl"]:
+        config = json.loads((d / "config.json").read_text())
+        resolved = resolve(RunRequest(method="pgpl", seq=",".join(config["sequence"]), seed=config["seed"], out=d.parents[3], overrides=config["overrides"], resume=True))
+        method = resolved.method_cls(resolved.method_config, resolved.spec, config["seed"])
+        last = len(resolved.tasks) - 1
+        method.load_state_dict(load_checkpoint(d / "checkpoints" / f"after-task-{last}.pt")["method"])
+        with torch.no_grad():
+            for j, task in enumerate(resolved.tasks):
+                p = probe(task, resolved.protocol.probe_rollouts, resolved.protocol.probe_steps, resolved.spec.state_dim)
+                loss = method.probe_loss(p)
+                rows.append({"seed": config["seed"], "task": task.name, "probe_loss": loss,
+                             **{f"stored_{t.name}": method.rec_losses[i] for i, t in enumerate(resolved.tasks)},
+                             "inferred": resolved.task_names[method.infer_task(p, list(range(len(resolved.tasks))))]})
+    frame = pd.DataFrame(rows)
+    lines = ["| evaluated task | probe reconstruction loss (5 trajectories) | " + " | ".join(f"stored loss of {c[7:]}" for c in frame.columns if c.startswith("stored_")) + " | inferred correctly |",
+             "|---|---|" + "---|" * sum(c.startswith("stored_") for c in frame.columns) + "---|"]
+    for task, sub in frame.groupby("task", sort=False):
+        stored = " | ".join(_fmt(list(sub[c])) for c in frame.columns if c.startswith("stored_"))
+        lines.append(f"| {task} | {_fmt(list(sub['probe_loss']))} | {stored} | {int((sub['inferred'] == task).sum())}/{len(sub)} |")
+    tid = [m["task_id_accuracy"] for m in _metrics(runs["pgpl"]) if m.get("task_id_accuracy") is not None]
+    lines.append("")
+    lines.append(f"Task-ID accuracy over all evaluations of the protocol: {_fmt(tid)} (paper: door matched with an average reconstruction loss of 2.34).")
+    curves = [pd.read_csv(d / "curves.csv") for d in runs["pgpl"]]
+    series = [c[c["name"].str.startswith("eval/success/")] for c in curves]
+    if any(len(s) for s in series):
+        lines.append("")
+        lines.append("Figure 7 series (success on each task during the second task's training, peg head held), mean over seeds:")
+        allc = pd.concat([s.assign(seed=k) for k, s in enumerate(series)])
+        table = allc.groupby(["task", "name", "step"])["value"].mean().unstack("name")
+        lines.append("")
+        lines += ["```", table.to_string(float_format=lambda v: f"{v:.3f}"), "```"]
+    return "\n".join(lines)
+
+
+# -- SMT-GPS paper ----------------------------------------------------------------------------
+def _per_task_last_row(dirs: list[Path]) -> pd.DataFrame:
+    frames = []
+    for k, g in enumerate(_grids(dirs)):
+        last = g["after_task"].iloc[-1]
+        frames.append(g[g["after_task"] == last].assign(seed=k))
+    return pd.concat(frames)
+
+
+def _smtgps_table2(target: Target, runs: dict[str, list[Path]], info: dict[str, Any]) -> str:
+    lines = ["| task | " + " | ".join(f"{g.name} average cost | {g.name} final position (rad) | {g.name} success" for g in target.groups) + " | paper DDPG cost / pos | paper SMT-GPS cost / pos |",
+             "|---|" + "---|---|---|" * len(target.groups) + "---|---|"]
+    per = {g.name: _per_task_last_row(runs[g.name]) for g in target.groups}
+    tasks = list(dict.fromkeys(per[target.groups[0].name]["eval_task"]))
+    for k, task in enumerate(tasks):
+        cells = []
+        for g in target.groups:
+            sub = per[g.name][per[g.name]["eval_task"] == task]
+            by_seed = sub.groupby("seed")
+            cells += [_fmt(list(-by_seed["return"].mean()), digits=1), _fmt(list(by_seed["score"].mean()), digits=4), _fmt(list(by_seed["success"].mean()))]
+        pd_ = target.paper["ddpg"][k]
+        ps = target.paper["smt_gps"][k]
+        lines.append(f"| {task} | " + " | ".join(cells) + f" | {pd_[0]} / {pd_[1]} | {ps[0]} / {ps[1]} |")
+    lines.append("")
+    lines.append("Our average cost is the sum of the task's step cost over the 100 steps (our cost weights, see the pendulum task's docstring), over each task's test starts (50 at the default budget); the paper's 'average loss' is on its own (unstated) scale and sign, so compare the ordering, not the values. Final position is |theta_T| (rad).")
+    return "\n".join(lines)
+
+
+def _smtgps_table3(target: Target, runs: dict[str, list[Path]], info: dict[str, Any]) -> str:
+    lines = ["| method | test positions | distance to target (m) | average cost | success rate | paper distance | paper success |", "|---|---|---|---|---|---|---|"]
+    for g in target.groups:
+        rows = _per_task_last_row(runs[g.name])
+        by_seed = rows.groupby("seed")
+        paper = target.paper.get(g.name, ("n/a", "n/a"))
+        lines.append(
+            f"| {g.name} | {int(by_seed.size().iloc[0])} | {_fmt(list(by_seed['score'].mean()), digits=4)} | {_fmt(list(-by_seed['return'].mean()), digits=1)} "
+            f"| {_fmt(list(by_seed['success'].mean()))} | {paper[0]} | {paper[1]} |"
+        )
+    return "\n".join(lines)
+
+
+TARGETS: dict[str, Target] = {
+    t.name: t
+    for t in (
+        Target(
+            "pgpl-table2", "PGPL paper Table II: PGPL, finetune, EWC, IMM learning peg then door",
+            (RunGroup("pgpl", "peg,door"), RunGroup("finetune", "peg,door"), RunGroup("ewc", "peg,door"), RunGroup("imm", "peg,door")),
+            _pgpl_table2, {"pgpl": "96.29 / 95.87"},
+        ),
+        Target(
+            "pgpl-table1", "PGPL paper Table I and Figure 7: task identity from reconstruction loss",
+            (RunGroup("pgpl", "peg,door", ("curve_every=10",)),),
+            _pgpl_table1,
+        ),
+        Target(
+            "smtgps-table2", "SMT-GPS paper Table II: DDPG and SMT-GPS on the 4 pendulum tasks, 50 evaluations each",
+            (RunGroup("ddpg", "pendulum"), RunGroup("smt_gps", "pendulum")),
+            _smtgps_table2,
+            {"ddpg": [(-267.7, 0.0257), (-440.1, 0.0251), (-639.4, 0.0246), (-866.2, 0.0243)],
+             "smt_gps": [(-244.8, 0.0035), (-401.6, 0.0047), (-579.0, 0.0052), (-777.1, 0.0058)]},
+        ),
+        Target(
+            "smtgps-table3", "SMT-GPS paper Table III: SMT-GPS and the batch MDGPS upper bound on peg4, 120 test positions",
+            (RunGroup("smt_gps", "peg4"), RunGroup("mdgps", "peg4")),
+            _smtgps_table3, {"smt_gps": ("0.009096", "0.9667"), "mdgps": ("0.007466", "0.9833")},
+        ),
+        Target(
+            "smtgps-fig4", "SMT-GPS paper Figure 4: SMT-GPS against policy1 (no EWC penalty) on 280 peg positions",
+            (RunGroup("smt_gps", "peg4", ("task.n_test=70",)), RunGroup("smt_gps", "peg4", ("task.n_test=70", "ewc_weight=0"), "policy1")),
+            _smtgps_table3,
+        ),
+    )
+}
+
+
+def get_target(name: str) -> Target:
+    if name not in TARGETS:
+        raise ClbenchError(f"unknown reproduction target {name!r}{did_you_mean(name, TARGETS)}; known: {', '.join(TARGETS)}")
+    return TARGETS[name]
+
+
+def reproduce(
+    name: str, seeds: tuple[int, ...] = (0, 1, 2, 3, 4), runs_root: Path = Path("runs"), boards: Path = Path("leaderboards"),
+    overrides: tuple[str, ...] = (), methods: tuple[str, ...] | None = None, executor: str = "local", workers: int = 1,
+    on_done: Callable[[Any], None] = lambda r: None,
+) -> Path:
+    target = get_target(name)
+    groups = [g for g in target.groups if methods is None or g.method in methods or g.name in methods]
+    if not groups:
+        raise ClbenchError(f"--methods leaves no runs of {name} (it has {', '.join(g.name for g in target.groups)})")
+    out = Path(runs_root) / "reproduce"
+    specs = [SweepSpec(methods=(g.method,), sequences=(g.sequence,), seeds=seeds, out=out, overrides=(*g.overrides, *overrides)) for g in groups]
+    all_jobs = [jobs(s) for s in specs]  # validates everything before any run starts
+    t0 = time.perf_counter()
+    by_group: dict[str, list[Path]] = {}
+    for g, spec, js in zip(groups, specs, all_jobs):
+        results = sweep(spec, executor, workers, None, on_done, js)
+        by_group[g.name] = [Path(r.path) for r in results]
+        for path in by_group[g.name]:
+            row = lb.row_from_run(path)
+            lb.publish([path], Path(boards) / lb.leaderboard_name(row["sequence"].split(",")))
+    seconds = time.perf_counter() - t0
+    shown = Target(target.name, target.description, tuple(groups), target.report, target.paper)
+    body = target.report(shown, by_group, {})
+    header = [f"# {target.name}: {target.description}", ""]
+    if overrides:
+        header += [f"**Not the paper's budget**: run with `--set {' --set '.join(overrides)}`.", ""]
+    header += [f"Seeds: {', '.join(map(str, seeds))}. Mean and 90 % bootstrap CI across seeds. Wall time of this call: {seconds:.0f} s (finished runs are reused).", "", ""]
+    report = Path(boards) / f"{target.name}.md"
+    atomic_write_text(report, "\n".join(header) + body + "\n")
+    return report
