@@ -375,6 +375,7 @@ def backward_pass(
         N = kK.T @ Qu_ux
         Va = Qa[:n1, :n1] + kK.T @ M + N + N.T
         Va[0, 0] = 0.0
+        Va = 0.5 * (Va + Va.T)  # round-off asymmetry otherwise grows ~4x per step on the arm
     return kK_all[:, :, 1:].copy(), kK_all[:, :, 0].copy(), np.array([dv1, dv2])
 
 

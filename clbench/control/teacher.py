@@ -69,7 +69,7 @@ from clbench.errors import ClbenchError
 from clbench.tasks.base import Condition, MujocoTask
 from clbench.tasks.mujoco_sim import physical_state
 
-TEACHER_VERSION = 1  # bump when generate() changes what it produces
+TEACHER_VERSION = 2  # bump when generate() changes what it produces
 
 
 @dataclass(frozen=True)

@@ -122,7 +122,7 @@ class TeacherLearner(Method):
         steps_per_epoch = (n + cfg.batch_size - 1) // cfg.batch_size
         for epoch in range(cfg.epochs):
             order = torch.randperm(n, generator=gen)
-            total = 0.0
+            total = torch.zeros(())
             for b in range(steps_per_epoch):
                 idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
                 pred = self.net(xt[idx])
@@ -132,8 +132,8 @@ class TeacherLearner(Method):
                 opt.zero_grad()
                 full.backward()
                 opt.step()
-                total += float(loss.detach())
-            ctx.log("train/policy_loss", total / steps_per_epoch, epoch)
+                total += loss.detach()
+            ctx.log("train/policy_loss", float(total) / steps_per_epoch, epoch)
             ctx.progress(epoch + 1, cfg.epochs)
         self.end_task(ctx, xt, yt)
         self.tasks_learned += 1

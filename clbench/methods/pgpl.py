@@ -110,7 +110,7 @@ class PGPL(Method):
         steps = (n + cfg.batch_size - 1) // cfg.batch_size
         for epoch in range(cfg.epochs):
             order = torch.randperm(n, generator=gen)
-            sums = np.zeros(3)
+            sums = torch.zeros(3)
             for b in range(steps):
                 idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
                 xb = x[idx]
@@ -123,8 +123,8 @@ class PGPL(Method):
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
-                sums += [float(policy.detach()), float(rec.detach()), float(kl.detach())]
-            for name, value in zip(("policy_loss", "reconstruction_loss", "kl"), sums / steps):
+                sums += torch.stack([policy.detach(), rec.detach(), kl.detach()])
+            for name, value in zip(("policy_loss", "reconstruction_loss", "kl"), (sums / steps).tolist()):
                 ctx.log(f"train/{name}", float(value), epoch)
             if cfg.curve_every and ((epoch + 1) % cfg.curve_every == 0 or epoch + 1 == cfg.epochs):
                 for j in range(ctx.task_index + 1):  # each learned task with its own head

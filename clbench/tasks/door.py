@@ -416,6 +416,8 @@ def make_door_env(x: float | None = None, y: float | None = None, **config: Any)
     return task.make_env(cond)
 
 
-register_task("door", DoorTask)
+register_task(
+    "door", DoorTask, description="door opening: hook and pull, 4 base offsets on a 0.1 m square, 11x11 test grid"
+)
 if ENV_ID not in gym.registry:
-    gym.register(ENV_ID, entry_point=make_door_env)
+    gym.register(ENV_ID, entry_point="clbench.tasks.door:make_door_env")

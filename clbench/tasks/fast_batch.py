@@ -7,10 +7,11 @@ stepping is the same ``mj_step`` sequence on per-row ``MjData``, warm starts inc
 - actions are checked and clipped for all rows at once; a row with a non-finite action fails
   with ``nan_action`` and keeps its last observation;
 - each live row then costs ``ctrl = u``, one ``mj_step(m, d, frame_skip)`` (one Python call
-  instead of ``frame_skip``), a read of the warning counters and of (qpos, qvel);
-- a row fails with ``unstable_sim`` when MuJoCo raised a reset warning (bad qpos / qvel / qacc:
-  MuJoCo then resets the data, so the state alone would look fine), when (qpos, qvel) is not
-  finite or |qvel| >= 1e6, or when the observation is not finite; it keeps its last
+  instead of ``frame_skip``, same physics) and one ``mj_getState`` of (time, qpos, qvel);
+- a row fails with ``unstable_sim`` when MuJoCo reset its data after a bad qpos / qvel / qacc
+  (the state alone would then look fine; the reset rewinds the physics time, and at the first
+  step, where a rewind can go unseen, the warning counters are read), when (qpos, qvel) is
+  not finite or |qvel| >= 1e6, or when the observation is not finite; it keeps its last
   observation and earns no more reward;
 - rewards are minus the task's step cost of the clipped action.
 
@@ -24,9 +25,10 @@ Optional vectorised hooks on the task (used when present, otherwise the per-row 
 - ``step_cost_batch(conditions, obs, actions)`` -> (n,), equal to ``step_cost`` row by row.
 
 ``backend="rollout"`` steps the live rows with one ``mujoco.rollout`` call per control step
-(C loop, optional threads).  Warm starts are then reset at every control step, so contact
-solutions may differ in the last digits from ``MujocoBatch``; faults are detected from the
-state (finite, |qvel|, and the physics time, which an automatic reset rewinds).
+(C loop, optional threads).  Warm starts are then reset at every control step, so results
+differ slightly from ``MujocoBatch`` (up to 7e-4 in an observation after 100 random-torque
+steps on peg); faults are detected from the state and the physics time.  On 2 busy cores it
+was no faster than the loop backend, which is the default.
 """
 
 from __future__ import annotations
@@ -63,6 +65,8 @@ class FastMujocoBatch:
         self.task = task
         self.conditions = list(conditions)
         self.n = len(self.conditions)
+        if self.n == 0:
+            raise ValueError("a batch needs at least one condition")
         self.backend = backend
         self.models = [task.model_for(c) for c in self.conditions]
         self.datas = [mujoco.MjData(m) for m in self.models]

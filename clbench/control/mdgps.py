@@ -1,0 +1,421 @@
+"""Mirror-descent guided policy search (MDGPS, Montgomery and Levine 2016) on a ``MujocoTask``.
+
+Written from the description of the GPS codebase's ``algorithm_mdgps.py`` (``gps-notes.md``
+2c, 2d).  One local linear-Gaussian controller per training condition acts on the physical
+state x = (qpos, qvel); one global policy (a torch MLP) acts on the task's observation.
+
+Iteration (``MDGPS.iteration``):
+1. sample ``samples`` rollouts per condition from the local controllers (smoothed noise,
+   through ``task.batch``, the evaluation's stepping);
+2. cost: the task's ``cost_expansion`` around every sample, as absolute quadratics, averaged;
+3. dynamics: GMM prior update and per-step linear-Gaussian fit (``clbench.control.dynamics``);
+4. on iteration 0 only, an S-step on the initial controllers;
+5. policy linearisation: a GMM prior over [x, pi(o)] of the current samples ('replace' mode)
+   and per-step ``gauss_fit_joint_prior`` of pi(o) on x, plus the policy's variance;
+6. C-step: step-size adjustment (from iteration 1), then KL-constrained LQR with the bound
+   sum_t KL(p || pi_lin) <= kl_step * step_mult * T;
+7. S-step: precision-weighted regression of the MLP onto the new controllers' mean actions
+   K_t x + k_t at the sampled states (Adam, minibatches, weight decay), observation
+   normalisation computed once at the first S-step and then frozen, policy variance
+   1 / diag(mean precision).
+
+Step-size rule ('laplace'): with Laplace cost estimates prev = pi_lin(prev) under the previous
+dynamics and cost, pred = the controller the current samples came from under the previous
+dynamics and cost, cur = pi_lin(cur) under the current ones: new_mult = (prev - pred) /
+(2 max(1e-4, (prev - pred) - (prev - cur))), clipped to [0.1, 5]; step_mult <- clip(new_mult *
+step_mult, min_step_mult, max_step_mult).
+
+Initial controllers: ``init_lqr`` holding the initial pose, with guessed gains
+``task.gps_init_gains(condition)`` if the task has that hook, else 1 / ``task.teacher_noise_scale``
+if it has that, else 1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from clbench.control.dynamics import DynamicsPriorGMM, LinearDynamics, fit_dynamics, gauss_fit_joint_prior
+from clbench.control.gmm import GMM
+from clbench.control.lingauss import LinGauss, Samples, actuator_joint_map, init_lqr, sample, unit_noise
+from clbench.control.lqr import QuadCost, average_cost, estimate_cost, kl_update, quad_from_expansion
+from clbench.methods.nets import mlp
+from clbench.tasks.base import Condition, MujocoTask
+
+
+@dataclass(frozen=True)
+class MDGPSConfig:
+    iterations: int = 12
+    samples: int = 5  # per condition and iteration
+    kl_step: float = 1.0
+    min_step_mult: float = 0.5
+    max_step_mult: float = 3.0
+    noise_smoothing: float = 2.0  # Gaussian filter sigma (steps); 0 = white
+    # init_lqr
+    init_var: float = 1.0
+    init_stiffness: float = 1.0
+    init_stiffness_vel: float = 0.5
+    init_final_weight: float = 50.0
+    # dynamics and policy GMM priors
+    prior_max_clusters: int = 20
+    prior_min_samples_per_cluster: int = 40
+    prior_max_samples: int = 20
+    prior_strength: float = 1.0
+    dynamics_regularization: float = 1e-6
+    # global policy and S-step
+    policy_hidden: tuple[int, ...] = (100, 100)
+    policy_obs: str = "obs"  # "obs" (the task's observation) or "state" (qpos, qvel)
+    sstep_iterations: int = 4000
+    sstep_batch: int = 25
+    sstep_lr: float = 1e-3
+    sstep_weight_decay: float = 0.005
+
+
+# -- global policy -------------------------------------------------------------------------
+class GlobalPolicy:
+    """pi(u | o) = N(mlp((o - mean) / std), diag(var)); normalisation frozen at the first fit."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], seed: int) -> None:
+        torch.manual_seed(seed)
+        self.net = mlp([obs_dim, *hidden, act_dim]).double()
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.scale: np.ndarray | None = None
+        self.bias: np.ndarray | None = None
+        self.var = np.ones(act_dim)
+
+    def normalise(self, obs: np.ndarray) -> np.ndarray:
+        assert self.scale is not None and self.bias is not None
+        return obs * self.scale + self.bias
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Mean actions (n, act_dim) for observations (n, obs_dim)."""
+        if self.scale is None:
+            return np.zeros((obs.shape[0], self.act_dim))
+        with torch.no_grad():
+            return self.net(torch.from_numpy(self.normalise(np.asarray(obs, dtype=np.float64)))).numpy()
+
+    def fit(
+        self,
+        obs: np.ndarray,
+        tgt_mu: np.ndarray,
+        tgt_prc: np.ndarray,
+        config: MDGPSConfig,
+        rng: np.random.Generator,
+    ) -> dict[str, float]:
+        """Precision-weighted regression: obs (M, d), targets (M, nu), precisions (M, nu, nu)."""
+        M = obs.shape[0]
+        if self.scale is None:  # computed once, at the first S-step
+            self.scale = 1.0 / np.maximum(np.std(obs, axis=0), 1e-3)
+            self.bias = -np.mean(obs, axis=0) * self.scale
+        o = torch.from_numpy(self.normalise(obs))
+        mu = torch.from_numpy(tgt_mu)
+        prc = torch.from_numpy(tgt_prc)
+        opt = torch.optim.Adam(self.net.parameters(), lr=config.sstep_lr, betas=(0.9, 0.999))
+        params = list(self.net.parameters())
+        wd = config.sstep_weight_decay
+        bs = min(config.sstep_batch, M)
+        per_epoch = M // bs
+        order = rng.permutation(M)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        losses = []
+        try:
+            for i in range(config.sstep_iterations):
+                j = i % per_epoch
+                if j == 0 and i > 0:
+                    order = rng.permutation(M)
+                idx = torch.from_numpy(order[j * bs : (j + 1) * bs])
+                d = self.net(o[idx]) - mu[idx]
+                loss = 0.5 * torch.einsum("bi,bij,bj->b", d, prc[idx], d).mean()
+                if wd > 0:
+                    loss = loss + 0.5 * wd * sum((p * p).sum() for p in params)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                if i >= config.sstep_iterations - per_epoch:
+                    losses.append(float(loss))
+        finally:
+            torch.set_num_threads(threads)
+        A = np.mean(tgt_prc, axis=0)
+        self.var = 1.0 / np.diag(A)
+        return {"final_loss": float(np.mean(losses)) if losses else float("nan")}
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "net": {k: v.clone() for k, v in self.net.state_dict().items()},
+            "scale": None if self.scale is None else self.scale.copy(),
+            "bias": None if self.bias is None else self.bias.copy(),
+            "var": self.var.copy(),
+        }
+
+
+# -- helpers -------------------------------------------------------------------------------
+def init_gains(task: MujocoTask, condition: Condition, nu: int) -> np.ndarray:
+    hook = getattr(task, "gps_init_gains", None)
+    if hook is not None:
+        return np.asarray(hook(condition), dtype=np.float64)
+    scale = getattr(task, "teacher_noise_scale", None)
+    if scale is not None:
+        return 1.0 / np.asarray(scale(condition), dtype=np.float64)
+    return np.ones(nu)
+
+
+def initial_controller(task: MujocoTask, condition: Condition, init_var: float, stiffness: float,
+                       stiffness_vel: float, final_weight: float) -> LinGauss:
+    model = task.model_for(condition)
+    amap = actuator_joint_map(model)
+    return init_lqr(
+        task.initial_state(condition), task.horizon, float(model.opt.timestep) * task.frame_skip, amap,
+        init_gains=init_gains(task, condition, model.nu), init_var=init_var, stiffness=stiffness,
+        stiffness_vel=stiffness_vel, final_weight=final_weight,
+    )
+
+
+def sample_costs(task: MujocoTask, condition: Condition, s: Samples) -> tuple[QuadCost, np.ndarray]:
+    """Averaged quadratic cost around the samples and each sample's total cost (N,)."""
+    quads, totals = [], []
+    for n in range(s.N):
+        ce = task.cost_expansion(condition, s.X[n], s.U[n])
+        quads.append(quad_from_expansion(ce, s.X[n], s.U[n]))
+        totals.append(float(np.sum(ce.l)))
+    return average_cost(quads), np.array(totals)
+
+
+def policy_obs(s: Samples, mode: str) -> np.ndarray:
+    """Inputs of the global policy at t < T: (N, T, d)."""
+    T = s.U.shape[1]
+    return s.obs[:, :T] if mode == "obs" else s.X[:, :T]
+
+
+def linearize_policy(
+    X: np.ndarray, pol_mu: np.ndarray, pol_var: np.ndarray, gmm: GMM | None, config: MDGPSConfig
+) -> LinGauss:
+    """Linear-Gaussian fit of the global policy's actions pol_mu (N, T, nu) on states X (N, T, nx)
+    with a GMM prior over [x, pi] (GPS ``PolicyPriorGMM.fit``); covariance + diag(pol_var)."""
+    N, T, nx = X.shape
+    nu = pol_mu.shape[2]
+    pts_all = np.concatenate([X, pol_mu], axis=2)
+    if gmm is not None:
+        K = int(max(2, min(config.prior_max_clusters, (N * T) // config.prior_min_samples_per_cluster)))
+        gmm.update(pts_all.reshape(N * T, -1), K)
+    Kp = np.zeros((T, nu, nx))
+    kp = np.zeros((T, nu))
+    Sp = np.zeros((T, nu, nu))
+    dwts = np.full(N, 1.0 / N)
+    dim = nx + nu
+    for t in range(T):
+        ys = pts_all[:, t]
+        if gmm is not None:
+            mu0, phi, m, n0 = gmm.inference(ys)
+            m *= config.prior_strength
+            n0 *= config.prior_strength
+            phi = phi * m
+        else:
+            mu0, phi, m, n0 = np.zeros(dim), np.zeros((dim, dim)), 0.0, 0.0
+        reg = np.zeros((dim, dim))
+        if t == 0:
+            reg[:nx, :nx] = 1e-8 * np.eye(nx)
+        Kp[t], kp[t], Sp[t] = gauss_fit_joint_prior(ys, mu0, phi, m, n0, dwts, nx, reg)
+    Sp = Sp + np.diag(pol_var)[None]
+    return LinGauss(Kp, kp, Sp)
+
+
+@dataclass
+class ConditionState:
+    condition: Condition
+    traj: LinGauss
+    prior: DynamicsPriorGMM
+    pol_gmm: GMM
+    eta: float = 1.0
+    step_mult: float = 1.0
+    dyn: LinearDynamics | None = None
+    cost: QuadCost | None = None
+    pol_lin: LinGauss | None = None
+    samples: Samples | None = None
+    # previous iteration (for the step-size rule)
+    prev_dyn: LinearDynamics | None = None
+    prev_cost: QuadCost | None = None
+    prev_pol_lin: LinGauss | None = None
+
+
+@dataclass
+class IterationRecord:
+    iteration: int
+    sample_cost: list[float]  # mean sample cost per condition
+    sample_success: list[float]  # success rate of the noisy samples per condition
+    step_mult: list[float]
+    eta: list[float]
+    kl: list[float]  # sum_t KL to the policy linearisation after the C-step
+    kl_target: list[float]
+    laplace: list[dict[str, float]]
+    sstep_loss: float
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+class MDGPS:
+    """MDGPS state: local controllers per training condition and the global policy."""
+
+    def __init__(self, task: MujocoTask, config: MDGPSConfig, seed: int = 0,
+                 conditions: list[Condition] | None = None) -> None:
+        self.task = task
+        self.config = config
+        self.conditions = list(conditions) if conditions is not None else task.train_conditions()
+        ss = np.random.SeedSequence(seed)
+        noise_ss, gmm_ss, policy_ss, sstep_ss = ss.spawn(4)
+        self.noise_rng = np.random.default_rng(noise_ss)
+        self.sstep_rng = np.random.default_rng(sstep_ss)
+        gmm_seeds = gmm_ss.spawn(2 * len(self.conditions))
+        self.states = []
+        for i, cond in enumerate(self.conditions):
+            traj = initial_controller(task, cond, config.init_var, config.init_stiffness,
+                                      config.init_stiffness_vel, config.init_final_weight)
+            prior = DynamicsPriorGMM(config.prior_max_clusters, config.prior_min_samples_per_cluster,
+                                     config.prior_max_samples, config.prior_strength,
+                                     seed=np.random.default_rng(gmm_seeds[2 * i]))
+            pol_gmm = GMM(seed=np.random.default_rng(gmm_seeds[2 * i + 1]))
+            self.states.append(ConditionState(cond, traj, prior, pol_gmm))
+        obs_dim = task.state_dim if config.policy_obs == "obs" else self.states[0].traj.nx
+        self.policy = GlobalPolicy(obs_dim, self.states[0].traj.nu, tuple(config.policy_hidden),
+                                   int(policy_ss.generate_state(1)[0] % (2**31)))
+        self.itr = 0
+        self.history: list[IterationRecord] = []
+
+    # -- pieces ------------------------------------------------------------------------------
+    def draw(self, n: int) -> list[Samples]:
+        """n samples per condition from the local controllers (one batch for all)."""
+        T, nu = self.task.horizon, self.states[0].traj.nu
+        eps = unit_noise(self.noise_rng, n * len(self.states), T, nu, self.config.noise_smoothing)
+        rows = [st.condition for st in self.states for _ in range(n)]
+        pols = [st.traj for st in self.states for _ in range(n)]
+        alls = sample(self.task, rows, pols, eps)
+        return [alls.subset(np.arange(i * n, (i + 1) * n)) for i in range(len(self.states))]
+
+    def _sstep(self, trajs: list[LinGauss]) -> float:
+        obs, mus, prcs = [], [], []
+        for st, traj in zip(self.states, trajs):
+            s = st.samples
+            assert s is not None
+            T = traj.T
+            X = s.X[:, :T]
+            mus.append(np.einsum("tux,ntx->ntu", traj.K, X) + traj.k[None])
+            prcs.append(np.broadcast_to(traj.precision[None], (s.N, *traj.precision.shape)))
+            obs.append(policy_obs(s, self.config.policy_obs))
+        o = np.concatenate(obs).reshape(-1, obs[0].shape[-1])
+        mu = np.concatenate(mus).reshape(-1, mus[0].shape[-1])
+        prc = np.concatenate(prcs).reshape(-1, *prcs[0].shape[-2:])
+        info = self.policy.fit(o, mu, prc, self.config, self.sstep_rng)
+        return info["final_loss"]
+
+    def _policy_lin(self, st: ConditionState) -> LinGauss:
+        s = st.samples
+        assert s is not None
+        T = st.traj.T
+        o = policy_obs(s, self.config.policy_obs)
+        pol_mu = self.policy.act(o.reshape(-1, o.shape[-1])).reshape(s.N, T, -1)
+        return linearize_policy(s.X[:, :T], pol_mu, self.policy.var, st.pol_gmm, self.config)
+
+    def _step_adjust(self, st: ConditionState) -> dict[str, float]:
+        assert st.prev_dyn is not None and st.prev_pol_lin is not None and st.prev_cost is not None
+        assert st.dyn is not None and st.pol_lin is not None and st.cost is not None
+        prev = estimate_cost(st.prev_pol_lin, st.prev_dyn, st.prev_cost)
+        pred = estimate_cost(st.traj, st.prev_dyn, st.prev_cost)
+        cur = estimate_cost(st.pol_lin, st.dyn, st.cost)
+        pred_impr = prev - pred
+        act_impr = prev - cur
+        new_mult = pred_impr / (2.0 * max(1e-4, pred_impr - act_impr))
+        new_mult = float(np.clip(new_mult, 0.1, 5.0))
+        st.step_mult = float(np.clip(new_mult * st.step_mult, self.config.min_step_mult, self.config.max_step_mult))
+        return {"prev": prev, "pred": pred, "cur": cur, "new_mult": new_mult}
+
+    # -- one iteration ---------------------------------------------------------------------------
+    def iteration(self) -> IterationRecord:
+        cfg, task = self.config, self.task
+        tm: dict[str, float] = {}
+        t0 = time.perf_counter()
+        per_cond = self.draw(cfg.samples)
+        tm["sample"] = time.perf_counter() - t0
+        costs, succ = [], []
+        t0 = time.perf_counter()
+        for st, s in zip(self.states, per_cond):
+            st.samples = s
+            st.cost, totals = sample_costs(task, st.condition, s)
+            costs.append(float(np.mean(totals)))
+            succ.append(float(np.mean(s.outcome.success)))
+        tm["cost"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for st in self.states:
+            s = st.samples
+            st.prior.update(s.X[s.ok], s.U[s.ok])
+            st.dyn = fit_dynamics(s.X[s.ok], s.U[s.ok], st.prior, cfg.dynamics_regularization)
+        tm["dynamics"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        loss0 = float("nan")
+        if self.itr == 0:
+            loss0 = self._sstep([st.traj for st in self.states])
+        tm["sstep0"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for st in self.states:
+            st.pol_lin = self._policy_lin(st)
+        tm["policy_lin"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        laplace = []
+        kls, targets, etas = [], [], []
+        for st in self.states:
+            laplace.append(self._step_adjust(st) if self.itr > 0 else {})
+            target = cfg.kl_step * st.step_mult * st.traj.T
+            res = kl_update(st.dyn, st.cost, st.pol_lin, target, st.eta)
+            st.eta = float(res.eta[0])
+            st.prev_dyn, st.prev_cost, st.prev_pol_lin = st.dyn, st.cost, st.pol_lin
+            st.traj = res.traj
+            kls.append(float(np.sum(res.kl)))
+            targets.append(float(target))
+            etas.append(st.eta)
+        tm["cstep"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        loss = self._sstep([st.traj for st in self.states])
+        tm["sstep"] = time.perf_counter() - t0
+        tm["total"] = sum(tm.values())
+        rec = IterationRecord(
+            iteration=self.itr, sample_cost=costs, sample_success=succ,
+            step_mult=[st.step_mult for st in self.states], eta=etas, kl=kls, kl_target=targets,
+            laplace=laplace, sstep_loss=loss if np.isfinite(loss) else loss0, timings=tm,
+        )
+        self.history.append(rec)
+        self.itr += 1
+        return rec
+
+    def run(self, callback: Callable[[IterationRecord], None] | None = None) -> list[IterationRecord]:
+        for _ in range(self.config.iterations - self.itr):
+            rec = self.iteration()
+            if callback is not None:
+                callback(rec)
+        return self.history
+
+    # -- evaluation --------------------------------------------------------------------------
+    def policy_fn(self) -> Callable[[int, np.ndarray, np.ndarray], np.ndarray]:
+        mode = self.config.policy_obs
+        return lambda t, x, o: self.policy.act(o if mode == "obs" else x)
+
+    def evaluate_policy(self, conditions: list[Condition]) -> Samples:
+        """The global policy's mean action closed loop (no noise) on these conditions."""
+        T, nu = self.task.horizon, self.states[0].traj.nu
+        return sample(self.task, list(conditions), self.policy_fn(), np.zeros((len(conditions), T, nu)))
+
+    def evaluate_local(self, n: int = 1, noise: bool = False) -> list[Samples]:
+        """Local controllers per condition: n rollouts, noise-free (nominal) or noisy."""
+        if noise:
+            return self.draw(n)
+        T, nu = self.task.horizon, self.states[0].traj.nu
+        rows = [st.condition for st in self.states for _ in range(n)]
+        pols = [st.traj for st in self.states for _ in range(n)]
+        s = sample(self.task, rows, pols, np.zeros((len(rows), T, nu)))
+        return [s.subset(np.arange(i * n, (i + 1) * n)) for i in range(len(self.states))]
+
+
+def config_dict(config: Any) -> dict[str, Any]:
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(config).items()}
