@@ -33,12 +33,15 @@ def rollout(
     conditions: list[Condition],
     state_dim: int,
     on_step: Callable[[Any, int], None] | None = None,
+    sim: Any = None,
 ) -> Evaluation:
     """Run ``method`` closed loop on ``conditions`` of ``task`` with head/id ``task_id``.
 
     ``on_step(sim, t)`` is called after the reset (t = 0) and after every step, for recorders.
+    ``sim`` is a batch of exactly these conditions to reuse (``reset`` restores it fully), so
+    the rows of a run do not rebuild 81 model variants each time.
     """
-    sim = task.batch(conditions)
+    sim = sim if sim is not None else task.batch(conditions)
     obs = sim.reset()
     if on_step is not None:
         on_step(sim, 0)

@@ -62,6 +62,7 @@ class ResolvedRun:
     config: dict[str, Any]
     config_hash: str
     path: Path
+    sims: dict[tuple[int, str], Any] = field(default_factory=dict)  # reused evaluation batches
 
 
 class Reporter:
@@ -193,16 +194,25 @@ def _evaluate_all(run: ResolvedRun, method: Method, after: int, results: _Result
             results.taskid.append(
                 {"after_task": after_name, "eval_task": task.name, "true_id": j, "inferred_id": inferred, "counted": j <= after}
             )
-        conditions = task.test_conditions() if run.protocol.eval_set == "test" else task.validation_conditions()
-        if not conditions:
-            raise ClbenchError(f"task {task.name} has no {run.protocol.eval_set} conditions")
-        if run.protocol.eval_limit:
-            conditions = conditions[: run.protocol.eval_limit]
-        ev = rollout(method, task, task_id, conditions, run.spec.state_dim)
+        conditions, sim = _eval_batch(run, j)
+        ev = rollout(method, task, task_id, conditions, run.spec.state_dim, sim=sim)
         row.append(ev.success_rate)
         results.grid.extend(_grid_records(after_name, task.name, ev))
     results.rows.append(row)
     return row
+
+
+def _eval_batch(run: ResolvedRun, j: int) -> tuple[list[Any], Any]:
+    """Task j's evaluation conditions and their batch, built once per run and reused."""
+    task = run.tasks[j]
+    conditions = task.test_conditions() if run.protocol.eval_set == "test" else task.validation_conditions()
+    if not conditions:
+        raise ClbenchError(f"task {task.name} has no {run.protocol.eval_set} conditions")
+    conditions = conditions[: run.protocol.eval_limit] if run.protocol.eval_limit else conditions
+    key = (j, run.protocol.eval_set)
+    if key not in run.sims:
+        run.sims[key] = task.batch(conditions)
+    return conditions, run.sims[key]
 
 
 def _grid_records(after_name: str, task_name: str, ev: Evaluation) -> list[dict[str, Any]]:
@@ -319,11 +329,8 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
 
         def evaluate_now(task_index: int, head: int, _i: int = i) -> float:
             """Success on a task's evaluation set with the method as it is now (for curves)."""
-            other = run.tasks[task_index]
-            conds = other.test_conditions() if run.protocol.eval_set == "test" else other.validation_conditions()
-            if run.protocol.eval_limit:
-                conds = conds[: run.protocol.eval_limit]
-            return rollout(method, other, head, conds, run.spec.state_dim).success_rate
+            conds, sim = _eval_batch(run, task_index)
+            return rollout(method, run.tasks[task_index], head, conds, run.spec.state_dim, sim=sim).success_rate
 
         ctx = LearnContext(
             task=task,

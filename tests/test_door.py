@@ -64,7 +64,8 @@ def test_model_variants(task):
     base = task.model_for(task.train_conditions()[0])
     moved = task.model_for(cond)
     bid = base.body("base").id
-    np.testing.assert_allclose(moved.body_pos[bid] - base.body_pos[bid], [cond.params["x"], cond.params["y"], 0.0])
+    shift = [cond.params["x"], cond.params["y"], 0.0]
+    np.testing.assert_allclose(moved.body_pos[bid] - base.body_pos[bid], shift)
     assert task.model_for(task.train_conditions()[0]).body_pos[bid].tolist() == base.body_pos[bid].tolist()
     free = task.model_for(cond, contacts=False)
     assert free.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
@@ -192,7 +193,8 @@ def test_cost_expansion_derivatives(task):
         up, down = states.copy(), states.copy()
         up[:, i] += eps
         down[:, i] -= eps
-        fd[:, i] = (task.cost_expansion(cond, up, controls).l - task.cost_expansion(cond, down, controls).l) / (2 * eps)
+        l_up = task.cost_expansion(cond, up, controls).l
+        fd[:, i] = (l_up - task.cost_expansion(cond, down, controls).l) / (2 * eps)
     np.testing.assert_allclose(ce.lx, fd, rtol=1e-5, atol=1e-6)
     assert np.min(np.linalg.eigvalsh(ce.lxx)) > -1e-9  # Gauss-Newton: positive semi-definite
     # the reach stage's cost: no door term (same waypoints before reach_steps)

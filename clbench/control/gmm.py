@@ -23,6 +23,51 @@ from __future__ import annotations
 import numpy as np
 
 
+def set_blas_threads(n: int) -> int | None:
+    """Set OpenBLAS's thread count (numpy's and scipy's bundled copies); the previous count.
+
+    Small matrix work (GMM EM on 35-D points, LQR passes) runs several times faster on one
+    thread than on OpenBLAS's default pool when the cores are shared.  Returns None when no
+    OpenBLAS is found (then nothing changes).
+    """
+    import ctypes
+    import re
+
+    try:
+        maps = open("/proc/self/maps").read()
+    except OSError:
+        return None
+    prev = None
+    for path in sorted(set(re.findall(r"(/\S*openblas\S*\.so\S*)", maps))):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for get, put in (
+            ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+            ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
+            ("openblas_get_num_threads", "openblas_set_num_threads"),
+        ):
+            if hasattr(lib, get) and hasattr(lib, put):
+                if prev is None:
+                    prev = int(getattr(lib, get)())
+                getattr(lib, put)(ctypes.c_int(int(n)))
+                break
+    return prev
+
+
+class single_threaded_blas:
+    """Context manager: OpenBLAS on one thread inside, restored afterwards."""
+
+    def __enter__(self) -> single_threaded_blas:
+        self.prev = set_blas_threads(1)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.prev is not None:
+            set_blas_threads(self.prev)
+
+
 def logsumexp(a: np.ndarray, axis: int) -> np.ndarray:
     m = np.max(a, axis=axis, keepdims=True)
     m = np.where(np.isfinite(m), m, 0.0)
@@ -61,9 +106,9 @@ class GMM:
         """log N(data_n | mu_k, sigma_k) as (N, K)."""
         n, dim = data.shape
         L = np.linalg.cholesky(sigma)  # (K, D, D)
-        diff = data[None, :, :] - mu[:, None, :]  # (K, N, D)
-        sol = np.linalg.solve(L, np.swapaxes(diff, 1, 2))  # (K, D, N)
-        maha = np.sum(sol * sol, axis=1)  # (K, N)
+        Linv_t = np.swapaxes(np.linalg.inv(L), 1, 2)  # (K, D, D): L^-T
+        z = np.matmul(data[None], Linv_t) - np.matmul(mu[:, None, :], Linv_t)  # (K, N, D)
+        maha = np.einsum("knd,knd->kn", z, z)
         logdet = 2.0 * np.sum(np.log(np.diagonal(L, axis1=1, axis2=2)), axis=1)  # (K,)
         return (-0.5 * (maha + logdet[:, None] + dim * np.log(2.0 * np.pi))).T
 
@@ -109,24 +154,25 @@ class GMM:
         self.mu, self.sigma, self.logmass = self._mstep(data, w, K)
         self.N = n
 
-    def _mstep(self, data: np.ndarray, w: np.ndarray, K: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _mstep(
+        self, data: np.ndarray, w: np.ndarray, K: int, total: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n, dim = data.shape
         mass = np.sum(w, axis=0)  # (K,)
         logmass = np.log(np.maximum(mass, 1e-300) / n)
         wn = w / np.maximum(mass, 1e-300)[None, :]
         mu = wn.T @ data  # (K, D)
-        total = np.cov(data.T, bias=True).reshape(dim, dim) + self.reg * np.eye(dim)
-        sigma = np.empty((K, dim, dim))
-        for k in range(K):
-            if mass[k] < 1e-4 / K * n or not np.isfinite(mu[k]).all():
-                # reboot an (almost) empty cluster
+        second = np.matmul(wn.T[:, None, :] * data.T[None], data[None])  # (K, D, D): E_k[x x^T]
+        sigma = second - mu[:, :, None] * mu[:, None, :]
+        sigma = 0.5 * (sigma + np.swapaxes(sigma, 1, 2)) + self.reg * np.eye(dim)[None]
+        small = (mass < 1e-4 / K * n) | ~np.all(np.isfinite(mu), axis=1)
+        if small.any():  # reboot (almost) empty clusters
+            if total is None:
+                total = np.cov(data.T, bias=True).reshape(dim, dim) + self.reg * np.eye(dim)
+            for k in np.flatnonzero(small):
                 mu[k] = data[self.rng.integers(n)]
                 sigma[k] = total
                 logmass[k] = np.log(1e-4 / K)
-                continue
-            diff = data - mu[k]
-            s = (wn[:, k, None] * diff).T @ diff
-            sigma[k] = 0.5 * (s + s.T) + self.reg * np.eye(dim)
         logmass = logmass - logsumexp(logmass, axis=0)
         return mu, sigma, logmass
 

@@ -41,7 +41,7 @@ import numpy as np
 import torch
 
 from clbench.control.dynamics import DynamicsPriorGMM, LinearDynamics, fit_dynamics, gauss_fit_joint_prior
-from clbench.control.gmm import GMM
+from clbench.control.gmm import GMM, single_threaded_blas
 from clbench.control.lingauss import LinGauss, Samples, actuator_joint_map, init_lqr, sample, unit_noise
 from clbench.control.lqr import QuadCost, average_cost, estimate_cost, kl_update, quad_from_expansion
 from clbench.methods.nets import mlp
@@ -107,41 +107,72 @@ class GlobalPolicy:
         config: MDGPSConfig,
         rng: np.random.Generator,
     ) -> dict[str, float]:
-        """Precision-weighted regression: obs (M, d), targets (M, nu), precisions (M, nu, nu)."""
+        """Precision-weighted regression: obs (M, d), targets (M, nu), precisions (M, nu, nu).
+
+        Loss per minibatch: mean_b 0.5 (mu_b - pi(o_b))^T P_b (mu_b - pi(o_b)) + 0.5 wd |theta|^2
+        (all weights and biases).  Adam (beta 0.9 / 0.999, eps 1e-8) exactly as
+        ``torch.optim.Adam`` with L2 in the gradient, but stepped by numpy on the network's own
+        parameter storage (``Tensor.numpy()`` views): the torch autograd per-step overhead is
+        several times the arithmetic of this small network.  Minibatches walk through a
+        permutation of the data, redrawn every epoch.
+        """
         M = obs.shape[0]
         if self.scale is None:  # computed once, at the first S-step
             self.scale = 1.0 / np.maximum(np.std(obs, axis=0), 1e-3)
             self.bias = -np.mean(obs, axis=0) * self.scale
-        o = torch.from_numpy(self.normalise(obs))
-        mu = torch.from_numpy(tgt_mu)
-        prc = torch.from_numpy(tgt_prc)
-        opt = torch.optim.Adam(self.net.parameters(), lr=config.sstep_lr, betas=(0.9, 0.999))
-        params = list(self.net.parameters())
-        wd = config.sstep_weight_decay
+        o = np.ascontiguousarray(self.normalise(obs))
+        mu = np.ascontiguousarray(tgt_mu, dtype=np.float64)
+        prc = np.ascontiguousarray(tgt_prc, dtype=np.float64)
+        linears = [m for m in self.net if isinstance(m, torch.nn.Linear)]
+        Ws = [lin.weight.detach().numpy() for lin in linears]  # (out, in) views of the storage
+        bs_ = [lin.bias.detach().numpy() for lin in linears]
+        params = Ws + bs_
+        m1 = [np.zeros_like(p) for p in params]
+        m2 = [np.zeros_like(p) for p in params]
+        lr, wd, b1, b2, eps = config.sstep_lr, config.sstep_weight_decay, 0.9, 0.999, 1e-8
         bs = min(config.sstep_batch, M)
-        per_epoch = M // bs
+        per_epoch = max(M // bs, 1)
         order = rng.permutation(M)
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
+        n_layers = len(Ws)
         losses = []
-        try:
-            for i in range(config.sstep_iterations):
-                j = i % per_epoch
-                if j == 0 and i > 0:
-                    order = rng.permutation(M)
-                idx = torch.from_numpy(order[j * bs : (j + 1) * bs])
-                d = self.net(o[idx]) - mu[idx]
-                loss = 0.5 * torch.einsum("bi,bij,bj->b", d, prc[idx], d).mean()
+        for i in range(config.sstep_iterations):
+            j = i % per_epoch
+            if j == 0 and i > 0:
+                order = rng.permutation(M)
+            idx = order[j * bs : (j + 1) * bs]
+            hs = [o[idx]]
+            for li in range(n_layers):
+                h = hs[-1] @ Ws[li].T
+                h += bs_[li]
+                if li < n_layers - 1:
+                    np.maximum(h, 0.0, out=h)
+                hs.append(h)
+            d = hs[-1] - mu[idx]
+            Pd = np.matmul(prc[idx], d[:, :, None])[:, :, 0]
+            if i >= config.sstep_iterations - per_epoch:
+                l2 = sum(float(np.sum(p * p)) for p in params)
+                losses.append(0.5 * float(np.sum(d * Pd)) / len(idx) + 0.5 * wd * l2)
+            g = Pd / len(idx)
+            grads_w: list[np.ndarray] = [None] * n_layers  # type: ignore[list-item]
+            grads_b: list[np.ndarray] = [None] * n_layers  # type: ignore[list-item]
+            for li in range(n_layers - 1, -1, -1):
+                grads_w[li] = g.T @ hs[li]
+                grads_b[li] = g.sum(axis=0)
+                if li > 0:
+                    g = g @ Ws[li]
+                    g *= hs[li] > 0.0
+            t = i + 1
+            c1 = lr / (1.0 - b1**t)
+            c2 = 1.0 / (1.0 - b2**t)
+            for p, gr, a1, a2 in zip(params, grads_w + grads_b, m1, m2):
                 if wd > 0:
-                    loss = loss + 0.5 * wd * sum((p * p).sum() for p in params)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                if i >= config.sstep_iterations - per_epoch:
-                    losses.append(float(loss))
-        finally:
-            torch.set_num_threads(threads)
-        A = np.mean(tgt_prc, axis=0)
+                    gr += wd * p
+                a1 *= b1
+                a1 += (1.0 - b1) * gr
+                a2 *= b2
+                a2 += (1.0 - b2) * gr * gr
+                p -= c1 * a1 / (np.sqrt(a2 * c2) + eps)
+        A = np.mean(prc, axis=0)
         self.var = 1.0 / np.diag(A)
         return {"final_loss": float(np.mean(losses)) if losses else float("nan")}
 
@@ -334,6 +365,10 @@ class MDGPS:
 
     # -- one iteration ---------------------------------------------------------------------------
     def iteration(self) -> IterationRecord:
+        with single_threaded_blas():
+            return self._iteration()
+
+    def _iteration(self) -> IterationRecord:
         cfg, task = self.config, self.task
         tm: dict[str, float] = {}
         t0 = time.perf_counter()

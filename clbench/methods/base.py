@@ -67,8 +67,9 @@ def pad_to(x: np.ndarray, dim: int) -> np.ndarray:
         return x
     if x.shape[-1] > dim:
         raise ValueError(f"cannot pad dim {x.shape[-1]} down to {dim}")
-    pad = [(0, 0)] * (x.ndim - 1) + [(0, dim - x.shape[-1])]
-    return np.pad(x, pad)
+    out = np.zeros((*x.shape[:-1], dim), dtype=x.dtype)
+    out[..., : x.shape[-1]] = x
+    return out
 
 
 class Method(ABC):

@@ -48,13 +48,26 @@ class RunningMoments(nn.Module):
         self.register_buffer("total", torch.zeros(dim, dtype=torch.float64))
         self.register_buffer("squares", torch.zeros(dim, dtype=torch.float64))
 
+        self._cache: tuple[torch.Tensor, torch.Tensor] | None = None
+
     def update(self, x: np.ndarray) -> None:
         x64 = torch.as_tensor(x, dtype=torch.float64)
         self.count += x64.shape[0]
         self.total += x64.sum(0)
         self.squares += (x64**2).sum(0)
+        self._cache = None
+
+    def _load_from_state_dict(self, *args: Any, **kwargs: Any) -> None:
+        self._cache = None
+        super()._load_from_state_dict(*args, **kwargs)
 
     def mean_std(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Cached between updates: acting calls this at every control step."""
+        if self._cache is None:
+            self._cache = self._mean_std()
+        return self._cache
+
+    def _mean_std(self) -> tuple[torch.Tensor, torch.Tensor]:
         if float(self.count) == 0:
             return torch.zeros_like(self.total).float(), torch.ones_like(self.total).float()
         mean = self.total / self.count

@@ -232,7 +232,9 @@ class DoorTask(MujocoTask):
         o, a = np.asarray(obs, float)[None], np.asarray(action, float)[None]
         return float(self.step_cost_batch([condition], o, a)[0])
 
-    def step_cost_batch(self, conditions: list[Condition], obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    def step_cost_batch(
+        self, conditions: list[Condition], obs: np.ndarray, actions: np.ndarray
+    ) -> np.ndarray:
         """``step_cost`` for rows of obs (n, 38) and actions (n, 6) -> (n,)."""
         cfg = self.config
         torque = 0.5 * np.sum(self.wu * actions * actions, axis=1)
@@ -312,7 +314,10 @@ class DoorTask(MujocoTask):
             l[t] += w * val
             if derivs:
                 jt = jac[t]
-                dj = jt[1] - jt[2] if t < cfg.reach_steps else np.concatenate([jt[0] - jt[2], jt[1] - jt[low]])
+                if t < cfg.reach_steps:
+                    dj = jt[1] - jt[2]
+                else:
+                    dj = np.concatenate([jt[0] - jt[2], jt[1] - jt[low]])
                 lx[t, :nq] += w * (dj.T @ grad)
                 lxx[t, :nq, :nq] += w * (dj.T @ hess @ dj)
         return CostExpansion(l=l, lx=lx, lxx=lxx, lu=lu, luu=luu, lux=lux)
@@ -320,8 +325,8 @@ class DoorTask(MujocoTask):
     def site_positions(
         self, condition: Condition, states: np.ndarray, jacobians: bool = False
     ) -> tuple[np.ndarray, np.ndarray | None]:
-        """World positions (n, 4, 3) of the 4 sites for physical states (n, 14+) and, if asked,
-        their position Jacobians in qpos (n, 4, 3, 7)."""
+        """World positions (n, 5, 3) of the 4 observed sites and ``handle_gap`` for physical
+        states (n, 14+) and, if asked, their position Jacobians in qpos (n, 5, 3, 7)."""
         model, data = self._kinematics(condition)
         n = states.shape[0]
         ns = len(self._cost_site_ids)
@@ -417,7 +422,9 @@ def make_door_env(x: float | None = None, y: float | None = None, **config: Any)
 
 
 register_task(
-    "door", DoorTask, description="door opening: hook and pull, 4 base offsets on a 0.1 m square, 11x11 test grid"
+    "door",
+    DoorTask,
+    description="door opening: hook and pull, 4 base offsets on a 0.1 m square, 11x11 test grid",
 )
 if ENV_ID not in gym.registry:
     gym.register(ENV_ID, entry_point="clbench.tasks.door:make_door_env")

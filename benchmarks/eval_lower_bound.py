@@ -1,0 +1,94 @@
+"""Evaluation of a whole test grid against its lower bound, measured in the same run.
+
+clbench's evaluation (``clbench.evaluation.rollout``: the task's batched simulation with
+clipping, fault checks, observations and returns, plus one ``method.act`` per control step for
+the whole grid) is timed against the lower bound of the same work: raw ``mj_step(m, d,
+frame_skip)`` on the same models and the same controls, plus one batched forward of the same
+network per step on the same-shaped observations — nothing else.  Target: ratio <= 1.3.
+
+    python benchmarks/eval_lower_bound.py [--task peg] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import mujoco
+import numpy as np
+import torch
+
+from clbench.evaluation import rollout
+from clbench.methods.base import SequenceSpec
+from clbench.methods.finetune import Finetune
+from clbench.methods.learner import LearnerConfig
+from clbench.registry import make_task
+from clbench.tasks.mujoco_sim import set_physical_state
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--task", default="peg")
+    ap.add_argument("--state-dim", type=int, default=38, help="network input (padded), as in peg,door")
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    task = make_task(args.task)
+    conds = task.test_conditions()
+    n, T, fs = len(conds), task.horizon, task.frame_skip
+    spec = SequenceSpec((task.name,), args.state_dim, max(7, task.action_dim), (task.state_dim,), (task.action_dim,))
+    torch.manual_seed(0)
+    method = Finetune(LearnerConfig(), spec, 0)
+    with torch.no_grad():  # small weights: the arm moves, but nothing blows up
+        for p in method.net.parameters():
+            p.mul_(0.01)
+
+    models = [task.model_for(c) for c in conds]
+    datas = [mujoco.MjData(m) for m in models]
+    x0 = [task.initial_state(c) for c in conds]
+    sim = task.batch(conds)  # built once, as the protocol does for every row of a run
+
+    # record the controls clbench applies, so the lower bound steps exactly the same physics
+    applied: list[np.ndarray] = []
+
+    class Recorder:
+        def act(self, obs: np.ndarray, task_id: int) -> np.ndarray:
+            a = method.act(obs, task_id)
+            applied.append(np.clip(a[:, : task.action_dim], -1e300, 1e300))
+            return a
+
+    rollout(Recorder(), task, 0, conds, args.state_dim, sim=sim)
+    lo = np.stack([m.actuator_ctrlrange[:, 0] for m in models])
+    hi = np.stack([m.actuator_ctrlrange[:, 1] for m in models])
+    controls = [np.clip(a, lo, hi) for a in applied]
+    obs = torch.zeros((n, args.state_dim))
+
+    def ours() -> None:
+        rollout(method, task, 0, conds, args.state_dim, sim=sim)
+
+    def lower_bound() -> None:
+        for m, d, x in zip(models, datas, x0):
+            set_physical_state(m, d, x)
+        for t in range(T):
+            with torch.no_grad():
+                method.net(obs)  # the one batched forward per step (same network, same batch)
+            u = controls[t]
+            for i, (m, d) in enumerate(zip(models, datas)):
+                d.ctrl[:] = u[i]
+                mujoco.mj_step(m, d, fs)
+
+    best = {"clbench evaluation": float("inf"), "lower bound (mj_step + 1 forward/step)": float("inf")}
+    for _ in range(args.repeats):  # interleaved, best of N
+        for name, fn in (("clbench evaluation", ours), ("lower bound (mj_step + 1 forward/step)", lower_bound)):
+            t0 = time.perf_counter()
+            fn()
+            best[name] = min(best[name], time.perf_counter() - t0)
+    print(f"task {args.task}: {n} test conditions x {T} control steps x {fs} substeps, network {args.state_dim}-64-100-64-32-7, 1 thread")
+    for name, t in best.items():
+        print(f"{name:42s} {t * 1e3:8.1f} ms  ({n * T / t:8.0f} control steps/s)")
+    ratio = best["clbench evaluation"] / best["lower bound (mj_step + 1 forward/step)"]
+    print(f"ratio clbench / lower bound: {ratio:.2f} (target <= 1.3)")
+
+
+if __name__ == "__main__":
+    main()
