@@ -4,9 +4,8 @@ Steps the 81 peg test-grid conditions for 100 control steps (5 physics steps eac
 random actions and prints control steps per second (rows x steps / wall time, best of
 ``--repeats``) for:
 
-- ``task.batch`` (FastMujocoBatch, loop backend): clipping, fault checks, observations, returns;
-- the lead's ``MujocoBatch`` (reference semantics);
-- ``FastMujocoBatch(backend="rollout")``;
+- ``task.batch`` (MujocoBatch, loop backend): clipping, fault checks, observations, returns;
+- ``MujocoBatch(backend="rollout")``;
 - raw ``mj_step`` loops: 5 calls per control step, and one ``mj_step(m, d, 5)`` call;
 - raw ``mujoco.rollout`` called once per control step (closed-loop style), 1 and 2 threads.
 
@@ -23,7 +22,6 @@ import mujoco
 import numpy as np
 from mujoco import rollout
 
-from clbench.tasks.fast_batch import FastMujocoBatch
 from clbench.tasks.mujoco_sim import MujocoBatch, set_physical_state
 from clbench.tasks.peg import PegTask
 
@@ -62,11 +60,9 @@ def main() -> None:
             batch.step(acts[k])
 
     fast = task.batch(conds)
-    ref = MujocoBatch(task, conds)
-    fast_ro = FastMujocoBatch(task, conds, backend="rollout")
-    fns["task.batch (FastMujocoBatch, loop)"] = lambda: run_batch(fast)
-    fns["MujocoBatch (reference)"] = lambda: run_batch(ref)
-    fns["FastMujocoBatch (rollout backend)"] = lambda: run_batch(fast_ro)
+    fast_ro = MujocoBatch(task, conds, backend="rollout")
+    fns["task.batch (MujocoBatch, loop)"] = lambda: run_batch(fast)
+    fns["MujocoBatch (rollout backend)"] = lambda: run_batch(fast_ro)
 
     models = [task.model_for(c) for c in conds]
     datas = [mujoco.MjData(m) for m in models]
@@ -137,10 +133,9 @@ def main() -> None:
     for name, t in results.items():
         print(f"  {name:<{width}}  {work / t:9.0f} steps/s  ({t * 1e3:7.1f} ms per episode)")
     base = results["raw mj_step loop (5 calls)"]
-    batch = results["task.batch (FastMujocoBatch, loop)"]
+    batch = results["task.batch (MujocoBatch, loop)"]
     print(f"ratio task.batch / raw 5-call mj_step loop: {base / batch:.2f} (target >= 0.8)")
     print(f"ratio task.batch / raw mj_step(m, d, 5):     {results['raw mj_step(m, d, 5)'] / batch:.2f}")
-    print(f"ratio MujocoBatch / raw 5-call mj_step loop: {base / results['MujocoBatch (reference)']:.2f}")
 
 
 if __name__ == "__main__":

@@ -5,13 +5,13 @@ from __future__ import annotations
 import dataclasses
 
 import gymnasium
+import mujoco
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
 from clbench.registry import SEQUENCES, make_task
-from clbench.tasks.fast_batch import FastMujocoBatch
-from clbench.tasks.mujoco_sim import MujocoBatch
+from clbench.tasks.mujoco_sim import MujocoBatch, clip_to_ctrlrange, control_step, set_physical_state
 from clbench.tasks.peg import GYM_ID, TARGET, TRAIN_OFFSETS, X_RANGE, Y_RANGE, PegConfig, PegTask
 
 
@@ -141,15 +141,23 @@ def test_deterministic_stepping_and_same_as_reference_batch(peg):
     rng = np.random.default_rng(3)
     acts = rng.uniform(-30, 30, (40, len(conds), 7))
     runs = []
-    for make in (peg.batch, peg.batch, lambda c: MujocoBatch(peg, c)):
+    for make in (peg.batch, peg.batch):
         b = make(conds)
         b.reset()
         for a in acts:
             b.step(a)
         runs.append((b.observations(), b.outcome()))
     np.testing.assert_array_equal(runs[0][0], runs[1][0])
-    np.testing.assert_array_equal(runs[0][0], runs[2][0])  # FastMujocoBatch == MujocoBatch
-    np.testing.assert_allclose(runs[0][1].ret, runs[2][1].ret, rtol=1e-12)
+    # an independent reference: each row stepped alone with control_step and task.observe
+    for i, cond in enumerate(conds):
+        m = peg.model_for(cond)
+        d = mujoco.MjData(m)
+        set_physical_state(m, d, peg.initial_state(cond))
+        ref = [peg.observe(m, d, None)]
+        for a in acts:
+            assert control_step(m, d, clip_to_ctrlrange(m, a[i]), peg.frame_skip)
+            ref.append(peg.observe(m, d, ref[-1]))
+        np.testing.assert_array_equal(runs[0][0][i], np.stack(ref))
     assert np.all(runs[0][1].ret < 0)
     # velocities are finite differences of the site positions
     obs = runs[0][0]
@@ -176,7 +184,7 @@ def test_env_matches_batch(peg):
 
 def test_nan_action_and_unstable_sim_fail(peg):
     conds = peg.train_conditions()
-    for b in (peg.batch(conds), FastMujocoBatch(peg, conds, backend="rollout")):
+    for b in (peg.batch(conds), MujocoBatch(peg, conds, backend="rollout")):
         b.reset()
         a = np.zeros((4, 7))
         b.step(a)

@@ -208,13 +208,13 @@ def initial_controller(task: MujocoTask, condition: Condition, init_var: float, 
 
 
 def sample_costs(task: MujocoTask, condition: Condition, s: Samples) -> tuple[QuadCost, np.ndarray]:
-    """Averaged quadratic cost around the samples and each sample's total cost (N,)."""
-    quads, totals = [], []
+    """Averaged quadratic cost around the samples and each sample's cost per step (N, T+1)."""
+    quads, terms = [], []
     for n in range(s.N):
         ce = task.cost_expansion(condition, s.X[n], s.U[n])
         quads.append(quad_from_expansion(ce, s.X[n], s.U[n]))
-        totals.append(float(np.sum(ce.l)))
-    return average_cost(quads), np.array(totals)
+        terms.append(np.asarray(ce.l, dtype=np.float64))
+    return average_cost(quads), np.stack(terms)
 
 
 def policy_obs(s: Samples, mode: str) -> np.ndarray:
@@ -377,16 +377,18 @@ class MDGPS:
         costs, succ = [], []
         t0 = time.perf_counter()
         for st, s in zip(self.states, per_cond):
-            st.samples = s
-            st.cost, totals = sample_costs(task, st.condition, s)
-            costs.append(float(np.mean(totals)))
             succ.append(float(np.mean(s.outcome.success)))
+            if int(np.sum(s.ok)) >= 2:  # faulted rollouts (unstable simulation) are dropped
+                s = s.subset(np.flatnonzero(s.ok))
+            st.samples = s
+            st.cost, terms = sample_costs(task, st.condition, s)
+            costs.append(float(np.mean(terms.sum(axis=1))))
         tm["cost"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         for st in self.states:
             s = st.samples
-            st.prior.update(s.X[s.ok], s.U[s.ok])
-            st.dyn = fit_dynamics(s.X[s.ok], s.U[s.ok], st.prior, cfg.dynamics_regularization)
+            st.prior.update(s.X, s.U)
+            st.dyn = fit_dynamics(s.X, s.U, st.prior, cfg.dynamics_regularization)
         tm["dynamics"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         loss0 = float("nan")

@@ -1,4 +1,8 @@
-"""Teacher data: iLQR solutions of a task's training conditions, sampled with noise.
+"""Teacher data: iLQR, MDGPS or PILQR controllers of a task's training conditions, sampled.
+
+``TeacherConfig.algo`` picks the algorithm: ``"ilqr"`` (below), ``"mdgps"``
+(``clbench.control.mdgps``) or ``"pilqr"`` (``clbench.control.pilqr``); see "GPS teachers" at
+the end of this docstring for the latter two.
 
 ``generate(task, config, seed)`` works for any ``MujocoTask``.  Per training condition it
 1. solves the condition with control-limited iLQR (``clbench.control.ilqr``) from several
@@ -42,6 +46,23 @@ Optional task hooks (looked up with ``getattr``; a task defines only what it nee
 (list ``conditions``) the iLQR iterations, cost per iteration, restart costs, nominal success
 and score, noisy success rate and scores, wall time, ms per iteration; plus the summaries
 ``teacher_success`` / ``nominal_success`` (means over conditions) and their per-condition lists.
+
+GPS teachers (``algo`` "mdgps" or "pilqr").  The algorithm runs on all training conditions at
+once with its own configuration (``MDGPSConfig`` / ``PILQRConfig``); the ``gps_*`` fields of
+``TeacherConfig`` override its defaults where they are not None.  After the last iteration the
+dataset is ``trajectories_per_condition`` rollouts per condition of the *final* local
+controllers p(u|x) = N(K_t x + k_t, S_t), sampled as the algorithm samples (unit noise smoothed
+by the algorithm's ``noise_smoothing``, times chol(S_t), times ``gps_sample_noise``), through
+``task.batch``.  The label of each visited observation is the noise-free feedback action
+clip(K_t x_t + k_t); failed trajectories are kept and flagged.  ``noise_std``,
+``noise_smoothing`` and the ``ilqr_*`` fields are not used.  Teacher success = success of those
+noisy rollouts; nominal success = the noise-free controllers.  MDGPS also reports its global
+policy (the S-step's torch MLP) closed loop on the training conditions and on
+``task.test_conditions()``.  Metadata: as for iLQR (``iterations``, ``cost_per_iteration`` =
+mean sample cost per iteration and condition, the success summaries, ``conditions`` records)
+plus ``iteration_records`` (per iteration: sample costs and successes, step multipliers, eta,
+KL and its target, timings), ``timings`` (seconds per phase, ``s_per_iteration``),
+``versions`` and, for MDGPS, ``global_policy``.
 """
 
 from __future__ import annotations
@@ -49,7 +70,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import mujoco
@@ -69,7 +90,7 @@ from clbench.errors import ClbenchError
 from clbench.tasks.base import Condition, MujocoTask
 from clbench.tasks.mujoco_sim import physical_state
 
-TEACHER_VERSION = 2  # bump when generate() changes what it produces
+TEACHER_VERSION = 3  # bump when generate() changes what it produces
 
 
 @dataclass(frozen=True)
@@ -83,6 +104,20 @@ class TeacherConfig:
     ilqr_tol: float = 1e-6
     constrained_gains: bool = True  # gains zero on controls saturated in the nominal
     control_margin: float = 0.0  # plan within (1 - margin) of each half-range; feedback uses all
+    # GPS teachers (mdgps, pilqr): None = the algorithm's default (MDGPSConfig / PILQRConfig)
+    gps_iterations: int | None = field(default=None, metadata={"min": 1, "help": "GPS iterations"})
+    gps_samples: int | None = field(default=None, metadata={"min": 2, "help": "samples per condition and iteration"})
+    gps_kl_step: float | None = field(
+        default=None, metadata={"gt": 0.0, "help": "MDGPS kl_step; PILQR: multiplier of its per-step KL bounds"}
+    )
+    gps_init_var: float | None = field(default=None, metadata={"gt": 0.0, "help": "init_lqr variance"})
+    gps_noise_smoothing: float | None = field(default=None, metadata={"min": 0.0, "help": "noise filter sigma (steps)"})
+    gps_policy_hidden: tuple[int, ...] | None = field(default=None, metadata={"help": "MDGPS policy hidden sizes"})
+    gps_sstep_iterations: int | None = field(default=None, metadata={"min": 1, "help": "MDGPS Adam steps per S-step"})
+    gps_sample_noise: float = field(
+        default=1.0, metadata={"min": 0.0, "help": "dataset rollouts: multiplier of the controllers' noise std"}
+    )
+    seed: int = field(default=0, metadata={"min": 0, "help": "teacher seed (one dataset per task and config)"})
 
     def ilqr_config(self, **overrides: Any) -> ILQRConfig:
         base = ILQRConfig(
@@ -221,10 +256,12 @@ def closed_loop(
 
 def generate(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherDataset:
     """Teacher dataset of ``task`` (all its training conditions) for this config and seed."""
-    if config.algo != "ilqr":
-        raise ClbenchError(f"teacher algo {config.algo!r} is not available (known: 'ilqr')")
+    if config.algo not in ALGOS:
+        raise ClbenchError(f"teacher algo {config.algo!r} is not available (known: {', '.join(ALGOS)})")
     if config.trajectories_per_condition < 1:
         raise ClbenchError("teacher trajectories_per_condition must be >= 1")
+    if config.algo in ("mdgps", "pilqr"):
+        return generate_gps(task, config, seed)
     t_all = time.perf_counter()
     conditions = task.train_conditions()
     streams = np.random.SeedSequence(seed).spawn(len(conditions))
@@ -284,5 +321,159 @@ def generate(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherDatas
         actions=np.concatenate(all_act),
         condition=np.concatenate(all_cond),
         success=np.concatenate(all_succ),
+        metadata=metadata,
+    )
+
+
+# -- GPS teachers ------------------------------------------------------------------------------
+def gps_config(config: TeacherConfig) -> Any:
+    """The ``MDGPSConfig`` / ``PILQRConfig`` of a GPS teacher: defaults, then the gps_* fields."""
+    from clbench.control.mdgps import MDGPSConfig
+    from clbench.control.pilqr import PILQRConfig
+
+    if config.algo == "mdgps":
+        base: Any = MDGPSConfig()
+        names = {"gps_iterations": "iterations", "gps_samples": "samples", "gps_kl_step": "kl_step",
+                 "gps_init_var": "init_var", "gps_noise_smoothing": "noise_smoothing",
+                 "gps_policy_hidden": "policy_hidden", "gps_sstep_iterations": "sstep_iterations"}
+    elif config.algo == "pilqr":
+        base = PILQRConfig()
+        names = {"gps_iterations": "iterations", "gps_samples": "samples", "gps_init_var": "init_var",
+                 "gps_noise_smoothing": "noise_smoothing"}
+    else:
+        raise ClbenchError(f"teacher algo {config.algo!r} is not a GPS algorithm")
+    changes = {dst: getattr(config, src) for src, dst in names.items() if getattr(config, src) is not None}
+    if config.algo == "pilqr" and config.gps_kl_step is not None:
+        changes["kl_start"] = base.kl_start * config.gps_kl_step
+        changes["kl_end"] = base.kl_end * config.gps_kl_step
+    for key in ("gps_policy_hidden", "gps_sstep_iterations"):
+        if config.algo != "mdgps" and getattr(config, key) is not None:
+            raise ClbenchError(f"teacher.{key} applies to algo 'mdgps' only")
+    return dataclasses.replace(base, **changes)
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        return float(obj)
+    if isinstance(obj, (np.integer, int)) and not isinstance(obj, bool):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    return obj
+
+
+def generate_gps(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherDataset:
+    """MDGPS or PILQR on the task's training conditions, then the dataset of the final
+    controllers (see "GPS teachers" in the module docstring)."""
+    import sys
+
+    import torch
+
+    from clbench.control.gmm import single_threaded_blas
+    from clbench.control.lingauss import sample, unit_noise
+    from clbench.control.mdgps import MDGPS
+    from clbench.control.pilqr import PILQR
+
+    t_all = time.perf_counter()
+    alg_config = gps_config(config)
+    conditions = task.train_conditions()
+    alg_ss, data_ss = np.random.SeedSequence(seed).spawn(2)
+    alg_seed = int(alg_ss.generate_state(1)[0])
+    alg: Any = (MDGPS if config.algo == "mdgps" else PILQR)(task, alg_config, seed=alg_seed, conditions=conditions)
+    iter_records = []
+    for _ in range(alg_config.iterations):
+        rec = alg.iteration()
+        iter_records.append(_jsonable(dataclasses.asdict(rec)))
+    t_train = time.perf_counter() - t_all
+    t0 = time.perf_counter()
+    n, T, M = config.trajectories_per_condition, task.horizon, len(conditions)
+    trajs = [st.traj for st in alg.states]
+    nu = trajs[0].nu
+    with single_threaded_blas():
+        eps = unit_noise(np.random.default_rng(data_ss), n * M, T, nu, alg_config.noise_smoothing)
+        eps = eps * config.gps_sample_noise
+        rows = [c for c in conditions for _ in range(n)]
+        pols = [tr for tr in trajs for _ in range(n)]
+        data = sample(task, rows, pols, eps, labels=True)
+        nominal = sample(task, list(conditions), trajs, np.zeros((M, T, nu)))
+        global_info = None
+        if config.algo == "mdgps":
+            g_train = alg.evaluate_policy(conditions)
+            g_test = alg.evaluate_policy(task.test_conditions())
+            global_info = {
+                "train_success": [bool(v) for v in g_train.outcome.success],
+                "train_scores": [float(v) for v in g_train.outcome.score],
+                "test_success_rate": float(np.mean(g_test.outcome.success)),
+                "test_success": [bool(v) for v in g_test.outcome.success],
+                "test_scores": [float(v) for v in g_test.outcome.score],
+                "hidden": list(alg_config.policy_hidden),
+            }
+    t_data = time.perf_counter() - t0
+    success = data.outcome.success.astype(bool)
+    records = []
+    for ci, cond in enumerate(conditions):
+        sl = slice(ci * n, (ci + 1) * n)
+        records.append(
+            {
+                "condition": {k: float(v) for k, v in cond.params.items()},
+                "iterations": int(alg_config.iterations),
+                "cost_history": [float(r["sample_cost"][ci]) for r in iter_records],
+                "sample_success_history": [float(r["sample_success"][ci]) for r in iter_records],
+                "nominal_success": bool(nominal.outcome.success[ci]),
+                "nominal_score": float(nominal.outcome.score[ci]),
+                "noisy_success_rate": float(np.mean(success[sl])),
+                "noisy_scores": [float(v) for v in data.outcome.score[sl]],
+                "noisy_failures": list(data.outcome.failure[sl]),
+                "final_noise_std_mean": float(np.mean(np.sqrt(np.diagonal(trajs[ci].cov, axis1=1, axis2=2)))),
+            }
+        )
+    phases: dict[str, float] = {}
+    for r in iter_records:
+        for k, v in r["timings"].items():
+            phases[k] = phases.get(k, 0.0) + float(v)
+    wall = time.perf_counter() - t_all
+    metadata = {
+        "algorithm": config.algo,
+        "teacher_version": TEACHER_VERSION,
+        "seed": int(seed),
+        "config": dataclasses.asdict(config),
+        "algorithm_config": _jsonable(dataclasses.asdict(alg_config)),
+        "task": task.fingerprint(),
+        "conditions": records,
+        "iterations": [r["iterations"] for r in records],
+        "cost_per_iteration": [r["cost_history"] for r in records],
+        "success_rate_per_condition": [r["noisy_success_rate"] for r in records],
+        "success_per_condition": [r["noisy_success_rate"] for r in records],
+        "nominal_success_per_condition": [r["nominal_success"] for r in records],
+        "teacher_success": float(np.mean(success)),
+        "nominal_success": float(np.mean(nominal.outcome.success)),
+        "iteration_records": iter_records,
+        "global_policy": global_info,
+        "timings": {
+            "train_s": t_train,
+            "dataset_s": t_data,
+            "s_per_iteration": t_train / max(alg_config.iterations, 1),
+            "phases_s": phases,
+        },
+        "wall_time_s": wall,
+        "versions": {
+            "teacher": TEACHER_VERSION,
+            "mujoco": mujoco.__version__,
+            "numpy": np.__version__,
+            "torch": torch.__version__,
+            "python": sys.version.split()[0],
+        },
+    }
+    return TeacherDataset(
+        states=data.obs[:, :T].copy(),
+        actions=data.extras["labels"],
+        condition=np.repeat(np.arange(M, dtype=np.int64), n),
+        success=success,
         metadata=metadata,
     )

@@ -66,7 +66,7 @@ Hooks for ``clbench.control.teacher`` (looked up with ``getattr``):
   ``teacher_noise_scale(cond)``  per-motor noise std (N m) at noise level 1: 5 x the PR2 gains
         (15.5 N m on the shoulder pan ... 0.5 N m on the wrist roll).
 ``trajectory_cost`` (no Jacobians) serves the line search; ``site_positions`` gives the sites and
-their Jacobians; ``obs_sites`` / ``observe_arrays`` / ``step_cost_batch`` feed FastMujocoBatch.
+their Jacobians; ``obs_sites`` / ``observe_arrays`` / ``step_cost_batch`` feed MujocoBatch.
 """
 
 from __future__ import annotations
@@ -85,7 +85,7 @@ import numpy as np
 from clbench.errors import ClbenchError
 from clbench.registry import register_task
 from clbench.tasks.base import Condition, CostExpansion, MujocoTask, TaskConfig
-from clbench.tasks.fast_batch import FastMujocoBatch
+from clbench.tasks.mujoco_sim import MujocoBatch
 from clbench.tasks.mujoco_sim import MujocoConditionEnv
 
 ASSET = Path(__file__).parent / "assets" / "door.xml"
@@ -191,7 +191,7 @@ class DoorTask(MujocoTask):
     def initial_state(self, condition: Condition) -> np.ndarray:
         return np.concatenate([X0_QPOS, np.zeros(7)])
 
-    obs_sites: ClassVar[tuple[str, ...]] = SITES  # for FastMujocoBatch's vectorised path
+    obs_sites: ClassVar[tuple[str, ...]] = SITES  # for MujocoBatch's vectorised path
 
     def observe(self, model: Any, data: Any, prev_obs: np.ndarray | None) -> np.ndarray:
         mujoco.mj_kinematics(model, data)  # after mj_step, site_xpos lags qpos by one substep
@@ -210,8 +210,8 @@ class DoorTask(MujocoTask):
         out[:, 26:] = 0.0 if prev_obs is None else (sites - prev_obs[:, 14:26]) / self.dt
         return out
 
-    def batch(self, conditions: list[Condition]) -> FastMujocoBatch:
-        return FastMujocoBatch(self, conditions)
+    def batch(self, conditions: list[Condition]) -> MujocoBatch:
+        return MujocoBatch(self, conditions)
 
     def make_env(self, condition: Condition | None = None) -> MujocoConditionEnv:
         return MujocoConditionEnv(self, condition if condition is not None else self.train_conditions()[0])

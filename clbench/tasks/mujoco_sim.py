@@ -1,6 +1,7 @@
 """Batched MuJoCo simulation and the Gymnasium env built on the same stepping code.
 
-Evaluation, teachers and the Gymnasium envs all step a ``MujocoTask`` through ``MujocoBatch``,
+Evaluation, teachers and the Gymnasium envs all step a ``MujocoTask`` through ``MujocoBatch``
+(or, for single trajectories, ``control_step``, which takes the same physics steps),
 so there is one definition of a control step (hold the clipped control for ``frame_skip``
 physics steps), one observation function and one fault test.  Each row may be its own model
 variant: conditions move bodies (``body_pos``), so a grid of 81 conditions is 81 models.
@@ -63,57 +64,229 @@ def clip_to_ctrlrange(model: mujoco.MjModel, u: np.ndarray) -> np.ndarray:
     return np.clip(u, lo, hi)
 
 
-class MujocoBatch:
-    """N conditions of a ``MujocoTask`` stepped in lockstep (the ``BatchSim`` protocol)."""
+_RESET_WARNING_IDS = np.array([int(w) for w in _RESET_WARNINGS])
+_TIME_QPOS_QVEL = int(
+    mujoco.mjtState.mjSTATE_TIME | mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL
+)
+_FULL = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
 
-    def __init__(self, task: MujocoTask, conditions: list[Condition]) -> None:
+
+class MujocoBatch:
+    """N conditions of a ``MujocoTask`` stepped in lockstep (the ``BatchSim`` protocol).
+
+    ``FastMujocoBatch`` is a drop-in ``BatchSim`` for any ``MujocoTask`` and gives the same
+    observations, returns, faults and outcomes as stepping each row with ``control_step`` (the
+    stepping is the same ``mj_step`` sequence on per-row ``MjData``, warm starts included):
+
+    - actions are checked and clipped for all rows at once; a row with a non-finite action fails
+      with ``nan_action`` and keeps its last observation;
+    - each live row then costs ``ctrl = u``, one ``mj_step(m, d, frame_skip)`` (one Python call
+      instead of ``frame_skip``, same physics) and one ``mj_getState`` of (time, qpos, qvel);
+    - a row fails with ``unstable_sim`` when MuJoCo reset its data after a bad qpos / qvel / qacc
+      (the state alone would then look fine; the reset rewinds the physics time, and at the first
+      step, where a rewind can go unseen, the warning counters are read), when (qpos, qvel) is
+      not finite or |qvel| >= 1e6, or when the observation is not finite; it keeps its last
+      observation and earns no more reward;
+    - rewards are minus the task's step cost of the clipped action.
+
+    Optional vectorised hooks on the task (used when present, otherwise the per-row ``observe`` /
+    ``step_cost`` are called, which is correct but slower):
+
+    - ``obs_sites`` (site names) and ``observe_arrays(qpos, qvel, sites, prev_obs)`` -> (n, d):
+      the batch runs ``mj_kinematics`` per row (so site positions belong to the new qpos), gathers
+      the sites' world positions as ``sites`` (n, 3 k) and builds all observations in one call;
+      ``prev_obs`` is None at reset.  The task's ``observe`` must compute the same thing.
+    - ``step_cost_batch(conditions, obs, actions)`` -> (n,), equal to ``step_cost`` row by row.
+
+    ``backend="rollout"`` steps the live rows with one ``mujoco.rollout`` call per control step
+    (C loop, optional threads).  Warm starts are then reset at every control step, so results
+    differ slightly from ``MujocoBatch`` (up to 7e-4 in an observation after 100 random-torque
+    steps on peg); faults are detected from the state and the physics time.  On 2 busy cores it
+    was no faster than the loop backend, which is the default.
+    """
+
+    def __init__(
+        self, task: MujocoTask, conditions: list[Condition], backend: str = "loop", nthread: int = 0
+    ) -> None:
+        if backend not in ("loop", "rollout"):
+            raise ValueError(f"backend must be 'loop' or 'rollout', got {backend!r}")
         self.task = task
         self.conditions = list(conditions)
         self.n = len(self.conditions)
+        if self.n == 0:
+            raise ValueError("a batch needs at least one condition")
+        self.backend = backend
         self.models = [task.model_for(c) for c in self.conditions]
         self.datas = [mujoco.MjData(m) for m in self.models]
-        self._obs: list[list[np.ndarray]] = []
+        m0 = self.models[0]
+        self.nq, self.nv, self.nu = m0.nq, m0.nv, m0.nu
+        self._lo = np.stack([m.actuator_ctrlrange[:, 0] for m in self.models])
+        self._hi = np.stack([m.actuator_ctrlrange[:, 1] for m in self.models])
+        sites = getattr(task, "obs_sites", None)
+        self._vector_obs = sites is not None and hasattr(task, "observe_arrays")
+        self._site_ids = (
+            np.array([mujoco.mj_name2id(m0, mujoco.mjtObj.mjOBJ_SITE, s) for s in sites], dtype=int)
+            if self._vector_obs
+            else np.zeros(0, dtype=int)
+        )
+        if np.any(self._site_ids < 0):
+            raise ValueError(f"task {task.name!r}: unknown site in obs_sites {sites}")
+        self._cost_batch = getattr(task, "step_cost_batch", None)
+        # per row: time, qpos, qvel (the mjSTATE_TIME | QPOS | QVEL layout) and all site positions
+        self._phys = np.zeros((self.n, 1 + self.nq + self.nv))
+        self._all_sites = np.zeros((self.n, m0.nsite, 3))
+        self._views = [
+            (m, d, d.ctrl, d.site_xpos, self._phys[i], self._all_sites[i])
+            for i, (m, d) in enumerate(zip(self.models, self.datas))
+        ]
+        self._warn = np.zeros((self.n, len(self.datas[0].warning.number)), dtype=np.int64)
+        self._warn0 = np.zeros_like(self._warn)
+        autoreset_off = int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
+        self._check_warnings = any(m.opt.disableflags & autoreset_off for m in self.models)
+        self._t = 0
+        self._obs: list[np.ndarray] = []  # one (n, state_dim) array per time step
         self._returns = np.zeros(self.n)
         self._failure = [""] * self.n
         self._alive = np.ones(self.n, dtype=bool)
+        self._pool: Any = None
+        if backend == "rollout":
+            from mujoco import rollout
 
+            self._nthread = int(nthread)
+            self._pool = rollout.Rollout(nthread=self._nthread)
+            self._rdatas = [mujoco.MjData(m0) for _ in range(max(1, self._nthread))]
+            self._nstate = mujoco.mj_stateSize(m0, _FULL)
+            self._full = np.zeros((self.n, self._nstate))
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _read_row(self, i: int) -> None:
+        m, d, _, site_src, phys_row, site_dst = self._views[i]
+        mujoco.mj_getState(m, d, phys_row, _TIME_QPOS_QVEL)
+        if self._vector_obs:
+            mujoco.mj_kinematics(m, d)
+            np.copyto(site_dst, site_src)
+
+    def _observe_rows(self, rows: np.ndarray, prev: np.ndarray | None) -> np.ndarray:
+        """Observations of ``rows`` from the state already in their data."""
+        if self._vector_obs:
+            p = self._phys[rows]
+            q, v = p[:, 1 : 1 + self.nq], p[:, 1 + self.nq :]
+            sites = self._all_sites[rows][:, self._site_ids].reshape(rows.size, 3 * self._site_ids.size)
+            obs = self.task.observe_arrays(q, v, sites, None if prev is None else prev[rows])
+            return np.asarray(obs, dtype=np.float64)
+        return np.stack(
+            [
+                self.task.observe(self.models[i], self.datas[i], None if prev is None else prev[i])
+                for i in rows
+            ]
+        )
+
+    # -- BatchSim --------------------------------------------------------------------------
     def reset(self) -> np.ndarray:
         self._returns[:] = 0.0
         self._failure = [""] * self.n
         self._alive[:] = True
-        first = []
-        for cond, model, data in zip(self.conditions, self.models, self.datas):
+        self._t = 0
+        for i, (cond, model, data) in enumerate(zip(self.conditions, self.models, self.datas)):
             set_physical_state(model, data, self.task.initial_state(cond))
-            first.append(self.task.observe(model, data, None))
-        self._obs = [[o] for o in first]
-        return np.stack(first)
+            self._warn0[i] = data.warning.number
+            self._read_row(i)
+            if self.backend == "rollout":
+                mujoco.mj_getState(model, data, self._full[i], _FULL)
+        first = self._observe_rows(np.arange(self.n), None)
+        self._obs = [first]
+        return first.copy()
 
     def step(self, action: np.ndarray) -> np.ndarray:
         action = np.asarray(action, dtype=np.float64)
-        out = []
-        for i, (cond, model, data) in enumerate(zip(self.conditions, self.models, self.datas)):
-            prev = self._obs[i][-1]
-            if not self._alive[i]:
-                self._obs[i].append(prev)
-                out.append(prev)
-                continue
-            u = action[i]
-            if not np.all(np.isfinite(u)):
-                self.mark_failure(np.array([i]), "nan_action")
-                self._obs[i].append(prev)
-                out.append(prev)
-                continue
-            u = clip_to_ctrlrange(model, u)
-            ok = control_step(model, data, u, self.task.frame_skip)
-            obs = self.task.observe(model, data, prev) if ok else prev
-            if not ok or not np.all(np.isfinite(obs)):
-                self.mark_failure(np.array([i]), "unstable_sim")
-                obs = prev
+        if action.shape != (self.n, self.nu):
+            raise ValueError(f"action must have shape {(self.n, self.nu)}, got {action.shape}")
+        prev = self._obs[-1]
+        out = prev.copy()
+        finite = np.all(np.isfinite(action), axis=1)
+        bad = np.flatnonzero(self._alive & ~finite)
+        if bad.size:
+            self.mark_failure(bad, "nan_action")
+        rows = np.flatnonzero(self._alive)
+        if rows.size:
+            u = np.clip(action, self._lo, self._hi)
+            if self.backend == "rollout":
+                ok = self._step_rollout(rows, u)
             else:
-                self._returns[i] -= self.task.step_cost(cond, obs, u)
-            self._obs[i].append(obs)
-            out.append(obs)
-        return np.stack(out)
+                ok = self._step_loop(rows, u)
+            obs = self._observe_rows(rows, prev)
+            ok &= np.all(np.isfinite(obs), axis=1)
+            good, failed = rows[ok], rows[~ok]
+            out[good] = obs[ok]
+            if failed.size:
+                self.mark_failure(failed, "unstable_sim")
+            if good.size:
+                self._returns[good] -= self._step_costs(good, out[good], u[good])
+        self._obs.append(out)
+        self._t += 1
+        return out.copy()
+
+    def _step_loop(self, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
+        fs = self.task.frame_skip
+        step, get_state, kin, copyto = mujoco.mj_step, mujoco.mj_getState, mujoco.mj_kinematics, np.copyto
+        t_before = self._phys[rows, 0].copy()
+        check_warnings = self._check_warnings or self._t == 0
+        needs_sites, views, us = self._vector_obs and self._site_ids.size > 0, self._views, list(u)
+        for i in rows:
+            m, d, ctrl, site_src, phys_row, site_dst = views[i]
+            copyto(ctrl, us[i])
+            step(m, d, fs)
+            get_state(m, d, phys_row, _TIME_QPOS_QVEL)
+            if needs_sites:
+                kin(m, d)
+                copyto(site_dst, site_src)
+            if check_warnings:
+                self._warn[i] = d.warning.number
+        ok = self._state_ok(rows)
+        # MuJoCo's automatic reset after a bad qpos / qvel / qacc rewinds the time
+        expected = t_before + fs * self.models[0].opt.timestep
+        ok &= np.abs(self._phys[rows, 0] - expected) < 0.5 * self.models[0].opt.timestep
+        if check_warnings:
+            new = self._warn[rows][:, _RESET_WARNING_IDS] > self._warn0[rows][:, _RESET_WARNING_IDS]
+            ok &= ~np.any(new, axis=1)
+        return ok
+
+    def _step_rollout(self, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
+        fs = self.task.frame_skip
+        start = np.ascontiguousarray(self._full[rows])
+        control = np.ascontiguousarray(np.repeat(u[rows][:, None, :], fs, axis=1))
+        state = np.empty((rows.size, fs, self._nstate))
+        sens = np.empty((rows.size, fs, self.models[0].nsensordata))
+        self._pool.rollout(
+            [self.models[i] for i in rows], self._rdatas, start, control,
+            skip_checks=True, nstep=fs, state=state, sensordata=sens,
+            chunk_size=max(1, rows.size // (4 * max(1, self._nthread))),
+        )
+        final = state[:, -1]
+        self._full[rows] = final
+        dt = self.models[0].opt.timestep
+        rewound = np.abs(final[:, 0] - (start[:, 0] + fs * dt)) > 0.5 * dt
+        self._phys[rows] = final[:, : 1 + self.nq + self.nv]
+        for k, i in enumerate(rows):
+            m, d, _, site_src, _, site_dst = self._views[i]
+            mujoco.mj_setState(m, d, final[k], _FULL)
+            if self._vector_obs:
+                mujoco.mj_kinematics(m, d)
+                np.copyto(site_dst, site_src)
+        return self._state_ok(rows) & ~rewound
+
+    def _state_ok(self, rows: np.ndarray) -> np.ndarray:
+        p = self._phys[rows]
+        finite = np.all(np.isfinite(p[:, 1:]), axis=1)
+        with np.errstate(invalid="ignore"):
+            calm = np.max(np.abs(p[:, 1 + self.nq :]), axis=1, initial=0.0) < _STATE_LIMIT
+        return finite & calm
+
+    def _step_costs(self, rows: np.ndarray, obs: np.ndarray, u: np.ndarray) -> np.ndarray:
+        conds = [self.conditions[i] for i in rows]
+        if self._cost_batch is not None:
+            return np.asarray(self._cost_batch(conds, obs, u), dtype=np.float64)
+        return np.array([self.task.step_cost(c, o, a) for c, o, a in zip(conds, obs, u)])
 
     def mark_failure(self, rows: np.ndarray, reason: str) -> None:
         for i in np.atleast_1d(rows):
@@ -122,11 +295,12 @@ class MujocoBatch:
             self._alive[int(i)] = False
 
     def outcome(self) -> Outcome:
+        obs = self.observations()
         success = np.zeros(self.n, dtype=bool)
         score = np.zeros(self.n)
         extras: dict[str, list[float]] = {}
         for i, cond in enumerate(self.conditions):
-            ok, sc, ex = self.task.judge(cond, np.stack(self._obs[i]))
+            ok, sc, ex = self.task.judge(cond, obs[i])
             success[i] = ok and not self._failure[i]
             score[i] = sc
             for k, v in ex.items():
@@ -141,7 +315,12 @@ class MujocoBatch:
 
     def observations(self) -> np.ndarray:
         """All observations so far, shape (n, t+1, state_dim)."""
-        return np.stack([np.stack(o) for o in self._obs])
+        return np.stack(self._obs, axis=1)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
 
 
 class MujocoConditionEnv(gym.Env):

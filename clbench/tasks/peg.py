@@ -287,7 +287,7 @@ class PegTask(MujocoTask):
     def initial_state(self, condition: Condition) -> np.ndarray:
         return np.concatenate([INITIAL_QPOS, np.zeros(7)])
 
-    obs_sites: ClassVar[tuple[str, ...]] = SITES  # for FastMujocoBatch's vectorised path
+    obs_sites: ClassVar[tuple[str, ...]] = SITES  # for MujocoBatch's vectorised path
 
     def observe(self, model: Any, data: Any, prev_obs: np.ndarray | None) -> np.ndarray:
         mujoco.mj_kinematics(model, data)  # after mj_step, site_xpos lags qpos by one substep
@@ -311,9 +311,9 @@ class PegTask(MujocoTask):
         return out
 
     def batch(self, conditions: list[Condition]):
-        from clbench.tasks.fast_batch import FastMujocoBatch
+        from clbench.tasks.mujoco_sim import MujocoBatch
 
-        return FastMujocoBatch(self, conditions)
+        return MujocoBatch(self, conditions)
 
     def make_env(self, condition: Condition | None = None):
         from clbench.tasks.mujoco_sim import MujocoConditionEnv

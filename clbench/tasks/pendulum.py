@@ -202,9 +202,15 @@ class PendulumTask(MujocoTask):
     def initial_state(self, condition: Condition) -> np.ndarray:
         return np.array([condition.params["theta0"], condition.params.get("omega0", 0.0)], dtype=np.float64)
 
+    obs_sites: ClassVar[tuple[str, ...]] = ()  # MujocoBatch's vectorised path: no sites needed
+
     def observe(self, model: Any, data: Any, prev_obs: np.ndarray | None) -> np.ndarray:
-        theta = float(data.qpos[0])
-        return np.array([math.cos(theta), math.sin(theta), float(data.qvel[0])])
+        return self.observe_arrays(data.qpos[None], data.qvel[None], np.zeros((1, 0)), None)[0]
+
+    def observe_arrays(self, qpos: np.ndarray, qvel: np.ndarray, sites: np.ndarray, prev_obs: np.ndarray | None) -> np.ndarray:
+        """[cos theta, sin theta, theta_dot] for every row at once."""
+        theta = qpos[:, 0]
+        return np.stack([np.cos(theta), np.sin(theta), qvel[:, 0]], axis=1)
 
     def batch(self, conditions: list[Condition]) -> MujocoBatch:
         return MujocoBatch(self, conditions)
@@ -219,9 +225,11 @@ class PendulumTask(MujocoTask):
         return 0.5 * (cfg.w_angle * e**2 + cfg.w_velocity * np.asarray(omega) ** 2)
 
     def step_cost(self, condition: Condition, obs: np.ndarray, action: np.ndarray) -> float:
-        theta = math.atan2(float(obs[1]), float(obs[0]))
-        u = np.asarray(action, dtype=np.float64)
-        return float(0.5 * self.cfg.w_u * np.sum(u**2) + self._state_cost(theta, obs[2]))
+        return float(self.step_cost_batch([condition], np.asarray(obs)[None], np.asarray(action, dtype=np.float64)[None])[0])
+
+    def step_cost_batch(self, conditions: list[Condition], obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        theta = np.arctan2(obs[:, 1], obs[:, 0])
+        return 0.5 * self.cfg.w_u * np.sum(actions**2, axis=1) + self._state_cost(theta, obs[:, 2])
 
     def cost_expansion(
         self, condition: Condition, states: np.ndarray, controls: np.ndarray
