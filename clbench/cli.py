@@ -56,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     teacher = sub.add_parser("teacher", help="generate (or load) a task's cached teacher dataset")
     teacher.add_argument("--task", required=True)
+    teacher.add_argument("--algo", default=None, choices=("ilqr", "mdgps", "pilqr"),
+                         help="teacher algorithm (default: the task's own teacher)")
     teacher.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                          help="teacher.KEY=VALUE or task.KEY=VALUE")
     board = sub.add_parser("leaderboard", help="publish runs to, show or render leaderboards")
@@ -174,6 +176,8 @@ def _cmd_list() -> int:
 
 
 def _cmd_teacher(args: argparse.Namespace) -> int:
+    import dataclasses
+
     from clbench import config as cfg
     from clbench.protocol import teacher_dataset
     from clbench.registry import TASKS, make_task
@@ -187,13 +191,21 @@ def _cmd_teacher(args: argparse.Namespace) -> int:
     task = make_task(args.task, cfg.apply(task_cls.Config(), overrides, "task", None, f"task {args.task}"))
     if "teacher_data" not in task.provides:
         raise ClbenchError(f"task {args.task!r} has no teacher")
-    teacher = cfg.apply(task.teacher_config(), overrides, "teacher", None, f"teacher of {args.task}")
+    base = task.teacher_config()
+    if args.algo is not None:
+        if not hasattr(base, "algo"):
+            raise ClbenchError(f"the teacher of {args.task!r} has no algorithm choice")
+        base = dataclasses.replace(base, algo=args.algo)
+    teacher = cfg.apply(base, overrides, "teacher", None, f"teacher of {args.task}")
     dataset = teacher_dataset(task, teacher)
     meta = dataset.metadata
     print(f"{args.task}: {dataset.n_pairs} pairs, key {meta.get('key')}")
-    for k in ("success_per_condition", "nominal_success_per_condition", "algorithm"):
+    for k in ("algorithm", "success_rate_per_condition", "nominal_success_per_condition", "teacher_success",
+              "nominal_success", "wall_time_s"):
         if k in meta:
             print(f"  {k}: {meta[k]}")
+    if meta.get("global_policy"):
+        print(f"  global_policy_test_success: {meta['global_policy']['test_success_rate']}")
     return 0
 
 

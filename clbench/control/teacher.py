@@ -90,12 +90,13 @@ from clbench.errors import ClbenchError
 from clbench.tasks.base import Condition, MujocoTask
 from clbench.tasks.mujoco_sim import physical_state
 
-TEACHER_VERSION = 3  # bump when generate() changes what it produces
+TEACHER_VERSION = 4  # bump when generate() changes what it produces
+ALGOS = ("ilqr", "mdgps", "pilqr")
 
 
 @dataclass(frozen=True)
 class TeacherConfig:
-    algo: str = "ilqr"
+    algo: str = field(default="ilqr", metadata={"choices": ALGOS, "help": "teacher algorithm"})
     trajectories_per_condition: int = 10
     noise_std: float = 0.1  # relative to the noise scale (default: the torque limit)
     noise_smoothing: float = 2.0  # Gaussian kernel sigma, control steps (0 = white)
