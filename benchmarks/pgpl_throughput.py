@@ -25,7 +25,7 @@ def plain_loop(x: torch.Tensor, y: torch.Tensor, cfg: PGPLConfig, state_dim: int
     torch.manual_seed(0)
     vae = VAE(state_dim, cfg.encoder, cfg.latent)
     head = mlp([cfg.latent, *cfg.head, action_dim])
-    opt = torch.optim.Adam([*vae.parameters(), *head.parameters()], lr=cfg.lr)
+    opt = torch.optim.Adam([*vae.parameters(), *head.parameters()], lr=cfg.lr, fused=True)
     gen = torch.Generator().manual_seed(0)
     n = x.shape[0]
     for _ in range(cfg.epochs):

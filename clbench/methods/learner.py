@@ -129,7 +129,7 @@ class TeacherLearner(Method):
         xt, yt = self._normalized(x, y, mask)
         mask_t = torch.as_tensor(mask, dtype=torch.float32)
         self.start_task(ctx, xt, yt)
-        opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
         n = xt.shape[0]
         gen = torch.Generator().manual_seed(int(ctx.rng.integers(2**31)))
         steps_per_epoch = (n + cfg.batch_size - 1) // cfg.batch_size

@@ -104,7 +104,10 @@ class PGPL(Method):
         for p in self.vae.parameters():
             p.requires_grad_(train_vae)
         params = list(head.parameters()) + (list(self.vae.parameters()) if train_vae else [])
-        opt = torch.optim.Adam(params, lr=cfg.lr)
+        opt = torch.optim.Adam(params, lr=cfg.lr, fused=True)
+        if not train_vae:  # a frozen encoder gives the same mean and std every epoch
+            with torch.no_grad():
+                frozen_mu, frozen_log_std = self.vae.encode(x)
         gen = torch.Generator().manual_seed(int(ctx.rng.integers(2**31)))
         n = x.shape[0]
         steps = (n + cfg.batch_size - 1) // cfg.batch_size
@@ -113,18 +116,26 @@ class PGPL(Method):
             sums = torch.zeros(3)
             for b in range(steps):
                 idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
-                xb = x[idx]
-                mu, log_std = self.vae.encode(xb)
+                if train_vae:
+                    xb = x[idx]
+                    mu, log_std = self.vae.encode(xb)
+                else:
+                    mu, log_std = frozen_mu[idx], frozen_log_std[idx]
                 z = mu + torch.exp(log_std) * torch.randn(mu.shape, generator=gen)
-                rec = ((self.vae.decoder(z) - xb) ** 2).sum(-1).mean()
-                kl = 0.5 * (mu**2 + torch.exp(2 * log_std) - 1 - 2 * log_std).sum(-1).mean()
                 policy = (((head(z) - y[idx]) ** 2) * mask).sum(-1).mean() / mask.sum()
-                loss = policy + (cfg.rec_weight * rec + cfg.kl_weight * kl if train_vae else 0.0)
+                if train_vae:
+                    rec = ((self.vae.decoder(z) - xb) ** 2).sum(-1).mean()
+                    kl = 0.5 * (mu**2 + torch.exp(2 * log_std) - 1 - 2 * log_std).sum(-1).mean()
+                    loss = policy + cfg.rec_weight * rec + cfg.kl_weight * kl
+                    sums += torch.stack([policy.detach(), rec.detach(), kl.detach()])
+                else:
+                    loss = policy
+                    sums[0] += policy.detach()
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
-                sums += torch.stack([policy.detach(), rec.detach(), kl.detach()])
-            for name, value in zip(("policy_loss", "reconstruction_loss", "kl"), (sums / steps).tolist()):
+            names = ("policy_loss", "reconstruction_loss", "kl") if train_vae else ("policy_loss",)
+            for name, value in zip(names, (sums / steps).tolist()):
                 ctx.log(f"train/{name}", float(value), epoch)
             if cfg.curve_every and ((epoch + 1) % cfg.curve_every == 0 or epoch + 1 == cfg.epochs):
                 for j in range(ctx.task_index + 1):  # each learned task with its own head
