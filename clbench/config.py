@@ -79,17 +79,28 @@ def coerce(cls: type, key: str, raw: str, where: str) -> Any:
         value = _parse(typ, raw)
     except (ValueError, TypeError):
         raise ClbenchError(f"{where} key {key!r} wants {_type_name(typ)}, got {raw!r}") from None
-    meta = fields[key].metadata
+    check_value(where, key, value, fields[key].metadata, raw)
+    return value
+
+
+def check_value(where: str, key: str, value: Any, meta: Any, raw: str | None = None) -> None:
+    """Raise a ClbenchError if ``value`` breaks the field metadata's min / max / gt / choices."""
+    shown = raw if raw is not None else repr(value)
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         if "min" in meta and value < meta["min"]:
-            raise ClbenchError(f"{where} key {key!r} must be >= {meta['min']}, got {raw}")
+            raise ClbenchError(f"{where} key {key!r} must be >= {meta['min']}, got {shown}")
         if "max" in meta and value > meta["max"]:
-            raise ClbenchError(f"{where} key {key!r} must be <= {meta['max']}, got {raw}")
+            raise ClbenchError(f"{where} key {key!r} must be <= {meta['max']}, got {shown}")
         if "gt" in meta and not value > meta["gt"]:
-            raise ClbenchError(f"{where} key {key!r} must be > {meta['gt']}, got {raw}")
+            raise ClbenchError(f"{where} key {key!r} must be > {meta['gt']}, got {shown}")
     if "choices" in meta and value not in meta["choices"]:
-        raise ClbenchError(f"{where} key {key!r} must be one of {', '.join(map(str, meta['choices']))}, got {raw!r}")
-    return value
+        raise ClbenchError(f"{where} key {key!r} must be one of {', '.join(map(str, meta['choices']))}, got {shown}")
+
+
+def validate(config: Any, where: str) -> None:
+    """Check every field of a config dataclass instance against its metadata."""
+    for f in dataclasses.fields(config):
+        check_value(where, f.name, getattr(config, f.name), f.metadata)
 
 
 def _type_name(typ: Any) -> str:

@@ -81,7 +81,16 @@ class CostExpansion:
 
 @dataclass(frozen=True)
 class TaskConfig:
-    """Base for per-family task configuration dataclasses (settable with ``--set task.KEY=``)."""
+    """Base for per-family task configuration dataclasses (settable with ``--set task.KEY=``).
+
+    Field metadata ``min`` / ``max`` / ``gt`` / ``choices`` are checked on construction, so a
+    config built in Python is held to the same ranges as one built from ``--set``.
+    """
+
+    def __post_init__(self) -> None:
+        from clbench.config import validate
+
+        validate(self, f"task config {type(self).__name__}")
 
 
 class Task(ABC):

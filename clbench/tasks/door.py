@@ -73,7 +73,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, ClassVar
@@ -82,7 +82,6 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from clbench.errors import ClbenchError
 from clbench.registry import register_task
 from clbench.tasks.base import Condition, CostExpansion, MujocoTask, TaskConfig
 from clbench.tasks.mujoco_sim import MujocoBatch
@@ -118,14 +117,6 @@ class DoorConfig(TaskConfig):
     velocity_weight: float = _opt(0.02, 0.0, 1e3, "arm joint-velocity cost weight")
     reach_steps: int = _opt(25, 0, 100, "steps aiming the hook bottom above the handle")
     hinge_damping: float = _opt(5.0, 0.0, 100.0, "door hinge damping (N m s / rad)")
-
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if not f.metadata["min"] <= value <= f.metadata["max"]:
-                raise ClbenchError(
-                    f"door config {f.name}={value} outside [{f.metadata['min']}, {f.metadata['max']}]"
-                )
 
 
 @lru_cache(maxsize=1)

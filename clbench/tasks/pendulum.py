@@ -101,17 +101,6 @@ class PendulumConfig(TaskConfig):
         default=50.0, metadata=_meta("extra multiple of the state cost at the last step", min=0.0)
     )
 
-    def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            md = f.metadata
-            if "choices" in md and value not in md["choices"]:
-                raise ClbenchError(f"task.{f.name}={value!r}: expected one of {md['choices']}")
-            if "gt" in md and not value > md["gt"]:
-                raise ClbenchError(f"task.{f.name}={value!r}: must be > {md['gt']}")
-            if "min" in md and not value >= md["min"]:
-                raise ClbenchError(f"task.{f.name}={value!r}: must be >= {md['min']}")
-
 
 class PendulumTask(MujocoTask):
     """Torque-limited pendulum swing-up to upright rest from one start angle."""
