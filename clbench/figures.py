@@ -65,7 +65,8 @@ def matrix_figure(R: np.ndarray, names: list[str]):
 def curves_figure(curves: pd.DataFrame):
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5, 3.5))
-    for (task, name), rows in curves.groupby(["task", "name"], sort=False):
+    losses = curves[curves["name"].str.contains("loss") & (curves["value"] > 0)]
+    for (task, name), rows in losses.groupby(["task", "name"], sort=False):
         ax.plot(rows["step"], rows["value"], label=f"{task} {name}")
     ax.set_yscale("log")
     ax.set_xlabel("epoch")

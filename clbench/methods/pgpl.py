@@ -134,6 +134,10 @@ class PGPL(Method):
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
+            if train_vae:  # the paper's Figures 5-6: each state primitive's mean over training
+                with torch.no_grad():
+                    for k, value in enumerate(self.vae.encode(x)[0].mean(0).tolist()):
+                        ctx.log(f"primitives/mean_{k}", value, epoch)
             names = ("policy_loss", "reconstruction_loss", "kl") if train_vae else ("policy_loss",)
             for name, value in zip(names, (sums / steps).tolist()):
                 ctx.log(f"train/{name}", float(value), epoch)
