@@ -27,11 +27,13 @@ Dual search (``kl_update``):
   of eta in [1e-8, 1e16] from the previous eta: KL too small -> eta too large -> max = eta,
   eta = max(sqrt(min max), 0.1 max); else min = eta, eta = min(sqrt(min max), 10 min); 50
   iterations at most; converged when |KL - target| < 0.1 target.
-- per step (``per_step=True``, PILQR): the same bracket for every t in parallel for 20
-  iterations, then Adam on log eta_t (the dual gradient KL_t - target_t, normalised by the
-  target) for up to 200 steps, stopping when every step is within 10 %.  (GPS runs Adam on
-  eta_t itself with step 0.005; on log eta the step is scale-free, which converges for the
-  eta ranges that cost scales produce.)
+- per step (``per_step=True``, PILQR): one multiplier per step, all updated together by
+  Broyden's method on g = log KL - log target as a function of log eta (initial Jacobian
+  -1.5 I: KL_t falls roughly as eta_t^-1.5..-2 and depends weakly on the other steps' eta;
+  rank-one updates learn that coupling; no step changes an eta by more than 10x), up to
+  ``max_iter`` passes, until every step is within ``tol`` (10 %); the best pass is returned.
+  (GPS runs a per-step bracket for 20 passes and then up to 200 Adam steps on eta_t; this
+  solves the same conditions with far fewer backward passes.)
 """
 
 from __future__ import annotations
@@ -242,8 +244,6 @@ def kl_update(
     *,
     per_step: bool = False,
     max_iter: int = 50,
-    bracket_iter: int = 20,
-    adam_iter: int = 200,
     tol: float = 0.1,
 ) -> KLUpdate:
     """The controller minimising expected cost subject to the KL bound(s) to ``ref``.
@@ -282,60 +282,45 @@ def kl_update(
         return best
 
     tgt = np.broadcast_to(np.asarray(target, dtype=np.float64), (T,)).copy()
-    eta = np.broadcast_to(np.asarray(eta0, dtype=np.float64), (T,)).copy()
-    eta = np.clip(eta, ETA_MIN, ETA_MAX)
-    lo = np.full(T, ETA_MIN)
-    hi = np.full(T, ETA_MAX)
+    log_eta = np.log(np.clip(np.broadcast_to(np.asarray(eta0, dtype=np.float64), (T,)), ETA_MIN, ETA_MAX))
+    log_tgt = np.log(tgt)
     best = None
     best_err = np.inf
-    it = 0
-
-    def evaluate(eta_in: np.ndarray):
-        traj, eta_used = backward(dyn, cost, ref, eta_in)
+    prev_g = prev_le = None
+    J = -1.5 * np.eye(T)  # d(log KL_t) / d(log eta_s); KL_t ~ eta_t^-1.5 near the solution
+    lo_le, hi_le = np.log(ETA_MIN), np.log(ETA_MAX)
+    for it in range(1, max_iter + 1):
+        traj, eta_used = backward(dyn, cost, ref, np.exp(log_eta))
+        log_eta = np.log(eta_used)
         mu, sigma = forward(traj, dyn)
         kl_t = kl_divergence(traj, ref, mu[:, : dyn.nx], sigma[:, : dyn.nx, : dyn.nx])
-        return traj, eta_used, kl_t, mu, sigma
-
-    def record(traj, eta_used, kl_t, mu, sigma):
-        nonlocal best, best_err
         rel = np.abs(kl_t - tgt) / tgt
         # prefer solutions that violate no bound by more than tol, then the smallest error
         err = float(np.max(np.maximum(kl_t - tgt, 0.0) / tgt)) * 10.0 + float(np.mean(rel))
-        if err < best_err:
+        done = bool(np.all(rel < tol))
+        if err < best_err or done:
             best_err = err
-            best = KLUpdate(traj, eta_used.copy(), kl_t, tgt, it, bool(np.all(rel < tol)), mu, sigma)
-        return rel
-
-    for _ in range(bracket_iter):
-        it += 1
-        traj, eta_used, kl_t, mu, sigma = evaluate(eta)
-        eta = eta_used
-        rel = record(traj, eta_used, kl_t, mu, sigma)
-        if np.all(rel < tol):
-            best.converged = True
-            return best
-        small = kl_t < tgt
-        hi = np.where(small, eta, hi)
-        lo = np.where(small, lo, eta)
-        eta = np.where(small, np.maximum(np.sqrt(lo * hi), 0.1 * hi), np.minimum(np.sqrt(lo * hi), 10.0 * lo))
-        eta = np.clip(eta, ETA_MIN, ETA_MAX)
-    # Adam on log eta: gradient of the dual in log eta ~ (KL_t - target_t) / target_t
-    log_eta = np.log(best.eta) if best is not None else np.log(eta)
-    m1 = np.zeros(T)
-    m2 = np.zeros(T)
-    b1, b2, alpha = 0.9, 0.999, 0.1
-    for i in range(1, adam_iter + 1):
-        it += 1
-        traj, eta_used, kl_t, mu, sigma = evaluate(np.exp(log_eta))
-        log_eta = np.log(eta_used)
-        rel = record(traj, eta_used, kl_t, mu, sigma)
-        if np.all(rel < tol):
-            best.converged = True
-            return best
-        grad = (kl_t - tgt) / tgt  # KL too large -> raise eta
-        m1 = b1 * m1 + (1 - b1) * grad
-        m2 = b2 * m2 + (1 - b2) * grad * grad
-        step = alpha * (m1 / (1 - b1**i)) / (np.sqrt(m2 / (1 - b2**i)) + 1e-8)
-        log_eta = np.clip(log_eta + step, np.log(ETA_MIN), np.log(ETA_MAX))
+            best = KLUpdate(traj, eta_used.copy(), kl_t, tgt, it, done, mu, sigma)
+        if done:
+            break
+        g = np.log(np.maximum(kl_t, 1e-300)) - log_tgt  # > 0: KL too large, raise eta
+        if prev_g is not None:  # Broyden update of the Jacobian from the last pass
+            dx = log_eta - prev_le
+            dg = g - prev_g
+            nrm = float(dx @ dx)
+            if nrm > 1e-16 and np.all(np.isfinite(dg)):
+                J = J + np.outer(dg - J @ dx, dx) / nrm
+        prev_g, prev_le = g, log_eta.copy()
+        try:
+            step = -np.linalg.solve(J, g)
+        except np.linalg.LinAlgError:
+            step = np.full(T, np.nan)
+        if not np.all(np.isfinite(step)) or float(step @ g) < 0.0:  # not a direction that
+            J = -1.5 * np.eye(T)  # lowers |g| to first order: restart from the diagonal model
+            step = g / 1.5
+        big = float(np.max(np.abs(step)))
+        if big > np.log(10.0):  # at most a factor 10 on any eta per pass
+            step *= np.log(10.0) / big
+        log_eta = np.clip(log_eta + step, lo_le, hi_le)
     assert best is not None
     return best

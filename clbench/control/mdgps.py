@@ -15,15 +15,18 @@ Iteration (``MDGPS.iteration``):
 6. C-step: step-size adjustment (from iteration 1), then KL-constrained LQR with the bound
    sum_t KL(p || pi_lin) <= kl_step * step_mult * T;
 7. S-step: precision-weighted regression of the MLP onto the new controllers' mean actions
-   K_t x + k_t at the sampled states (Adam, minibatches, weight decay), observation
-   normalisation computed once at the first S-step and then frozen, policy variance
-   1 / diag(mean precision).
+   K_t x + k_t at the sampled states, with the controllers' precisions as weights (Adam,
+   minibatches, weight decay; ``GlobalPolicy.fit``); observation normalisation computed once
+   at the first S-step and then frozen; policy variance 1 / diag(mean precision).  With
+   ``sstep_history`` = k > 1 the states of the last k iterations' samples are used (GPS: the
+   current ones only, k = 1).
 
 Step-size rule ('laplace'): with Laplace cost estimates prev = pi_lin(prev) under the previous
 dynamics and cost, pred = the controller the current samples came from under the previous
-dynamics and cost, cur = pi_lin(cur) under the current ones: new_mult = (prev - pred) /
-(2 max(1e-4, (prev - pred) - (prev - cur))), clipped to [0.1, 5]; step_mult <- clip(new_mult *
-step_mult, min_step_mult, max_step_mult).
+dynamics and cost, cur = pi_lin(cur) under the current ones, each averaged over the
+conditions: new_mult = (prev - pred) / (2 max(1e-4, (prev - pred) - (prev - cur))), clipped to
+[0.1, 5]; every condition's step_mult <- clip(new_mult * step_mult, min_step_mult,
+max_step_mult).
 
 Initial controllers: ``init_lqr`` holding the initial pose, with guessed gains
 ``task.gps_init_gains(condition)`` if the task has that hook, else 1 / ``task.teacher_noise_scale``
@@ -74,6 +77,7 @@ class MDGPSConfig:
     sstep_batch: int = 25
     sstep_lr: float = 1e-3
     sstep_weight_decay: float = 0.005
+    sstep_history: int = 1  # S-step on the samples of the last k iterations (GPS: 1, the current ones)
 
 
 # -- global policy -------------------------------------------------------------------------
@@ -272,6 +276,9 @@ class ConditionState:
     prev_dyn: LinearDynamics | None = None
     prev_cost: QuadCost | None = None
     prev_pol_lin: LinGauss | None = None
+    # controllers that were sampled, with the mean cost of their samples (inf after a fault)
+    tested: list[tuple[float, LinGauss]] = field(default_factory=list)
+    history: list[Samples] = field(default_factory=list)  # recent sample sets (S-step replay)
 
 
 @dataclass
@@ -283,7 +290,7 @@ class IterationRecord:
     eta: list[float]
     kl: list[float]  # sum_t KL to the policy linearisation after the C-step
     kl_target: list[float]
-    laplace: list[dict[str, float]]
+    laplace: dict[str, Any]  # the step rule's estimates (empty at iteration 0)
     sstep_loss: float
     timings: dict[str, float] = field(default_factory=dict)
 
@@ -329,13 +336,12 @@ class MDGPS:
     def _sstep(self, trajs: list[LinGauss]) -> float:
         obs, mus, prcs = [], [], []
         for st, traj in zip(self.states, trajs):
-            s = st.samples
-            assert s is not None
-            T = traj.T
-            X = s.X[:, :T]
-            mus.append(np.einsum("tux,ntx->ntu", traj.K, X) + traj.k[None])
-            prcs.append(np.broadcast_to(traj.precision[None], (s.N, *traj.precision.shape)))
-            obs.append(policy_obs(s, self.config.policy_obs))
+            for s in st.history[-self.config.sstep_history:]:
+                T = traj.T
+                X = s.X[:, :T]
+                mus.append(np.einsum("tux,ntx->ntu", traj.K, X) + traj.k[None])
+                prcs.append(np.broadcast_to(traj.precision[None], (s.N, *traj.precision.shape)))
+                obs.append(policy_obs(s, self.config.policy_obs))
         o = np.concatenate(obs).reshape(-1, obs[0].shape[-1])
         mu = np.concatenate(mus).reshape(-1, mus[0].shape[-1])
         prc = np.concatenate(prcs).reshape(-1, *prcs[0].shape[-2:])
@@ -350,18 +356,25 @@ class MDGPS:
         pol_mu = self.policy.act(o.reshape(-1, o.shape[-1])).reshape(s.N, T, -1)
         return linearize_policy(s.X[:, :T], pol_mu, self.policy.var, st.pol_gmm, self.config)
 
-    def _step_adjust(self, st: ConditionState) -> dict[str, float]:
-        assert st.prev_dyn is not None and st.prev_pol_lin is not None and st.prev_cost is not None
-        assert st.dyn is not None and st.pol_lin is not None and st.cost is not None
-        prev = estimate_cost(st.prev_pol_lin, st.prev_dyn, st.prev_cost)
-        pred = estimate_cost(st.traj, st.prev_dyn, st.prev_cost)
-        cur = estimate_cost(st.pol_lin, st.dyn, st.cost)
-        pred_impr = prev - pred
-        act_impr = prev - cur
+    def _step_adjust(self) -> dict[str, float]:
+        """GPS's 'laplace' rule: improvements averaged over the conditions, one multiplier update
+        for all (each condition's step_mult is scaled by the same new_mult)."""
+        prev, pred, cur = [], [], []
+        for st in self.states:
+            assert st.prev_dyn is not None and st.prev_pol_lin is not None and st.prev_cost is not None
+            assert st.dyn is not None and st.pol_lin is not None and st.cost is not None
+            prev.append(estimate_cost(st.prev_pol_lin, st.prev_dyn, st.prev_cost))
+            pred.append(estimate_cost(st.traj, st.prev_dyn, st.prev_cost))
+            cur.append(estimate_cost(st.pol_lin, st.dyn, st.cost))
+        p_prev, p_pred, p_cur = float(np.mean(prev)), float(np.mean(pred)), float(np.mean(cur))
+        pred_impr = p_prev - p_pred
+        act_impr = p_prev - p_cur
         new_mult = pred_impr / (2.0 * max(1e-4, pred_impr - act_impr))
         new_mult = float(np.clip(new_mult, 0.1, 5.0))
-        st.step_mult = float(np.clip(new_mult * st.step_mult, self.config.min_step_mult, self.config.max_step_mult))
-        return {"prev": prev, "pred": pred, "cur": cur, "new_mult": new_mult}
+        for st in self.states:
+            st.step_mult = float(np.clip(new_mult * st.step_mult, self.config.min_step_mult, self.config.max_step_mult))
+        return {"prev": p_prev, "pred": p_pred, "cur": p_cur, "new_mult": new_mult,
+                "prev_per_condition": prev, "pred_per_condition": pred, "cur_per_condition": cur}
 
     # -- one iteration ---------------------------------------------------------------------------
     def iteration(self) -> IterationRecord:
@@ -378,11 +391,14 @@ class MDGPS:
         t0 = time.perf_counter()
         for st, s in zip(self.states, per_cond):
             succ.append(float(np.mean(s.outcome.success)))
+            faulted = not bool(np.all(s.ok))
             if int(np.sum(s.ok)) >= 2:  # faulted rollouts (unstable simulation) are dropped
                 s = s.subset(np.flatnonzero(s.ok))
             st.samples = s
+            st.history = (st.history + [s])[-max(cfg.sstep_history, 1):]
             st.cost, terms = sample_costs(task, st.condition, s)
             costs.append(float(np.mean(terms.sum(axis=1))))
+            st.tested = (st.tested + [(np.inf if faulted else costs[-1], st.traj)])[-3:]
         tm["cost"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         for st in self.states:
@@ -400,10 +416,9 @@ class MDGPS:
             st.pol_lin = self._policy_lin(st)
         tm["policy_lin"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        laplace = []
+        laplace = self._step_adjust() if self.itr > 0 else {}
         kls, targets, etas = [], [], []
         for st in self.states:
-            laplace.append(self._step_adjust(st) if self.itr > 0 else {})
             target = cfg.kl_step * st.step_mult * st.traj.T
             res = kl_update(st.dyn, st.cost, st.pol_lin, target, st.eta)
             st.eta = float(res.eta[0])

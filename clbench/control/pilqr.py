@@ -149,6 +149,8 @@ class PILQRCondition:
     eta: np.ndarray  # (T,) LQR multipliers
     step_mult: np.ndarray  # (T,)
     samples: Samples | None = None
+    # controllers that were sampled, with the mean cost of their samples (inf after a fault)
+    tested: list[tuple[float, LinGauss]] = field(default_factory=list)
 
 
 @dataclass
@@ -211,12 +213,14 @@ class PILQR:
         T = task.horizon
         for st, s in zip(self.states, per_cond):
             rec.sample_success.append(float(np.mean(s.outcome.success)))
+            faulted = not bool(np.all(s.ok))
             if int(np.sum(s.ok)) >= 2:
                 s = s.subset(np.flatnonzero(s.ok))
             st.samples = s
             t0 = time.perf_counter()
             quad, full = sample_costs(task, st.condition, s)
             rec.sample_cost.append(float(np.mean(full.sum(axis=1))))
+            st.tested = (st.tested + [(np.inf if faulted else rec.sample_cost[-1], st.traj)])[-3:]
             tm["cost"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             st.prior.update(s.X, s.U)

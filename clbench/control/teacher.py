@@ -55,8 +55,13 @@ controllers p(u|x) = N(K_t x + k_t, S_t), sampled as the algorithm samples (unit
 by the algorithm's ``noise_smoothing``, times chol(S_t), times ``gps_sample_noise``), through
 ``task.batch``.  The label of each visited observation is the noise-free feedback action
 clip(K_t x_t + k_t); failed trajectories are kept and flagged.  ``noise_std``,
-``noise_smoothing`` and the ``ilqr_*`` fields are not used.  Teacher success = success of those
-noisy rollouts; nominal success = the noise-free controllers.  MDGPS also reports its global
+``noise_smoothing`` and the ``ilqr_*`` fields are not used.  With ``gps_dataset_controllers
+= "best"`` the dataset comes, per condition, from the candidate with the lowest mean sample
+cost among the final controller (sampled once more, ``samples`` rollouts) and the last three
+controllers the algorithm sampled (a final C-step is never tested by the algorithm itself, and
+near contact one can be worse than its predecessor); a candidate whose samples faulted is
+never chosen.  Teacher success = success of the noisy dataset rollouts; nominal success =
+that of the noise-free controllers.  MDGPS also reports its global
 policy (the S-step's torch MLP) closed loop on the training conditions and on
 ``task.test_conditions()``.  Metadata: as for iLQR (``iterations``, ``cost_per_iteration`` =
 mean sample cost per iteration and condition, the success summaries, ``conditions`` records)
@@ -117,6 +122,12 @@ class TeacherConfig:
     gps_sstep_iterations: int | None = field(default=None, metadata={"min": 1, "help": "MDGPS Adam steps per S-step"})
     gps_sample_noise: float = field(
         default=1.0, metadata={"min": 0.0, "help": "dataset rollouts: multiplier of the controllers' noise std"}
+    )
+    gps_dataset_controllers: str = field(
+        default="final",
+        metadata={"choices": ("final", "best"),
+                  "help": "dataset from the final controllers, or per condition the lowest-sample-cost one "
+                          "of the final and the last 3 sampled controllers"},
     )
     seed: int = field(default=0, metadata={"min": 0, "help": "teacher seed (one dataset per task and config)"})
 
@@ -396,7 +407,24 @@ def generate_gps(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherD
     n, T, M = config.trajectories_per_condition, task.horizon, len(conditions)
     trajs = [st.traj for st in alg.states]
     nu = trajs[0].nu
+    chosen_age = [0] * M
+    candidate_costs: list[list[float]] = [[] for _ in range(M)]
     with single_threaded_blas():
+        if config.gps_dataset_controllers == "best":
+            # one more round of samples of the final controllers, then per condition the
+            # candidate (final, or one of the last sampled ones) with the lowest mean sample cost
+            from clbench.control.mdgps import sample_costs
+
+            check = alg.draw(alg_config.samples)
+            for ci, (st, s) in enumerate(zip(alg.states, check)):
+                ok = s.subset(np.flatnonzero(s.ok)) if int(np.sum(s.ok)) >= 1 else s
+                final_cost = np.inf if not bool(np.all(s.ok)) else float(
+                    np.mean(sample_costs(task, st.condition, ok)[1].sum(axis=1)))
+                cands = [(final_cost, st.traj)] + list(reversed(st.tested))
+                candidate_costs[ci] = [float(c) for c, _ in cands]
+                best = int(np.argmin([c for c, _ in cands]))
+                chosen_age[ci] = best
+                trajs[ci] = cands[best][1]
         eps = unit_noise(np.random.default_rng(data_ss), n * M, T, nu, alg_config.noise_smoothing)
         eps = eps * config.gps_sample_noise
         rows = [c for c in conditions for _ in range(n)]
@@ -432,6 +460,8 @@ def generate_gps(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherD
                 "noisy_scores": [float(v) for v in data.outcome.score[sl]],
                 "noisy_failures": list(data.outcome.failure[sl]),
                 "final_noise_std_mean": float(np.mean(np.sqrt(np.diagonal(trajs[ci].cov, axis1=1, axis2=2)))),
+                "dataset_controller_age": int(chosen_age[ci]),  # 0 = the final controller
+                "dataset_candidate_costs": candidate_costs[ci],
             }
         )
     phases: dict[str, float] = {}
