@@ -371,6 +371,18 @@ class DoorTask(MujocoTask):
         """Feedback gains from a contact-free linearisation (contact gains reach 1e5-1e6)."""
         return self.model_for(condition, contacts=False)
 
+    def teacher_config(self) -> Any:
+        """PILQR (the PGPL paper's door teacher), 30 iterations.
+
+        Measured at teacher seed 0: 100 % noisy success at the 4 conditions (final angles
+        -0.87 to -0.92); at the paper's 20 iterations one condition stopped at -0.78 with its
+        cost still falling.  At seed 1 two conditions stop short (-0.77, -0.73): the solution
+        depends on the seed, and the dataset's metadata records the success per condition.
+        """
+        from clbench.control.teacher import TeacherConfig
+
+        return TeacherConfig(algo="pilqr", gps_iterations=30)
+
     def teacher_noise_scale(self, condition: Condition | None = None) -> np.ndarray:
         """Noise std per motor (N m) at noise level 1: 5 x the PR2 gains, shoulder pan first."""
         return NOISE_GAIN * PR2_GAINS

@@ -326,6 +326,19 @@ class PegTask(MujocoTask):
         return self.config.torque_weight / PR2_GAINS
 
     # -- teacher hooks (clbench.control.teacher looks these up) -------------------------------
+    def teacher_config(self) -> Any:
+        """MDGPS (the PGPL paper's peg teacher), dataset from each condition's best controller.
+
+        Measured: the iLQR teacher's data (100 % noisy success at the 4 conditions) gave PGPL
+        clones that succeeded on 0 of 81 grid points; MDGPS data (95 % teacher success, seed 0)
+        gave 23.5 %.  ``gps_dataset_controllers="best"`` picks, per condition, the controller
+        with the lowest training sample cost (never the success test): the last C-step is not
+        tested by the algorithm itself and sometimes blows up through contact.
+        """
+        from clbench.control.teacher import TeacherConfig
+
+        return TeacherConfig(algo="mdgps", gps_dataset_controllers="best")
+
     def teacher_noise_scale(self, condition: Condition | None = None) -> np.ndarray:
         """Per-joint noise std for noise_std = 1: the PR2 gains (the wrist roll gets 1/31 of the
         shoulder pan), as GPS scales its exploration noise."""
