@@ -24,6 +24,8 @@ BUILTIN_MODULES = (
     "clbench.tasks.peg",
     "clbench.tasks.door",
     "clbench.tasks.sequences",
+    "clbench.tasks.metaworld",
+    "clbench.tasks.robosuite",
     "clbench.methods.finetune",
     "clbench.methods.pgpl",
     "clbench.methods.ewc",

@@ -10,4 +10,4 @@ fi
 python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 python -c "import torch, sys; sys.exit(0 if torch.__version__.startswith('2.13.0') else 1)" 2>/dev/null \
   || python -m pip install -q torch==2.13.0
-python -m pip install -q -e ".[test,ray]"
+python -m pip install -q -e ".[test,ray,metaworld,robosuite]"

@@ -7,21 +7,29 @@ the same evaluation semantics as ``MujocoBatch``:
 - a row whose action is not finite fails with ``nan_action`` and is frozen (never stepped);
 - a row whose env raises in ``step``, returns a non-finite observation or reward, or reports
   ``info["unstable_sim"]`` fails with ``unstable_sim`` and is frozen;
-- a frozen row (failed, terminated or truncated by its env) keeps returning its last
-  observation, so the caller can keep stepping all rows for the task's horizon;
+- a frozen row (failed, or terminated / truncated by its env) keeps returning its last
+  observation, so the caller can keep stepping every row for the task's horizon;
 - ``ret`` is the sum of the env rewards; success, score and extras come from the task's
   ``judge(condition, record)``, and a failed row is never a success.
 
-Envs are expensive to build (robosuite: seconds each), so tasks keep them in an ``EnvPool``:
-a batch leases envs from the pool and gives them back when it is closed or garbage-collected.
-A pooled env must be fully re-initialised by ``set_condition`` + ``reset`` (the wrappers of
-``clbench.tasks.metaworld`` / ``robosuite`` are, and their tests check it).
+Envs are leased, not owned.  A batch gets its envs from ``envs_for(conditions)`` at ``reset``
+and hands them to ``release`` as soon as every row is frozen (the episode is over), or when
+it is closed or garbage-collected.  The protocol keeps one evaluation batch per task for a
+whole run; leasing means a 10-task sequence holds the envs of one episode at a time, not of
+all ten tasks (a Meta-World env holds ~27 MB, a robosuite env ~130 MB and takes seconds to
+build).  Released envs wait in a process-wide pool (``lease`` / ``give_back``, keyed by the
+caller) whose idle envs are kept within ``POOL_BUDGET_MB`` (1536, or ``$CLBENCH_ENV_POOL_MB``),
+by the sizes the callers declare; the least recently used keys are dropped first.  A pooled env must be
+fully re-initialised by the task's ``set_condition`` + ``reset``; the Meta-World and robosuite
+tests check that a reused env reproduces a fresh one.
 """
 
 from __future__ import annotations
 
+import os
 import threading
 import weakref
+from collections import OrderedDict
 from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -30,12 +38,14 @@ import numpy as np
 
 from clbench.tasks.base import Condition, Outcome
 
+POOL_BUDGET_MB = float(os.environ.get("CLBENCH_ENV_POOL_MB", "1536"))  # idle envs kept for reuse
+
 
 @dataclass
 class EpisodeRecord:
     """What one row went through: the judge's input."""
 
-    observations: list[np.ndarray]  # t + 1 observations, the reset one first
+    observations: list[np.ndarray]  # steps + 1 observations, the reset one first
     rewards: list[float] = field(default_factory=list)
     infos: list[dict[str, Any]] = field(default_factory=list)
     terminated: bool = False
@@ -49,9 +59,6 @@ class EpisodeRecord:
         """Whether ``info[key]`` was truthy at any step (e.g. success at any point)."""
         return any(bool(info.get(key, False)) for info in self.infos)
 
-    def last_info(self, key: str, default: Any = None) -> Any:
-        return self.infos[-1].get(key, default) if self.infos else default
-
 
 Judge = Callable[[Condition, EpisodeRecord], tuple[bool, float, dict[str, float]]]
 
@@ -61,73 +68,122 @@ def default_judge(condition: Condition, record: EpisodeRecord) -> tuple[bool, fl
     return record.any_info("success"), float(np.sum(record.rewards)), {}
 
 
-class EnvPool:
-    """Envs built by ``factory`` and leased to batches; released envs are reused."""
-
-    def __init__(self, factory: Callable[[], Any]) -> None:
-        self._factory = factory
-        self._free: list[Any] = []
-        self._lock = threading.Lock()
-        self.created = 0
-
-    def acquire(self, n: int) -> list[Any]:
-        with self._lock:
-            take = [self._free.pop() for _ in range(min(n, len(self._free)))]
-        while len(take) < n:
-            take.append(self._factory())
-            self.created += 1
-        return take
-
-    def release(self, envs: Sequence[Any]) -> None:
-        with self._lock:
-            self._free.extend(envs)
+# -- the process-wide pool of idle envs -------------------------------------------------------
+_FREE: OrderedDict[Hashable, list[Any]] = OrderedDict()
+_SIZE_MB: dict[Hashable, float] = {}
+_LOCK = threading.Lock()
+created: dict[Hashable, int] = {}  # envs built per key (tests and benchmarks read it)
 
 
-_POOLS: dict[Hashable, EnvPool] = {}
-_POOLS_LOCK = threading.Lock()
+def lease(key: Hashable, n: int, factory: Callable[[], Any], size_mb: float = 0.0) -> list[Any]:
+    """``n`` envs for ``key``: idle pooled ones first, the rest built by ``factory``.
+
+    ``size_mb`` is the approximate memory one env of this key holds (for the pool's budget).
+    """
+    with _LOCK:
+        _SIZE_MB[key] = float(size_mb)
+        free = _FREE.get(key, [])
+        take = [free.pop() for _ in range(min(n, len(free)))]
+        if key in _FREE:
+            _FREE.move_to_end(key)
+    while len(take) < n:
+        take.append(factory())
+        created[key] = created.get(key, 0) + 1
+    return take
 
 
-def shared_pool(key: Hashable, factory: Callable[[], Any]) -> EnvPool:
-    """The process-wide pool for ``key`` (e.g. the env name and its construction arguments)."""
-    with _POOLS_LOCK:
-        if key not in _POOLS:
-            _POOLS[key] = EnvPool(factory)
-        return _POOLS[key]
+def give_back(key: Hashable, envs: Sequence[Any]) -> None:
+    """Return envs to the pool; beyond ``POOL_BUDGET_MB`` the least recently used are dropped."""
+    dropped: list[Any] = []
+    with _LOCK:
+        _FREE.setdefault(key, []).extend(envs)
+        _FREE.move_to_end(key)
+        total = sum(len(v) * _SIZE_MB.get(k, 0.0) for k, v in _FREE.items())
+        while total > POOL_BUDGET_MB and _FREE:
+            oldest = next(iter(_FREE))
+            if not _FREE[oldest]:
+                del _FREE[oldest]
+                continue
+            dropped.append(_FREE[oldest].pop(0))
+            total -= _SIZE_MB.get(oldest, 0.0)
+    for env in dropped:
+        close = getattr(env, "close", None)
+        if callable(close):
+            try:
+                close()
+            except Exception:  # closing a dropped env must not break the caller
+                pass
+
+
+def clear_pool() -> None:
+    with _LOCK:
+        envs = [e for v in _FREE.values() for e in v]
+        _FREE.clear()
+    for env in envs:
+        close = getattr(env, "close", None)
+        if callable(close):
+            close()
+
+
+def pooled(key: Hashable) -> int:
+    with _LOCK:
+        return len(_FREE.get(key, []))
+
+
+def _release_envs(release: Callable[[list[Any]], None], holder: list[Any]) -> None:
+    if holder:
+        envs = list(holder)
+        holder.clear()
+        release(envs)
 
 
 class GymBatch:
     """N conditions, one Gymnasium env each, stepped in lockstep (the ``BatchSim`` protocol).
 
-    ``envs[i]`` must already be set to ``conditions[i]``; ``reset`` resets them all (with no
-    seed: the condition fixes the episode).  ``release`` is called once with the envs when the
-    batch is closed or collected (a pool's ``release``).
+    ``envs_for(conditions)`` returns one env per condition, already set to it; ``reset``
+    calls it when the batch holds no envs, then resets every env (with no seed: the condition
+    fixes the episode).  With ``release=None`` the envs are kept for the batch's lifetime;
+    otherwise ``release(envs)`` gets them back once all rows are frozen, or on ``close``.
     """
 
     def __init__(
         self,
-        envs: Sequence[Any],
         conditions: Sequence[Condition],
+        envs_for: Callable[[list[Condition]], Sequence[Any]],
         judge: Judge | None = None,
         release: Callable[[list[Any]], None] | None = None,
     ) -> None:
-        if len(envs) != len(conditions):
-            raise ValueError(f"{len(envs)} envs for {len(conditions)} conditions")
-        self.envs = list(envs)
         self.conditions = list(conditions)
         self.n = len(self.conditions)
         self.judge = judge or default_judge
-        self._low = [np.asarray(e.action_space.low, dtype=np.float64) for e in self.envs]
-        self._high = [np.asarray(e.action_space.high, dtype=np.float64) for e in self.envs]
+        self._envs_for = envs_for
+        self._release = release
+        self._envs: list[Any] = []  # shared with the finalizer, which must not hold self
         self._records: list[EpisodeRecord] = []
         self._returns = np.zeros(self.n)
         self._failure = [""] * self.n
-        self._alive = np.ones(self.n, dtype=bool)
-        self._finalizer = weakref.finalize(self, release, list(self.envs)) if release is not None else None
+        self._alive = np.zeros(self.n, dtype=bool)
+        self._finalizer = (
+            weakref.finalize(self, _release_envs, release, self._envs) if release is not None else None
+        )
+
+    @classmethod
+    def of_envs(cls, envs: Sequence[Any], conditions: Sequence[Condition], judge: Judge | None = None) -> GymBatch:
+        """A batch over envs the caller owns (kept, never released)."""
+        envs = list(envs)
+        if len(envs) != len(conditions):
+            raise ValueError(f"{len(envs)} envs for {len(conditions)} conditions")
+        return cls(conditions, lambda _c: envs, judge)
+
+    @property
+    def envs(self) -> list[Any]:
+        """The envs currently leased (empty between episodes of a pooled batch)."""
+        return list(self._envs)
 
     def close(self) -> None:
-        """Give the envs back (to the pool); the batch must not be used afterwards."""
-        if self._finalizer is not None:
-            self._finalizer()
+        """Give the envs back now (they are leased again by the next ``reset``)."""
+        if self._release is not None:
+            _release_envs(self._release, self._envs)
 
     def __enter__(self) -> GymBatch:
         return self
@@ -137,13 +193,18 @@ class GymBatch:
 
     # -- the BatchSim protocol ----------------------------------------------------------------
     def reset(self) -> np.ndarray:
+        if not self._envs:
+            envs = list(self._envs_for(self.conditions))
+            if len(envs) != self.n:
+                raise ValueError(f"envs_for gave {len(envs)} envs for {self.n} conditions")
+            self._envs.extend(envs)
         self._returns[:] = 0.0
         self._failure = [""] * self.n
         self._alive[:] = True
         first = []
-        for env in self.envs:
+        for env in self._envs:
             obs, _ = env.reset()
-            first.append(np.asarray(obs, dtype=np.float64).copy())
+            first.append(np.array(obs, dtype=np.float64))
         self._records = [EpisodeRecord([o]) for o in first]
         return np.stack(first)
 
@@ -151,22 +212,27 @@ class GymBatch:
         action = np.asarray(action, dtype=np.float64)
         if action.ndim != 2 or action.shape[0] != self.n:
             raise ValueError(f"actions must have shape ({self.n}, action_dim), got {action.shape}")
+        if not self._records:
+            raise RuntimeError("step() before reset()")
         out = []
-        for i, env in enumerate(self.envs):
+        for i in range(self.n):
             rec = self._records[i]
             prev = rec.observations[-1]
             if not self._alive[i]:
                 out.append(prev)
                 continue
-            u = action[i, : self._low[i].shape[0]]
+            env = self._envs[i]
+            space = env.action_space
+            low = np.asarray(space.low, dtype=np.float64)
+            u = action[i, : low.shape[0]]
             if not np.all(np.isfinite(u)):
                 self.mark_failure(np.array([i]), "nan_action")
                 out.append(prev)
                 continue
-            u = np.clip(u, self._low[i], self._high[i])
+            u = np.clip(u, low, np.asarray(space.high, dtype=np.float64))
             try:
-                obs, reward, terminated, truncated, info = env.step(u.astype(env.action_space.dtype))
-                obs = np.asarray(obs, dtype=np.float64).copy()
+                obs, reward, terminated, truncated, info = env.step(u.astype(space.dtype))
+                obs = np.array(obs, dtype=np.float64)
                 reward = float(reward)
                 ok = bool(np.all(np.isfinite(obs)) and np.isfinite(reward) and not info.get("unstable_sim", False))
             except Exception:  # a simulator fault (MuJoCo error, solver failure) fails this row only
@@ -183,20 +249,27 @@ class GymBatch:
                 rec.terminated, rec.truncated = bool(terminated), bool(truncated)
                 self._alive[i] = False
             out.append(obs)
+        self._maybe_release()
         return np.stack(out)
+
+    def _maybe_release(self) -> None:
+        if self._release is not None and self._envs and not self._alive.any():
+            _release_envs(self._release, self._envs)
 
     def mark_failure(self, rows: np.ndarray, reason: str) -> None:
         for i in np.atleast_1d(rows):
             if not self._failure[int(i)]:
                 self._failure[int(i)] = reason
             self._alive[int(i)] = False
+        self._maybe_release()
 
     def outcome(self) -> Outcome:
         success = np.zeros(self.n, dtype=bool)
         score = np.zeros(self.n)
         extras: dict[str, list[float]] = {}
         for i, cond in enumerate(self.conditions):
-            ok, sc, ex = self.judge(cond, self._records[i])
+            record = self._records[i] if self._records else EpisodeRecord([])
+            ok, sc, ex = self.judge(cond, record)
             success[i] = bool(ok) and not self._failure[i]
             score[i] = float(sc)
             for k, v in ex.items():
@@ -214,5 +287,5 @@ class GymBatch:
         return list(self._records)
 
     def observations(self) -> list[np.ndarray]:
-        """Each row's observations so far, (steps + 1, state_dim) per row (frozen rows are shorter)."""
+        """Each row's observations so far, (steps + 1, state_dim) per row (frozen rows stop early)."""
         return [np.stack(r.observations) for r in self._records]
