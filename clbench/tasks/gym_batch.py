@@ -18,10 +18,10 @@ it is closed or garbage-collected.  The protocol keeps one evaluation batch per 
 whole run; leasing means a 10-task sequence holds the envs of one episode at a time, not of
 all ten tasks (a Meta-World env holds ~27 MB, a robosuite env ~130 MB and takes seconds to
 build).  Released envs wait in a process-wide pool (``lease`` / ``give_back``, keyed by the
-caller) whose idle envs are kept within ``POOL_BUDGET_MB`` (1536, or ``$CLBENCH_ENV_POOL_MB``),
-by the sizes the callers declare; the least recently used keys are dropped first.  A pooled env must be
-fully re-initialised by the task's ``set_condition`` + ``reset``; the Meta-World and robosuite
-tests check that a reused env reproduces a fresh one.
+caller) whose idle envs are kept within ``POOL_BUDGET_MB`` (1536, or ``$CLBENCH_ENV_POOL_MB``)
+by the sizes the callers declare; the least recently used keys are dropped first.  A pooled
+env must be fully re-initialised by the task's ``set_condition`` + ``reset``; the Meta-World
+and robosuite tests check that a reused env reproduces a fresh one.
 """
 
 from __future__ import annotations
@@ -38,7 +38,16 @@ import numpy as np
 
 from clbench.tasks.base import Condition, Outcome
 
-POOL_BUDGET_MB = float(os.environ.get("CLBENCH_ENV_POOL_MB", "1536"))  # idle envs kept for reuse
+
+
+def _budget_mb(default: float = 1536.0) -> float:
+    try:
+        return max(0.0, float(os.environ.get("CLBENCH_ENV_POOL_MB", default)))
+    except ValueError:
+        return default
+
+
+POOL_BUDGET_MB = _budget_mb()  # memory of idle envs kept for reuse
 
 
 @dataclass

@@ -18,17 +18,21 @@ Success.  ``info["success"]`` is Meta-World's per-step success flag, unchanged;
 ``info["success_any"]`` is whether it has been set at any step of the episode so far.  The
 episode's success (the evaluation, the teacher flags) is **success at any step**, Continual
 World's definition.  Success at the last step is a poor measure here: the scripted experts keep
-acting after success and often undo it (measured on 20 held-out variations at 200 steps:
+acting after success and often undo it (measured on 20 variations at 200 steps:
 push-wall, push 1.0 both ways, but handle-press-side 1.0 at any step vs 0.0 at the end,
 door-open 0.9 vs 0.0, faucet-close 1.0 vs 0.25); it is reported as the extra ``success_at_end``.
 
 Horizon.  Default 200 control steps (Continual World's), configurable up to Meta-World's 500
-(``--set task.horizon=500``).  Expert success at any step over 20 held-out variations, at
-100 / 200 / 500 steps: hammer 1.0/1.0/1.0, push-wall 1.0/1.0/1.0, faucet-close 1.0/1.0/1.0,
+(``--set task.horizon=500``).  Expert success at any step over 20 variations (Meta-World's
+sampler, seeds 1000-1019), at 100 / 200 / 500 steps: hammer 1.0/1.0/1.0, push-wall 1.0/1.0/1.0, faucet-close 1.0/1.0/1.0,
 push-back 0.65/0.70/0.95, stick-pull 0.20/1.0/1.0, handle-press-side 1.0/1.0/1.0,
 push 1.0/1.0/1.0, shelf-place 0.80/0.90/1.0, window-close 1.0/1.0/1.0,
 peg-unplug-side 0.45/1.0/1.0, peg-insert-side 0.55/0.85/0.85, door-open 0.90/0.90/0.90.
 200 keeps every expert but push-back (0.70) at >= 0.85 for 40 % of the simulation cost of 500.
+On the tasks' own test sets at 200 steps (``expert_test_success`` in the teacher metadata):
+1.0 for hammer, push-wall, faucet-close, handle-press-side, push, window-close and
+peg-insert-side; shelf-place 0.95, peg-unplug-side 0.90, door-open 0.90, stick-pull 0.85,
+push-back 0.65.
 
 Variations.  ``reset(seed=)`` does not fix a Meta-World variation, so conditions do:
 condition = one *variation seed* v.  Its ``rand_vec`` (object and goal positions, in the env's

@@ -33,10 +33,10 @@ restored afterwards, so nothing else sees it.  Condition = variation seed v; par
 Door ``door_x, door_y, door_yaw``).  Training variations 0..3, validation 10000.. (4), test
 20000.. (10): disjoint, deterministic; a reused env reproduces a fresh one exactly (tested).
 
-Horizon.  Lift 100, Door 250 control steps by default (``--set task.horizon=``).  Measured
-with the scripted teachers below on 20 variations: Lift succeeds after 29-44 steps, Door
-after 94-202; the horizons leave room for slower learned policies without letting an
-evaluation cost more than it has to (robosuite steps at ~100-190 per second here).
+Horizon.  Lift 100, Door 150 control steps (5 s, 7.5 s) by default (``--set task.horizon=``).
+The scripted teachers below succeed after at most 46 (Lift) and 109 (Door) steps on 30
+variations; the horizons leave room for slower learned policies without letting an evaluation
+cost more than it has to (robosuite steps at ~100-190 per second here).
 
 Cost.  A robosuite env takes 1.5-5 s to build and holds ~130 MB, so batches lease envs from
 ``gym_batch``'s pool only for an episode, and the pool keeps idle envs within its memory budget
@@ -55,8 +55,12 @@ orientation actions the axis-angle error to a target orientation / 0.5, both in 
   the direction that increases the hinge angle), the gripper yaw following the door.
 Each phase has a step budget, so a stuck phase moves on instead of stalling.  Noise and
 dataset layout are as for Meta-World: per training condition ``trajectories_per_condition``
-rollouts with clip(label + noise_std N(0, I)) applied and the noise-free label stored;
-noise_std defaults to 0.05 here (see the measurements below).
+rollouts with clip(label + noise_std N(0, I)) applied (noise_std 0.1) and the noise-free
+label stored.  Measured through ``run_teacher`` on 30 variations (the 4 training, the 10 test
+and 16 others): Lift 30/30 at noise 0, 0.05 and 0.1 (success after 29-46 steps); Door 30/30 at
+noise 0 and 0.05, 29/30 at 0.1 (success after 92-109 steps).  A fixed 90 degree yaw instead of
+the door-aligned one, or closing the gripper on the swung-away handle site, failed a training
+variation even without noise.
 """
 
 from __future__ import annotations
@@ -79,13 +83,13 @@ from clbench.registry import register_sequence, register_task
 from clbench.tasks.base import Condition, Task, TaskConfig
 from clbench.tasks.gym_batch import EpisodeRecord, GymBatch, give_back, lease
 
-TEACHER_VERSION = 2  # bump when the scripted teachers change what they produce (2: door yaw)
+TEACHER_VERSION = 2  # bump when the scripted teachers change what they produce (2: door-aligned yaw)
 GYM_ID = "clbench/Robosuite-v0"
 
 ENVS = {"lift": "Lift", "door": "Door"}
 OBS_DIMS = {"Lift": 53, "Door": 57}
 ACTION_DIM = 7
-DEFAULT_HORIZON = {"Lift": 100, "Door": 250}
+DEFAULT_HORIZON = {"Lift": 100, "Door": 150}
 POSE_KEYS = {"Lift": ("cube_x", "cube_y", "cube_yaw"), "Door": ("door_x", "door_y", "door_yaw")}
 TRAIN_BASE, VALIDATION_BASE, TEST_BASE = 0, 10_000, 20_000
 ENV_MB = 130.0  # measured resident memory of one env (for gym_batch's pool budget)
@@ -250,7 +254,7 @@ class RobosuiteEnv(gym.Env):
 # -- configuration ---------------------------------------------------------------------------
 @dataclass(frozen=True)
 class RobosuiteConfig(TaskConfig):
-    horizon: int = field(default=0, metadata={"min": 0, "max": 2000, "help": "control steps per episode (0 = the task's default: Lift 100, Door 250)"})
+    horizon: int = field(default=0, metadata={"min": 0, "max": 2000, "help": "control steps per episode (0 = the task's default: Lift 100, Door 150)"})
     n_train: int = field(default=4, metadata={"min": 1, "max": 100, "help": "training variations (teacher data)"})
     n_test: int = field(default=10, metadata={"min": 1, "max": 500, "help": "held-out test variations"})
     n_validation: int = field(default=4, metadata={"min": 0, "max": 500, "help": "validation variations"})
@@ -267,7 +271,7 @@ class RobosuiteTeacherConfig:
     """Our scripted OSC_POSE waypoint teacher with Gaussian action noise (labels noise-free)."""
 
     trajectories_per_condition: int = field(default=10, metadata={"min": 1, "help": "rollouts per training variation"})
-    noise_std: float = field(default=0.05, metadata={"min": 0.0, "max": 2.0, "help": "std of the noise on the applied action"})
+    noise_std: float = field(default=0.1, metadata={"min": 0.0, "max": 2.0, "help": "std of the noise on the applied action"})
     evaluate_test: bool = field(default=True, metadata={"help": "also measure the noise-free teacher on the test set"})
     seed: int = field(default=0, metadata={"min": 0, "help": "noise seed"})
 
@@ -383,10 +387,10 @@ class DoorScript(_Script):
             if np.linalg.norm(handle - pos) < 0.008 or self.t_phase > 40:
                 self.next_phase()
             return self.toward(raw, handle, R_grasp, -1.0)
-        if self.phase == 2:
+        if self.phase == 2:  # close where we are (the pressed lever has swung away from the site)
             if self.t_phase > 8:
                 self.next_phase()
-            return self.toward(raw, handle, R_grasp, 1.0)
+            return self.toward(raw, pos, R_grasp, 1.0)
         if self.phase == 3:
             if abs(latch) > 0.5 or self.t_phase > 40:
                 self.next_phase()
