@@ -43,6 +43,23 @@ class Outcome:
     failure: list[str]
     extras: dict[str, np.ndarray] = field(default_factory=dict)
 
+    @classmethod
+    def from_judgements(
+        cls, judgements: list[tuple[bool, float, dict[str, float]]], failure: list[str], returns: np.ndarray
+    ) -> Outcome:
+        """Per-row ``judge`` results -> an Outcome; a row with a failure is never a success."""
+        extras: dict[str, list[float]] = {}
+        for _, _, ex in judgements:
+            for k, v in ex.items():
+                extras.setdefault(k, []).append(float(v))
+        return cls(
+            success=np.array([bool(ok) and not f for (ok, _, _), f in zip(judgements, failure)], dtype=bool),
+            score=np.array([float(sc) for _, sc, _ in judgements]),
+            ret=np.asarray(returns, dtype=float).copy(),
+            failure=list(failure),
+            extras={k: np.asarray(v) for k, v in extras.items()},
+        )
+
 
 class BatchSim(Protocol):
     """N conditions of one task stepped together, with faults detected per row."""

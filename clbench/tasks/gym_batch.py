@@ -273,23 +273,11 @@ class GymBatch:
         self._maybe_release()
 
     def outcome(self) -> Outcome:
-        success = np.zeros(self.n, dtype=bool)
-        score = np.zeros(self.n)
-        extras: dict[str, list[float]] = {}
-        for i, cond in enumerate(self.conditions):
-            record = self._records[i] if self._records else EpisodeRecord([])
-            ok, sc, ex = self.judge(cond, record)
-            success[i] = bool(ok) and not self._failure[i]
-            score[i] = float(sc)
-            for k, v in ex.items():
-                extras.setdefault(k, []).append(float(v))
-        return Outcome(
-            success=success,
-            score=score,
-            ret=self._returns.copy(),
-            failure=list(self._failure),
-            extras={k: np.asarray(v) for k, v in extras.items()},
-        )
+        judged = [
+            self.judge(cond, self._records[i] if self._records else EpisodeRecord([]))
+            for i, cond in enumerate(self.conditions)
+        ]
+        return Outcome.from_judgements(judged, self._failure, self._returns)
 
     # -- extras ---------------------------------------------------------------------------
     def records(self) -> list[EpisodeRecord]:

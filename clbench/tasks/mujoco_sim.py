@@ -296,22 +296,8 @@ class MujocoBatch:
 
     def outcome(self) -> Outcome:
         obs = self.observations()
-        success = np.zeros(self.n, dtype=bool)
-        score = np.zeros(self.n)
-        extras: dict[str, list[float]] = {}
-        for i, cond in enumerate(self.conditions):
-            ok, sc, ex = self.task.judge(cond, obs[i])
-            success[i] = ok and not self._failure[i]
-            score[i] = sc
-            for k, v in ex.items():
-                extras.setdefault(k, []).append(float(v))
-        return Outcome(
-            success=success,
-            score=score,
-            ret=self._returns.copy(),
-            failure=list(self._failure),
-            extras={k: np.asarray(v) for k, v in extras.items()},
-        )
+        judged = [self.task.judge(cond, obs[i]) for i, cond in enumerate(self.conditions)]
+        return Outcome.from_judgements(judged, self._failure, self._returns)
 
     def observations(self) -> np.ndarray:
         """All observations so far, shape (n, t+1, state_dim)."""
