@@ -343,6 +343,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
             log=log,
             progress=reporter.progress,
             evaluate=evaluate_now,
+            tasks=tuple(run.tasks),
         )
         t0 = time.perf_counter()
         method.learn(ctx)

@@ -53,6 +53,9 @@ class LearnContext:
     progress: Callable[[int, int], None]  # (done, total) for the progress bar
     # (task index in the sequence, head/task id) -> success now; for learning curves only
     evaluate: Callable[[int, int], float] = lambda task_index, head: float("nan")
+    # every task of the sequence, configured as in this run: for batch reference methods
+    # (``upper_bound``) that learn all tasks' conditions at once; continual methods must not look
+    tasks: tuple[Task, ...] = ()
 
     def pad_states(self, states: np.ndarray) -> np.ndarray:
         """Zero-pad states at the end to the sequence's largest state dim."""
