@@ -31,6 +31,7 @@ BUILTIN_MODULES = (
     "clbench.methods.ewc",
     "clbench.methods.imm",
     "clbench.methods.ddpg",
+    "clbench.methods.smt_gps", "clbench.methods.mdgps_batch",
 )
 
 

@@ -9,7 +9,8 @@ Iteration (``MDGPS.iteration``):
    through ``task.batch``, the evaluation's stepping);
 2. cost: the task's ``cost_expansion`` around every sample, as absolute quadratics, averaged;
 3. dynamics: GMM prior update and per-step linear-Gaussian fit (``clbench.control.dynamics``);
-4. on iteration 0 only, an S-step on the initial controllers;
+4. on iteration 0 only, an S-step on the initial controllers (not when the MDGPS instance
+   continues a given policy, as SMT-GPS does from one condition to the next);
 5. policy linearisation: a GMM prior over [x, pi(o)] of the current samples ('replace' mode)
    and per-step ``gauss_fit_joint_prior`` of pi(o) on x, plus the policy's variance;
 6. C-step: step-size adjustment (from iteration 1), then KL-constrained LQR with the bound
@@ -35,6 +36,7 @@ if it has that, else 1.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from dataclasses import dataclass, field
@@ -81,6 +83,24 @@ class MDGPSConfig:
 
 
 # -- global policy -------------------------------------------------------------------------
+@dataclass
+class Anchor:
+    """One EWC term 0.5 weight sum_i F_i (theta_i - theta*_i)^2 (SMT-GPS eq. 6): the parameters
+    theta* after an earlier condition and their diagonal Fisher F, in ``GlobalPolicy.params()``
+    order."""
+
+    weight: float
+    theta: list[np.ndarray]
+    fisher: list[np.ndarray]
+
+    def value(self, params: list[np.ndarray]) -> float:
+        return 0.5 * self.weight * sum(float(np.sum(f * (p - a) ** 2)) for p, a, f in zip(params, self.theta, self.fisher))
+
+    def add_grad(self, params: list[np.ndarray], grads: list[np.ndarray]) -> None:
+        for p, a, f, g in zip(params, self.theta, self.fisher, grads):
+            g += self.weight * f * (p - a)
+
+
 class GlobalPolicy:
     """pi(u | o) = N(mlp((o - mean) / std), diag(var)); normalisation frozen at the first fit."""
 
@@ -91,6 +111,16 @@ class GlobalPolicy:
         self.scale: np.ndarray | None = None
         self.bias: np.ndarray | None = None
         self.var = np.ones(act_dim)
+
+    def copy(self) -> GlobalPolicy:
+        """An independent copy (same weights, normalisation and variance)."""
+        new = GlobalPolicy.__new__(GlobalPolicy)
+        new.net = copy.deepcopy(self.net)
+        new.obs_dim, new.act_dim = self.obs_dim, self.act_dim
+        new.scale = None if self.scale is None else self.scale.copy()
+        new.bias = None if self.bias is None else self.bias.copy()
+        new.var = self.var.copy()
+        return new
 
     def normalise(self, obs: np.ndarray) -> np.ndarray:
         assert self.scale is not None and self.bias is not None
@@ -103,6 +133,11 @@ class GlobalPolicy:
         with torch.no_grad():
             return self.net(torch.from_numpy(self.normalise(np.asarray(obs, dtype=np.float64)))).numpy()
 
+    def params(self) -> list[np.ndarray]:
+        """Numpy views of the network's storage: the layers' weights (out, in), then their biases."""
+        linears = [m for m in self.net if isinstance(m, torch.nn.Linear)]
+        return [lin.weight.detach().numpy() for lin in linears] + [lin.bias.detach().numpy() for lin in linears]
+
     def fit(
         self,
         obs: np.ndarray,
@@ -110,11 +145,13 @@ class GlobalPolicy:
         tgt_prc: np.ndarray,
         config: MDGPSConfig,
         rng: np.random.Generator,
+        penalty: list[Anchor] | None = None,
     ) -> dict[str, float]:
         """Precision-weighted regression: obs (M, d), targets (M, nu), precisions (M, nu, nu).
 
         Loss per minibatch: mean_b 0.5 (mu_b - pi(o_b))^T P_b (mu_b - pi(o_b)) + 0.5 wd |theta|^2
-        (all weights and biases).  Adam (beta 0.9 / 0.999, eps 1e-8) exactly as
+        (all weights and biases), plus for each ``Anchor`` (SMT-GPS's EWC terms of earlier
+        conditions) 0.5 weight sum_i F_i (theta_i - theta*_i)^2.  Adam (beta 0.9 / 0.999, eps 1e-8) exactly as
         ``torch.optim.Adam`` with L2 in the gradient, but stepped by numpy on the network's own
         parameter storage (``Tensor.numpy()`` views): the torch autograd per-step overhead is
         several times the arithmetic of this small network.  Minibatches walk through a
@@ -127,17 +164,16 @@ class GlobalPolicy:
         o = np.ascontiguousarray(self.normalise(obs))
         mu = np.ascontiguousarray(tgt_mu, dtype=np.float64)
         prc = np.ascontiguousarray(tgt_prc, dtype=np.float64)
-        linears = [m for m in self.net if isinstance(m, torch.nn.Linear)]
-        Ws = [lin.weight.detach().numpy() for lin in linears]  # (out, in) views of the storage
-        bs_ = [lin.bias.detach().numpy() for lin in linears]
-        params = Ws + bs_
+        params = self.params()
+        n_layers = len(params) // 2
+        Ws, bs_ = params[:n_layers], params[n_layers:]  # views of the storage
+        penalty = [a for a in (penalty or []) if a.weight > 0]
         m1 = [np.zeros_like(p) for p in params]
         m2 = [np.zeros_like(p) for p in params]
         lr, wd, b1, b2, eps = config.sstep_lr, config.sstep_weight_decay, 0.9, 0.999, 1e-8
         bs = min(config.sstep_batch, M)
         per_epoch = max(M // bs, 1)
         order = rng.permutation(M)
-        n_layers = len(Ws)
         losses = []
         for i in range(config.sstep_iterations):
             j = i % per_epoch
@@ -155,7 +191,8 @@ class GlobalPolicy:
             Pd = np.matmul(prc[idx], d[:, :, None])[:, :, 0]
             if i >= config.sstep_iterations - per_epoch:
                 l2 = sum(float(np.sum(p * p)) for p in params)
-                losses.append(0.5 * float(np.sum(d * Pd)) / len(idx) + 0.5 * wd * l2)
+                ewc = sum(a.value(params) for a in penalty)
+                losses.append(0.5 * float(np.sum(d * Pd)) / len(idx) + 0.5 * wd * l2 + ewc)
             g = Pd / len(idx)
             grads_w: list[np.ndarray] = [None] * n_layers  # type: ignore[list-item]
             grads_b: list[np.ndarray] = [None] * n_layers  # type: ignore[list-item]
@@ -168,7 +205,10 @@ class GlobalPolicy:
             t = i + 1
             c1 = lr / (1.0 - b1**t)
             c2 = 1.0 / (1.0 - b2**t)
-            for p, gr, a1, a2 in zip(params, grads_w + grads_b, m1, m2):
+            grads = grads_w + grads_b
+            for a in penalty:
+                a.add_grad(params, grads)
+            for p, gr, a1, a2 in zip(params, grads, m1, m2):
                 if wd > 0:
                     gr += wd * p
                 a1 *= b1
@@ -179,6 +219,38 @@ class GlobalPolicy:
         A = np.mean(prc, axis=0)
         self.var = 1.0 / np.diag(A)
         return {"final_loss": float(np.mean(losses)) if losses else float("nan")}
+
+    def fisher(self, obs: np.ndarray, prc: np.ndarray, chunk: int = 500) -> list[np.ndarray]:
+        """Diagonal Fisher of pi(u | o) = N(f(o), P^-1) per parameter, E_o diag(J^T P J), in
+        ``params()`` order.  For this Gaussian it is also the Gauss-Newton Hessian of the
+        precision-weighted S-step loss, so an EWC term 0.5 (theta - theta*)^T F (theta - theta*)
+        is that loss's quadratic model on the earlier condition's data.  With P = L L^T,
+        J^T P J = sum_c (L_c^T J)^2: one per-sample backward pass per action dimension c."""
+        params = self.params()
+        n_layers = len(params) // 2
+        Ws, bs_ = params[:n_layers], params[n_layers:]
+        out = [np.zeros_like(p) for p in params]
+        L = np.linalg.cholesky(np.asarray(prc, dtype=np.float64))  # (M, nu, nu)
+        o_all = self.normalise(np.asarray(obs, dtype=np.float64))
+        for start in range(0, o_all.shape[0], chunk):
+            hs = [o_all[start:start + chunk]]
+            for li in range(n_layers):
+                h = hs[-1] @ Ws[li].T + bs_[li]
+                hs.append(np.maximum(h, 0.0) if li < n_layers - 1 else h)
+            for c in range(self.act_dim):
+                g = L[start:start + chunk, :, c]  # d(L_c^T f)/d f per sample
+                for li in range(n_layers - 1, -1, -1):
+                    out[li] += np.einsum("bo,bi->oi", g * g, hs[li] * hs[li])
+                    out[n_layers + li] += np.sum(g * g, axis=0)
+                    if li > 0:
+                        g = (g @ Ws[li]) * (hs[li] > 0.0)
+        return [f / o_all.shape[0] for f in out]
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.net.load_state_dict(state["net"])
+        self.scale = None if state["scale"] is None else np.asarray(state["scale"], dtype=np.float64)
+        self.bias = None if state["bias"] is None else np.asarray(state["bias"], dtype=np.float64)
+        self.var = np.asarray(state["var"], dtype=np.float64)
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -299,7 +371,10 @@ class MDGPS:
     """MDGPS state: local controllers per training condition and the global policy."""
 
     def __init__(self, task: MujocoTask, config: MDGPSConfig, seed: int = 0,
-                 conditions: list[Condition] | None = None) -> None:
+                 conditions: list[Condition] | None = None, policy: GlobalPolicy | None = None,
+                 penalty: list[Anchor] | None = None) -> None:
+        """``policy``: a global policy to continue from (SMT-GPS warm-starts each condition from
+        the previous one's) instead of a fresh one; ``penalty``: EWC terms added to every S-step."""
         self.task = task
         self.config = config
         self.conditions = list(conditions) if conditions is not None else task.train_conditions()
@@ -318,8 +393,12 @@ class MDGPS:
             pol_gmm = GMM(seed=np.random.default_rng(gmm_seeds[2 * i + 1]))
             self.states.append(ConditionState(cond, traj, prior, pol_gmm))
         obs_dim = task.state_dim if config.policy_obs == "obs" else self.states[0].traj.nx
-        self.policy = GlobalPolicy(obs_dim, self.states[0].traj.nu, tuple(config.policy_hidden),
-                                   int(policy_ss.generate_state(1)[0] % (2**31)))
+        if policy is None:
+            policy = GlobalPolicy(obs_dim, self.states[0].traj.nu, tuple(config.policy_hidden),
+                                  int(policy_ss.generate_state(1)[0] % (2**31)))
+        self.initial_sstep = policy is None  # a continued policy is not refit to the initial controllers
+        self.policy = policy
+        self.penalty = list(penalty or [])
         self.itr = 0
         self.history: list[IterationRecord] = []
 
@@ -333,20 +412,56 @@ class MDGPS:
         alls = sample(self.task, rows, pols, eps)
         return [alls.subset(np.arange(i * n, (i + 1) * n)) for i in range(len(self.states))]
 
-    def _sstep(self, trajs: list[LinGauss]) -> float:
+    def _targets(self, pairs: list[tuple[LinGauss, Samples]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """S-step data of (controller, samples) pairs: policy inputs (M, d), the controllers'
+        mean actions K_t x + k_t at the sampled states (M, nu) and their precisions (M, nu, nu)."""
         obs, mus, prcs = [], [], []
-        for st, traj in zip(self.states, trajs):
-            for s in st.history[-self.config.sstep_history:]:
-                T = traj.T
-                X = s.X[:, :T]
-                mus.append(np.einsum("tux,ntx->ntu", traj.K, X) + traj.k[None])
-                prcs.append(np.broadcast_to(traj.precision[None], (s.N, *traj.precision.shape)))
-                obs.append(policy_obs(s, self.config.policy_obs))
+        for traj, s in pairs:
+            X = s.X[:, :traj.T]
+            mus.append(np.einsum("tux,ntx->ntu", traj.K, X) + traj.k[None])
+            prcs.append(np.broadcast_to(traj.precision[None], (s.N, *traj.precision.shape)))
+            obs.append(policy_obs(s, self.config.policy_obs))
         o = np.concatenate(obs).reshape(-1, obs[0].shape[-1])
         mu = np.concatenate(mus).reshape(-1, mus[0].shape[-1])
         prc = np.concatenate(prcs).reshape(-1, *prcs[0].shape[-2:])
-        info = self.policy.fit(o, mu, prc, self.config, self.sstep_rng)
+        return o, mu, prc
+
+    def _sstep(self, trajs: list[LinGauss]) -> float:
+        pairs = [(traj, s) for st, traj in zip(self.states, trajs) for s in st.history[-self.config.sstep_history:]]
+        o, mu, prc = self._targets(pairs)
+        info = self.policy.fit(o, mu, prc, self.config, self.sstep_rng, self.penalty)
         return info["final_loss"]
+
+    # -- "successful samples" (SMT-GPS Algorithm 2, lines 9-11) ---------------------------------
+    def successful_samples(self, index: int, n: int) -> tuple[LinGauss, Samples, int]:
+        """n noisy rollouts of each candidate controller of condition ``index`` (the current one
+        and the last ones the algorithm sampled: a C-step is untested, and near contact it can
+        be worse than its predecessor); the candidate with the most successes (ties: lowest mean
+        cost), its successful rollouts and their number.  If no rollout of any candidate
+        succeeded, all rollouts of the lowest-cost candidate are returned (count 0)."""
+        st = self.states[index]
+        T, nu = self.task.horizon, st.traj.nu
+        best: tuple[int, float, LinGauss, Samples] | None = None
+        for traj in [st.traj] + [t for _, t in reversed(st.tested)]:
+            eps = unit_noise(self.noise_rng, n, T, nu, self.config.noise_smoothing)
+            s = sample(self.task, [st.condition] * n, traj, eps)
+            ok = s.subset(np.flatnonzero(s.ok)) if int(np.sum(s.ok)) >= 1 else s
+            wins = int(np.sum(ok.outcome.success & ok.ok))
+            cost = float(np.mean(sample_costs(self.task, st.condition, ok)[1].sum(axis=1))) if np.all(s.ok) else np.inf
+            if best is None or (wins, -cost) > (best[0], -best[1]):
+                best = (wins, cost, traj, ok)
+        assert best is not None
+        wins, _, traj, s = best
+        keep = s.subset(np.flatnonzero(s.outcome.success)) if wins > 0 else s
+        return traj, keep, wins
+
+    def fit_successful(self, n: int) -> dict[str, Any]:
+        """One more S-step (with ``self.penalty``) on the successful samples of every condition
+        (``successful_samples``); returns the data it used (for the Fisher) and counts."""
+        picked = [self.successful_samples(i, n) for i in range(len(self.states))]
+        o, mu, prc = self._targets([(traj, s) for traj, s, _ in picked])
+        info = self.policy.fit(o, mu, prc, self.config, self.sstep_rng, self.penalty)
+        return {"loss": info["final_loss"], "successful": [w for _, _, w in picked], "obs": o, "prc": prc}
 
     def _policy_lin(self, st: ConditionState) -> LinGauss:
         s = st.samples
@@ -408,7 +523,7 @@ class MDGPS:
         tm["dynamics"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         loss0 = float("nan")
-        if self.itr == 0:
+        if self.itr == 0 and self.initial_sstep:
             loss0 = self._sstep([st.traj for st in self.states])
         tm["sstep0"] = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -420,9 +535,15 @@ class MDGPS:
         kls, targets, etas = [], [], []
         for st in self.states:
             target = cfg.kl_step * st.step_mult * st.traj.T
-            res = kl_update(st.dyn, st.cost, st.pol_lin, target, st.eta)
-            st.eta = float(res.eta[0])
             st.prev_dyn, st.prev_cost, st.prev_pol_lin = st.dyn, st.cost, st.pol_lin
+            try:
+                res = kl_update(st.dyn, st.cost, st.pol_lin, target, st.eta)
+            except RuntimeError:  # no positive-definite Q_uu for any eta (e.g. after a fault):
+                kls.append(float("nan"))  # keep the controller, sample it again
+                targets.append(float(target))
+                etas.append(st.eta)
+                continue
+            st.eta = float(res.eta[0])
             st.traj = res.traj
             kls.append(float(np.sum(res.kl)))
             targets.append(float(target))

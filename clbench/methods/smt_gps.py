@@ -1,0 +1,200 @@
+"""SMT-GPS (Xiong et al., IEEE T-SMC 2019): guided policy search for conditions that arrive one
+at a time, with EWC on the global policy (the paper's Algorithm 2 and equation 6).
+
+For every training condition of every task, in turn:
+1. local linear-Gaussian controllers optimised with fitted dynamics until they succeed there:
+   MDGPS iterations (``clbench.control.mdgps``) on that one condition, stopped as soon as
+   ``success_rate`` of an iteration's noisy samples succeed (after ``min_iterations``), at most
+   ``max_iterations``.  The C-step is against the linearised *global* policy, which continues
+   from the previous condition's (warm start), and each iteration's S-step already uses the
+   loss of step 2, so the policy tracks the new condition without dropping the old ones;
+2. "successful samples": ``success_samples`` noisy rollouts of the controller that succeeded
+   (``MDGPS.successful_samples``); only the successful ones are kept, and the global policy
+   (26-100-100-7 on peg: the task's observation in, torques out) is fit to them by
+   precision-weighted regression plus sum_i 0.5 lambda_i (theta - theta*_i)^T F_i (theta -
+   theta*_i) over all earlier conditions i (equation 6);
+3. the condition's Fisher F of the Gaussian policy N(pi(o), P^-1) at the new parameters
+   theta*, diag E[J^T P J] over the successful samples with the controllers' precisions P, is
+   stored with theta* and lambda = ``ewc_weight`` (the value for the task being learned, so
+   ``ewc_weight@peg@1=...`` gives conditions their own weights).  Nothing else of the
+   condition is kept: its samples, controllers and dynamics are dropped.
+
+``ewc_weight=0`` is the paper's "policy1" ablation: the same, with no penalty.  Default 1:
+with the Fisher equal to the Gauss-Newton Hessian of the precision-weighted loss, lambda = 1
+makes each earlier condition's term the quadratic model of its own S-step loss, weighted as
+much as the current condition's loss — the batch MDGPS objective, up to the diagonal
+approximation (the paper gives no value; its analysis assumes 0 < lambda_i < 1).
+
+The method needs the task's simulator and cost (``needs = {"cost"}``): tasks without a cost
+expansion (Meta-World, robosuite) are refused by the protocol with a one-line error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from clbench.control.gmm import single_threaded_blas
+from clbench.control.lingauss import LinGauss
+from clbench.control.mdgps import MDGPS, Anchor, GlobalPolicy, MDGPSConfig
+from clbench.errors import ClbenchError
+from clbench.methods.base import LearnContext, Method, MethodConfig, SequenceSpec, pad_to
+from clbench.registry import register_method
+
+
+@dataclass(frozen=True)
+class GPSMethodConfig(MethodConfig):
+    """What ``smt_gps`` and ``mdgps`` share: the MDGPS settings they pass on."""
+
+    samples: int = field(default=5, metadata={"min": 2, "help": "rollouts per condition and iteration (paper: 5 peg, 10 pendulum)"})
+    success_samples: int = field(default=20, metadata={"min": 1, "help": "rollouts of the final controllers; their successful ones train the final S-step"})
+    kl_step: float = field(default=1.0, metadata={"gt": 0.0, "help": "MDGPS KL step (per time step)"})
+    init_var: float = field(default=1.0, metadata={"gt": 0.0, "help": "variance of the initial controllers"})
+    policy_hidden: tuple[int, ...] = field(default=(100, 100), metadata={"help": "global policy hidden sizes (paper: 100-100)"})
+    sstep_iterations: int = field(default=4000, metadata={"min": 1, "help": "Adam steps per S-step"})
+    sstep_weight_decay: float = field(default=0.005, metadata={"min": 0.0, "help": "S-step L2 weight decay (GPS default)"})
+    sstep_history: int = field(default=1, metadata={"min": 1, "help": "S-steps use the samples of the last k iterations"})
+    local_init: str = field(default="lqr", metadata={"choices": ("lqr", "ilqr"), "help": "initial local controllers: GPS init_lqr holding the pose, or iLQR on the simulator (pendulum default)"})
+
+    def mdgps_config(self, iterations: int) -> MDGPSConfig:
+        return dataclasses.replace(
+            MDGPSConfig(), iterations=iterations, samples=self.samples, kl_step=self.kl_step, init_var=self.init_var,
+            policy_hidden=tuple(self.policy_hidden), sstep_iterations=self.sstep_iterations,
+            sstep_weight_decay=self.sstep_weight_decay, sstep_history=self.sstep_history,
+        )
+
+
+def ilqr_controller(task: Any, condition: Any, init_var: float, seed: int) -> LinGauss:
+    """A local controller from the teacher's iLQR solve on the task's own simulator and cost
+    derivatives: u = u_t + K_t (x - x_t) + N(0, init_var I).  GPS's init_lqr only holds the
+    start pose, and from there the KL-bounded MDGPS steps never find the pendulum's pumping
+    swing-up (measured: 0 of 10 samples after 12 iterations from the hanging start), which the
+    paper's "iLQR ... to optimize local policies" does."""
+    from clbench.control.teacher import TeacherConfig, solve_condition
+
+    sol = solve_condition(task, condition, TeacherConfig(), np.random.default_rng(seed))
+    res, K = sol["result"], np.asarray(sol["K"], dtype=np.float64)
+    T = K.shape[0]
+    k = res.controls - np.einsum("tux,tx->tu", K, res.states[:T])
+    return LinGauss(K, k, np.broadcast_to(init_var * np.eye(K.shape[1]), (T, K.shape[1], K.shape[1])).copy())
+
+
+def start_mdgps(task: Any, cfg: GPSMethodConfig, iterations: int, conditions: list[Any], seed: int, **kw: Any) -> MDGPS:
+    """An MDGPS instance on these conditions, its local controllers from ``cfg.local_init``."""
+    alg = MDGPS(task, cfg.mdgps_config(iterations), seed=seed, conditions=conditions, **kw)
+    if cfg.local_init == "ilqr":
+        for i, st in enumerate(alg.states):
+            st.traj = ilqr_controller(task, st.condition, cfg.init_var, seed + i)
+    return alg
+
+
+@dataclass(frozen=True)
+class SMTGPSConfig(GPSMethodConfig):
+    ewc_weight: float = field(default=1.0, metadata={"min": 0.0, "help": "lambda of the conditions of this task in later penalties (0 = policy1)"})
+    max_iterations: int = field(default=15, metadata={"min": 1, "help": "cap of MDGPS iterations per condition"})
+    min_iterations: int = field(default=4, metadata={"min": 1, "help": "iterations per condition before the success test"})
+    success_rate: float = field(default=0.6, metadata={"gt": 0.0, "max": 1.0, "help": "stop once this fraction of an iteration's samples succeed"})
+
+
+def check_uniform_dims(spec: SequenceSpec, name: str) -> None:
+    """The GPS methods fit one global policy to the tasks' own observations and torques."""
+    if len(set(spec.state_dims)) > 1 or len(set(spec.action_dims)) > 1:
+        raise ClbenchError(f"method {name!r} needs one state and action dim across the sequence, got {spec.state_dims} / {spec.action_dims}")
+
+
+def policy_state(policy: GlobalPolicy | None) -> dict[str, Any] | None:
+    """A global policy as tensors (checkpoints load with weights_only=True)."""
+    if policy is None:
+        return None
+    st = policy.state_dict()
+    return {
+        "net": st["net"], "obs_dim": policy.obs_dim, "act_dim": policy.act_dim,
+        "scale": None if st["scale"] is None else torch.from_numpy(st["scale"]),
+        "bias": None if st["bias"] is None else torch.from_numpy(st["bias"]),
+        "var": torch.from_numpy(st["var"]),
+    }
+
+
+def load_policy(state: dict[str, Any] | None, hidden: tuple[int, ...]) -> GlobalPolicy | None:
+    if state is None:
+        return None
+    policy = GlobalPolicy(int(state["obs_dim"]), int(state["act_dim"]), tuple(hidden), 0)
+    policy.load_state_dict({k: (v.numpy() if isinstance(v, torch.Tensor) and k != "net" else v) for k, v in state.items()})
+    return policy
+
+
+def policy_act(policy: GlobalPolicy | None, obs: np.ndarray, spec: SequenceSpec) -> np.ndarray:
+    """The global policy's mean action on padded observations, padded to the sequence's dims."""
+    if policy is None:
+        return np.zeros((obs.shape[0], spec.action_dim))
+    return pad_to(policy.act(np.asarray(obs, dtype=np.float64)[:, : policy.obs_dim]), spec.action_dim)
+
+
+@register_method("smt_gps", description="SMT-GPS: conditions one at a time; MDGPS until success, global policy with per-condition EWC penalties")
+class SMTGPS(Method):
+    """Sequential multi-task GPS: per condition MDGPS until success, then an EWC-penalised S-step."""
+
+    Config = SMTGPSConfig
+    needs = frozenset({"cost"})
+    # pendulum: the paper's 10 samples per iteration; iLQR-initialised local controllers, which
+    # succeed at once (measured: 6 of 10 samples from the hanging start), so the success test
+    # runs from the first iteration (the KL step toward a still-poor global policy undoes them)
+    task_defaults = {"pendulum": {"samples": 10, "local_init": "ilqr", "min_iterations": 1}}
+
+    def __init__(self, config: SMTGPSConfig, spec: SequenceSpec, seed: int) -> None:
+        super().__init__(config, spec, seed)
+        check_uniform_dims(spec, self.name)
+        self.policy: GlobalPolicy | None = None
+        self.anchors: list[Anchor] = []
+
+    def learn(self, ctx: LearnContext) -> None:
+        cfg: SMTGPSConfig = ctx.config
+        conditions = ctx.task.train_conditions()
+        total = cfg.max_iterations * len(conditions)
+        step = ctx.task_index * total
+        for ci, cond in enumerate(conditions):
+            seed = int(ctx.rng.integers(2**31))
+            alg = start_mdgps(ctx.task, cfg, cfg.max_iterations, [cond], seed, policy=self.policy, penalty=self.anchors)
+            for k in range(cfg.max_iterations):
+                rec = alg.iteration()
+                ctx.log("smt/sample_success", rec.sample_success[0], step + ci * cfg.max_iterations + k)
+                ctx.log("smt/sample_cost", rec.sample_cost[0], step + ci * cfg.max_iterations + k)
+                ctx.progress(ci * cfg.max_iterations + k + 1, total)
+                if k + 1 >= cfg.min_iterations and rec.sample_success[0] >= cfg.success_rate:
+                    break
+            with single_threaded_blas():
+                info = alg.fit_successful(cfg.success_samples)
+                fisher = alg.policy.fisher(info["obs"], info["prc"])
+            ctx.log("smt/iterations", float(alg.itr), step + ci)
+            ctx.log("smt/successful_samples", float(info["successful"][0]), step + ci)
+            ctx.log("smt/final_sstep_loss", float(info["loss"]), step + ci)
+            self.policy = alg.policy
+            theta = [p.copy() for p in self.policy.params()]
+            self.anchors.append(Anchor(float(cfg.ewc_weight), theta, fisher))
+        ctx.progress(total, total)
+
+    def penalty_value(self) -> float:
+        """The EWC penalty sum_i 0.5 lambda_i (theta - theta*_i)^T F_i (theta - theta*_i) now."""
+        if self.policy is None:
+            return 0.0
+        params = self.policy.params()
+        return float(sum(a.value(params) for a in self.anchors if a.weight > 0))
+
+    def act(self, obs: np.ndarray, task_id: int) -> np.ndarray:
+        return policy_act(self.policy, obs, self.spec)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "policy": policy_state(self.policy),
+            "anchors": [{"weight": a.weight, "theta": [torch.from_numpy(t) for t in a.theta],
+                         "fisher": [torch.from_numpy(f) for f in a.fisher]} for a in self.anchors],
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.policy = load_policy(state["policy"], tuple(self.config.policy_hidden))
+        self.anchors = [Anchor(float(a["weight"]), [t.numpy().copy() for t in a["theta"]], [f.numpy().copy() for f in a["fisher"]])
+                        for a in state["anchors"]]

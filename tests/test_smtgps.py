@@ -1,0 +1,131 @@
+"""SMT-GPS and the batch MDGPS upper bound: EWC mechanics on the global policy, end-to-end runs
+on the pendulum with tiny budgets, the upper-bound marking, and the needs check."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch.func import functional_call, jacrev, vmap
+
+from clbench import leaderboard as lb
+from clbench.cli import main
+from clbench.control.mdgps import Anchor, GlobalPolicy, MDGPSConfig
+from clbench.protocol import RunRequest, load_checkpoint, resolve, run
+
+SEQ2 = "pendulum@0,pendulum@1"
+TINY = ["max_iterations=2", "min_iterations=1", "samples=3", "sstep_iterations=60", "success_samples=3", "protocol.eval_limit=4"]
+FIT = MDGPSConfig(sstep_iterations=300, sstep_batch=20, sstep_lr=3e-3, sstep_weight_decay=0.0)
+
+
+def _restore(name: str, res, overrides: list[str], after: int):
+    resolved = resolve(RunRequest(method=name, seq=SEQ2, out=res.path.parents[3], overrides=overrides, resume=True))
+    method = resolved.method_cls(resolved.method_config, resolved.spec, 0)
+    method.load_state_dict(load_checkpoint(res.path / "checkpoints" / f"after-task-{after}.pt")["method"])
+    return method
+
+
+@pytest.fixture(scope="module")
+def smt_runs(tmp_path_factory: pytest.TempPathFactory):
+    out = tmp_path_factory.mktemp("smt")
+    a = run("smt_gps", SEQ2, seed=0, out=out / "a", overrides=TINY)
+    b = run("smt_gps", SEQ2, seed=0, out=out / "b", overrides=TINY)
+    p1 = run("smt_gps", SEQ2, seed=0, out=out / "p1", overrides=[*TINY, "ewc_weight=0"])
+    return a, b, p1
+
+
+def test_smt_gps_end_to_end_is_deterministic(smt_runs):
+    a, b, _ = smt_runs
+    for f in ("metrics.json", "grids.csv", "curves.csv"):
+        assert (a.path / f).read_bytes() == (b.path / f).read_bytes(), f
+    curves = (a.path / "curves.csv").read_text()
+    assert "smt/successful_samples" in curves and "smt/iterations" in curves
+    assert json.loads((a.path / "metrics.json").read_text())["upper_bound"] is False
+
+
+def test_ewc_weight_zero_gives_zero_penalty_and_positive_weight_does_not(smt_runs):
+    a, _, p1 = smt_runs
+    method = _restore("smt_gps", a, TINY, 1)
+    ablation = _restore("smt_gps", p1, [*TINY, "ewc_weight=0"], 1)
+    assert len(method.anchors) == 2 and len(ablation.anchors) == 2  # one per condition learned
+    assert all(a.weight == 1.0 for a in method.anchors) and all(a.weight == 0.0 for a in ablation.anchors)
+    assert method.penalty_value() > 0.0  # the policy moved away from condition 0's parameters
+    assert ablation.penalty_value() == 0.0
+    assert all(float(np.sum(f)) > 0 for f in method.anchors[0].fisher)
+    # policy1 and SMT-GPS share condition 0 exactly (no penalty exists yet), then differ
+    first, first_p1 = _restore("smt_gps", a, TINY, 0), _restore("smt_gps", p1, [*TINY, "ewc_weight=0"], 0)
+    obs = np.random.default_rng(0).normal(size=(5, 3))
+    assert np.array_equal(first.act(obs, 0), first_p1.act(obs, 0))
+    assert not np.array_equal(method.act(obs, 0), ablation.act(obs, 0))
+
+
+def _toy_policy(seed: int = 0) -> GlobalPolicy:
+    return GlobalPolicy(2, 2, (16,), seed)
+
+
+def test_fisher_is_the_expected_gaussian_fisher():
+    """diag E[J^T P J], checked against torch.func per-sample Jacobians."""
+    rng = np.random.default_rng(1)
+    pol = _toy_policy()
+    obs = rng.normal(size=(40, 2))
+    A = rng.normal(size=(40, 2, 2))
+    prc = A @ np.swapaxes(A, 1, 2) + 0.5 * np.eye(2)
+    pol.fit(obs, rng.normal(size=(40, 2)), prc, MDGPSConfig(sstep_iterations=5), rng)
+    got = pol.fisher(obs, prc, chunk=16)
+    params = {k: v.detach() for k, v in pol.net.named_parameters()}
+    x = torch.from_numpy(pol.normalise(obs))
+    J = vmap(jacrev(lambda p, xi: functional_call(pol.net, p, (xi[None],))[0]), in_dims=(None, 0))(params, x)
+    P = torch.from_numpy(prc)
+    for name, g in zip([f"{i}.weight" for i in (0, 2)] + [f"{i}.bias" for i in (0, 2)], got):
+        j = J[name].reshape(40, 2, -1)
+        want = torch.einsum("bop,boq,bqp->p", j, P, j).reshape(g.shape) / 40
+        np.testing.assert_allclose(g, want.numpy(), rtol=1e-8, atol=1e-12)
+
+
+def test_penalty_keeps_the_earlier_condition_closer():
+    """Fit A, then B with and without the EWC term of A: A's outputs move less with it."""
+    rng = np.random.default_rng(0)
+    obs_a, obs_b = rng.normal(-1.0, 0.3, size=(200, 2)), rng.normal(1.0, 0.3, size=(200, 2))
+    prc = np.broadcast_to(np.eye(2), (200, 2, 2)).copy()
+    tgt_a = np.stack([np.sin(obs_a[:, 0]), obs_a[:, 1]], 1)
+    tgt_b = np.stack([np.cos(3 * obs_b[:, 0]), -obs_b[:, 1] - 2.0], 1)
+    base = _toy_policy()
+    base.fit(np.concatenate([obs_a, obs_b]), np.zeros((400, 2)), np.concatenate([prc, prc]), FIT, rng)  # fixes the normalisation
+    base.fit(obs_a, tgt_a, prc, FIT, np.random.default_rng(1))
+    after_a = base.act(obs_a)
+    anchor = Anchor(1.0, [p.copy() for p in base.params()], base.fisher(obs_a, prc))
+    assert anchor.value(base.params()) == 0.0
+    moved = {}
+    for weight in (0.0, 1.0):
+        pol = base.copy()
+        pol.fit(obs_b, tgt_b, prc, FIT, np.random.default_rng(2), [Anchor(weight, anchor.theta, anchor.fisher)])
+        moved[weight] = float(np.mean((pol.act(obs_a) - after_a) ** 2))
+        if weight > 0:
+            assert Anchor(weight, anchor.theta, anchor.fisher).value(pol.params()) > 0.0
+    assert moved[1.0] < 0.5 * moved[0.0], moved
+
+
+def test_mdgps_is_a_marked_batch_upper_bound(tmp_path: Path):
+    overrides = ["iterations=2", "samples=3", "sstep_iterations=60", "success_samples=3", "protocol.eval_limit=4"]
+    res = run("mdgps", SEQ2, seed=0, out=tmp_path, overrides=overrides)
+    metrics = json.loads((res.path / "metrics.json").read_text())
+    assert metrics["upper_bound"] is True
+    assert lb.row_from_run(res.path)["setting"] == "upper_bound"
+    assert json.loads((res.path / "config.json").read_text())["upper_bound"] is True
+    # everything is learned at the first task: the second learn call changes nothing
+    m0, m1 = (_restore("mdgps", res, overrides, i) for i in (0, 1))
+    for k, v in m0.policy.net.state_dict().items():
+        assert torch.equal(v, m1.policy.net.state_dict()[k]), k
+    R = metrics["R"]
+    assert R[0] == R[1]  # rows after task 0 and after task 1
+
+
+@pytest.mark.skipif(__import__("importlib").util.find_spec("metaworld") is None, reason="metaworld not installed")
+def test_smt_gps_on_a_task_without_cost_is_a_one_line_error(tmp_path: Path, capsys):
+    code = main(["run", "--method", "smt_gps", "--seq", "mw-door-open", "--out", str(tmp_path), "--no-record"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert len(err.splitlines()) == 1 and "needs cost" in err and "mw-door-open" in err
