@@ -85,8 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--task-aware", action="store_true")
 
     rep = sub.add_parser("reproduce", help="reproduce a seed paper's table (writes leaderboards/)")
-    rep.add_argument("target", help="pgpl-table2, pgpl-table1, smtgps-table2, smtgps-table3, smtgps-fig4")
-    rep.add_argument("--seeds", default="0:5", help="START:STOP or a comma list (default 0:5, the published budget)")
+    rep.add_argument("target", help="pgpl-table2, pgpl-table1, pgpl-sweep, smtgps-table2, smtgps-table3, smtgps-fig4")
+    rep.add_argument("--seeds", default=None, help="START:STOP or a comma list (default: the target's budget, 0:5 for the papers' tables)")
     rep.add_argument("--methods", default=None, help="only these methods of the target (comma list)")
     rep.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                      help="passed to every run; the report then says it is not the paper's budget")
@@ -280,7 +280,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         state = "reused" if r.skipped else f"{r.seconds:.1f}s"
         print(f"{r.request.method} {r.request.seq} seed {r.request.seed}: average success {r.average_success:.3f} [{state}]", flush=True)
 
-    report = reproduce(args.target, sw.parse_seeds(args.seeds), args.runs, args.leaderboards, tuple(args.overrides), methods,
+    report = reproduce(args.target, None if args.seeds is None else sw.parse_seeds(args.seeds), args.runs, args.leaderboards, tuple(args.overrides), methods,
                        args.executor, args.workers, done)
     print(report.read_text())
     print(f"wrote {report}")

@@ -12,6 +12,7 @@ budget.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable
@@ -48,6 +49,8 @@ class Target:
     groups: tuple[RunGroup, ...]
     report: Callable[[Target, dict[str, list[Path]], dict[str, Any]], str]
     paper: dict[str, Any] = field(default_factory=dict)
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)  # the default budget; --seeds overrides it
+    publish: bool = True  # False for selection sweeps: validation runs are not leaderboard rows
 
 
 def _fmt(values: list[float], scale: float = 1.0, digits: int = 3) -> str:
@@ -127,6 +130,41 @@ def _pgpl_table1(target: Target, runs: dict[str, list[Path]], info: dict[str, An
     return "\n".join(lines)
 
 
+# The baselines' settings in pgpl-table2: the pgpl-sweep target's selections (see its report).
+PGPL_BASELINES: dict[str, tuple[str, ...]] = {"ewc": ("ewc_lambda=100",), "imm": ("merge=mean", "alpha=0.5")}
+EWC_LAMBDAS = (1.0, 10.0, 100.0, 1000.0, 10000.0)
+IMM_ALPHAS = (0.25, 0.5, 0.75)
+
+
+def _sweep_groups() -> tuple[RunGroup, ...]:
+    """EWC's lambda and IMM's alpha (mean and mode) on peg,door, judged on validation offsets."""
+    val = "protocol.eval_set=validation"
+    ewc = tuple(RunGroup("ewc", "peg,door", (val, f"ewc_lambda={v:g}"), f"ewc lambda={v:g}") for v in EWC_LAMBDAS)
+    imm = tuple(RunGroup("imm", "peg,door", (val, f"merge={m}", f"alpha={a:g}"), f"imm {m} alpha={a:g}") for m in ("mean", "mode") for a in IMM_ALPHAS)
+    return ewc + imm
+
+
+def _pgpl_sweep(target: Target, runs: dict[str, list[Path]], info: dict[str, Any]) -> str:
+    """The selection table: final success on the validation offsets (no test point among them)."""
+    lines = ["| setting | seeds | peg (validation) | door (validation) | average (selection score) | peg forgetting |", "|---|---|---|---|---|---|"]
+    best: dict[str, tuple[float, str]] = {}
+    for group in target.groups:
+        ms = _metrics(runs[group.name])
+        peg = [m["final_success_per_task"][0] for m in ms]
+        door = [m["final_success_per_task"][1] for m in ms]
+        avg = [(a + b) / 2 for a, b in zip(peg, door)]
+        forget = [m["forgetting_per_task"][0] for m in ms]
+        lines.append(f"| {group.name} | {len(ms)} | {_fmt(peg)} | {_fmt(door)} | {_fmt(avg)} | {_fmt(forget)} |")
+        score = float(np.mean(avg))
+        if group.method not in best or score > best[group.method][0]:
+            best[group.method] = (score, " ".join(o for o in group.overrides if not o.startswith("protocol.")))
+    lines.append("")
+    lines += [f"Selected for {m}: `{setting}` (mean validation average {score:.3f})." for m, (score, setting) in best.items()]
+    lines.append("")
+    lines.append("pgpl-table2 runs EWC and IMM with the settings in `PGPL_BASELINES` (clbench/reproduce.py), which are the selections above as last measured; rerun this target to check them.")
+    return "\n".join(lines)
+
+
 # -- SMT-GPS paper ----------------------------------------------------------------------------
 def _per_task_last_row(dirs: list[Path]) -> pd.DataFrame:
     frames = []
@@ -173,8 +211,13 @@ TARGETS: dict[str, Target] = {
     for t in (
         Target(
             "pgpl-table2", "PGPL paper Table II: PGPL, finetune, EWC, IMM learning peg then door",
-            (RunGroup("pgpl", "peg,door"), RunGroup("finetune", "peg,door"), RunGroup("ewc", "peg,door"), RunGroup("imm", "peg,door")),
+            (RunGroup("pgpl", "peg,door"), RunGroup("finetune", "peg,door"),
+             RunGroup("ewc", "peg,door", PGPL_BASELINES["ewc"]), RunGroup("imm", "peg,door", PGPL_BASELINES["imm"])),
             _pgpl_table2, {"pgpl": "96.29 / 95.87"},
+        ),
+        Target(
+            "pgpl-sweep", "EWC lambda and IMM alpha for PGPL Table II, selected on validation offsets (in no test set)",
+            _sweep_groups(), _pgpl_sweep, seeds=(0, 1), publish=False,
         ),
         Target(
             "pgpl-table1", "PGPL paper Table I and Figure 7: task identity from reconstruction loss",
@@ -209,11 +252,12 @@ def get_target(name: str) -> Target:
 
 
 def reproduce(
-    name: str, seeds: tuple[int, ...] = (0, 1, 2, 3, 4), runs_root: Path = Path("runs"), boards: Path = Path("leaderboards"),
+    name: str, seeds: tuple[int, ...] | None = None, runs_root: Path = Path("runs"), boards: Path = Path("leaderboards"),
     overrides: tuple[str, ...] = (), methods: tuple[str, ...] | None = None, executor: str = "local", workers: int = 1,
     on_done: Callable[[Any], None] = lambda r: None,
 ) -> Path:
     target = get_target(name)
+    seeds = target.seeds if seeds is None else seeds
     groups = [g for g in target.groups if methods is None or g.method in methods or g.name in methods]
     if not groups:
         raise ClbenchError(f"--methods leaves no runs of {name} (it has {', '.join(g.name for g in target.groups)})")
@@ -221,15 +265,15 @@ def reproduce(
     specs = [SweepSpec(methods=(g.method,), sequences=(g.sequence,), seeds=seeds, out=out, overrides=(*g.overrides, *overrides)) for g in groups]
     all_jobs = [jobs(s) for s in specs]  # validates everything before any run starts
     t0 = time.perf_counter()
+    results = sweep(specs[0], executor, workers, None, on_done, [req for js in all_jobs for req in js])  # one pool for all groups
     by_group: dict[str, list[Path]] = {}
-    for g, spec, js in zip(groups, specs, all_jobs):
-        results = sweep(spec, executor, workers, None, on_done, js)
-        by_group[g.name] = [Path(r.path) for r in results]
-        for path in by_group[g.name]:
+    for g, js in zip(groups, all_jobs):
+        by_group[g.name] = sorted(Path(r.path) for r in results if r.request in js)
+        for path in by_group[g.name] if target.publish else ():
             row = lb.row_from_run(path)
             lb.publish([path], Path(boards) / lb.leaderboard_name(row["sequence"].split(",")))
     seconds = time.perf_counter() - t0
-    shown = Target(target.name, target.description, tuple(groups), target.report, target.paper)
+    shown = dataclasses.replace(target, groups=tuple(groups), seeds=seeds)
     body = target.report(shown, by_group, {})
     header = [f"# {target.name}: {target.description}", ""]
     if overrides:

@@ -152,3 +152,30 @@ def test_imm_drop_transfer_is_unbiased_and_removed_after_training(tmp_path: Path
     _, _, imm = _method_after("imm", tmp_path, ["drop_transfer=0.5", "merge=mode"])
     assert not any("parametrizations" in k for k in imm.net.state_dict())
     assert len(imm.task_params) == 2 and len(imm.fishers[1]) > 0
+
+
+def test_running_moments_floor_keeps_near_constant_dims_sane():
+    from clbench.methods.learner import RunningMoments
+
+    stats = RunningMoments(3)
+    rng = np.random.default_rng(0)
+    x = np.stack([rng.normal(0, 1, 500), 0.3 + rng.normal(0, 1e-4, 500), np.zeros(500)], 1)
+    stats.update(x)
+    mean, std = stats.mean_std()
+    assert abs(float(std[0]) - 1.0) < 0.1
+    assert float(std[1]) == pytest.approx(RunningMoments.STD_FLOOR)  # not 1e-4: a later task's 0.5 would be 2000 sigma
+    assert float(std[2]) == 1.0 and float(mean[2]) == 0.0  # zero padding passes through
+
+
+def test_pgpl_reconstruction_reduction_scales_only_the_training_term(tmp_path: Path):
+    from clbench.methods.pgpl import PGPLConfig
+
+    assert PGPLConfig().rec_reduction in ("sum", "mean") and PGPLConfig().head_input == "sample"
+    import pandas as pd
+
+    losses = {}
+    for reduction in ("sum", "mean"):
+        res = run("pgpl", SEQ, seed=0, out=tmp_path / reduction, overrides=[*TINY, f"rec_reduction={reduction}"])
+        curves = pd.read_csv(res.path / "curves.csv")
+        losses[reduction] = curves[curves["name"] == "train/reconstruction_loss"]["value"].iloc[0]
+    assert losses["mean"] < losses["sum"] / 2  # averaged over the state dims, not summed

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -9,7 +10,7 @@ import pytest
 from clbench import leaderboard as lb
 from clbench.cli import main
 from clbench.errors import ClbenchError
-from clbench.reproduce import TARGETS, get_target
+from clbench.reproduce import TARGETS, RunGroup, get_target
 
 TINY_DDPG = ["steps=100", "learning_starts=20", "batch_size=16", "net=16,16", "protocol.eval_limit=2"]
 
@@ -36,3 +37,25 @@ def test_unknown_target_is_a_user_error():
     with pytest.raises(ClbenchError, match="did you mean 'pgpl-table2'"):
         get_target("pgpl-tabel2")
     assert {"pgpl-table1", "pgpl-table2", "smtgps-table2", "smtgps-table3", "smtgps-fig4"} <= set(TARGETS)
+
+
+def test_selection_sweep_runs_on_validation_and_publishes_nothing(tmp_path: Path, monkeypatch):
+    sweep_target = TARGETS["pgpl-sweep"]
+    assert not sweep_target.publish and sweep_target.seeds == (0, 1)
+    assert all("protocol.eval_set=validation" in g.overrides for g in sweep_target.groups)
+    assert {g.method for g in sweep_target.groups} == {"ewc", "imm"}
+    # the same plumbing on a cheap stand-in: two DDPG settings on two pendulum tasks
+    groups = tuple(RunGroup("ddpg", "pendulum@0,pendulum@1", ("protocol.eval_set=validation", f"lr={lr}"), f"ddpg lr={lr}")
+                   for lr in ("1e-3", "1e-4"))
+    monkeypatch.setitem(TARGETS, "tiny-sweep", dataclasses.replace(sweep_target, name="tiny-sweep", groups=groups, seeds=(0,)))
+    boards = tmp_path / "boards"
+    args = ["reproduce", "tiny-sweep", "--runs", str(tmp_path / "runs"), "--leaderboards", str(boards)]
+    for o in TINY_DDPG:
+        args += ["--set", o]
+    assert main(args) == 0
+    report = (boards / "tiny-sweep.md").read_text()
+    assert "Seeds: 0." in report  # the target's own default budget
+    assert report.count("| ddpg lr=") == 2 and "Selected for ddpg:" in report
+    assert not list(boards.glob("*.csv"))  # validation runs are no leaderboard rows
+    config = (next((tmp_path / "runs").rglob("config.json"))).read_text()
+    assert '"eval_set": "validation"' in config

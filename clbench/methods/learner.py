@@ -40,7 +40,17 @@ class LearnerConfig(MethodConfig):
 
 
 class RunningMoments(nn.Module):
-    """Mean and std from accumulated count, sum and squared sum (buffers, so they checkpoint)."""
+    """Mean and std from accumulated count, sum and squared sum (buffers, so they checkpoint).
+
+    A dim that barely varies in the data the statistics saw (a goal coordinate fixed within
+    the first task, a joint at its limit) must not be divided by its tiny std: a later task
+    where it does vary would reach the network at 1e5 sigma and wipe out what it learns.  So
+    the std has a floor, ``STD_FLOOR`` (the physical units here are m, rad, rad/s, N m, where
+    1e-2 is below every meaningful variation); exactly constant dims (zero padding) keep
+    scale 1.
+    """
+
+    STD_FLOOR = 1e-2
 
     def __init__(self, dim: int) -> None:
         super().__init__()
@@ -73,7 +83,7 @@ class RunningMoments(nn.Module):
         mean = self.total / self.count
         var = (self.squares / self.count - mean**2).clamp_min(0.0)
         std = torch.sqrt(var)
-        std = torch.where(std > 1e-6, std, torch.ones_like(std))  # padded/constant dims stay as they are
+        std = torch.where(std > 1e-6, std.clamp_min(self.STD_FLOOR), torch.ones_like(std))
         return mean.float(), std.float()
 
 

@@ -33,10 +33,18 @@ class PGPLConfig(MethodConfig):
     latent: int = field(default=10, metadata={"min": 1, "help": "number of state primitives"})
     head: tuple[int, ...] = field(default=(32,), metadata={"help": "policy head hidden sizes"})
     rec_weight: float = field(default=0.7, metadata={"min": 0.0, "help": "alpha: weight of the reconstruction loss"})
+    rec_reduction: str = field(
+        default="sum",
+        metadata={"help": "reconstruction error over state dims: summed (the Gaussian log-likelihood) or averaged (MSE)", "choices": ("sum", "mean")},
+    )
     kl_weight: float = field(default=0.001, metadata={"min": 0.0, "help": "beta: weight of the KL term"})
     lr: float = field(default=1e-3, metadata={"gt": 0.0, "help": "Adam learning rate"})
     batch_size: int = field(default=25, metadata={"min": 1})
     epochs: int = field(default=100, metadata={"min": 1, "help": "epochs (paper: 100 peg, 150 door)"})
+    head_input: str = field(
+        default="sample",
+        metadata={"help": "what the heads are trained on: sampled primitives mu + std * eps (the paper's eq. 2) or their mean", "choices": ("sample", "mean")},
+    )
     freeze_vae: bool = field(default=True, metadata={"help": "freeze the VAE after the first task (the method's point)"})
     normalize: bool = field(default=True, metadata={"help": "standardise inputs (first task's stats) and each head's targets"})
     curve_every: int = field(default=0, metadata={"min": 0, "help": "every N epochs, evaluate the current and earlier tasks (the paper's Figure 7; 0 = off)"})
@@ -122,9 +130,12 @@ class PGPL(Method):
                 else:
                     mu, log_std = frozen_mu[idx], frozen_log_std[idx]
                 z = mu + torch.exp(log_std) * torch.randn(mu.shape, generator=gen)
-                policy = (((head(z) - y[idx]) ** 2) * mask).sum(-1).mean() / mask.sum()
+                head_in = z if cfg.head_input == "sample" else mu
+                policy = (((head(head_in) - y[idx]) ** 2) * mask).sum(-1).mean() / mask.sum()
                 if train_vae:
                     rec = ((self.vae.decoder(z) - xb) ** 2).sum(-1).mean()
+                    if cfg.rec_reduction == "mean":
+                        rec = rec / xb.shape[-1]
                     kl = 0.5 * (mu**2 + torch.exp(2 * log_std) - 1 - 2 * log_std).sum(-1).mean()
                     loss = policy + cfg.rec_weight * rec + cfg.kl_weight * kl
                     sums += torch.stack([policy.detach(), rec.detach(), kl.detach()])
