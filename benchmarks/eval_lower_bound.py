@@ -2,9 +2,10 @@
 
 clbench's evaluation (``clbench.evaluation.rollout``: the task's batched simulation with
 clipping, fault checks, observations and returns, plus one ``method.act`` per control step for
-the whole grid) is timed against the lower bound of the same work: raw ``mj_step(m, d,
-frame_skip)`` on the same models and the same controls, plus one batched forward of the same
-network per step on the same-shaped observations — nothing else.  Target: ratio <= 1.3.
+the whole grid) is timed against the lower bound of the same work: raw stepping of the same models with the same controls — the faster of a Python loop of
+``mj_step(m, d, frame_skip)`` and one ``mujoco.rollout`` call per control step (all rows in C)
+— plus one batched forward of the same network per step on the same-shaped observations,
+nothing else.  Target: ratio <= 1.3.
 
     python benchmarks/eval_lower_bound.py [--task peg] [--repeats 5]
 """
@@ -16,6 +17,7 @@ import time
 
 import mujoco
 import numpy as np
+from mujoco import rollout as mujoco_rollout
 import torch
 
 from clbench.evaluation import rollout
@@ -77,17 +79,37 @@ def main() -> None:
                 d.ctrl[:] = u[i]
                 mujoco.mj_step(m, d, fs)
 
-    best = {"clbench evaluation": float("inf"), "lower bound (mj_step + 1 forward/step)": float("inf")}
+    pool = mujoco_rollout.Rollout(nthread=0)
+    full = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    nstate = mujoco.mj_stateSize(models[0], full)
+    scratch = [mujoco.MjData(models[0])]
+
+    def lower_bound_rollout() -> None:
+        """The same physics in C: one mujoco.rollout call per control step for all rows."""
+        state = np.empty((n, nstate))
+        for k, (m, d, x) in enumerate(zip(models, datas, x0)):
+            set_physical_state(m, d, x)
+            mujoco.mj_getState(m, d, state[k], full)
+        out = np.empty((n, fs, nstate))
+        for t in range(T):
+            with torch.no_grad():
+                method.net(obs)
+            ctrl = np.ascontiguousarray(np.repeat(controls[t][:, None, :], fs, axis=1))
+            pool.rollout(models, scratch, state, ctrl, skip_checks=True, nstep=fs, state=out)
+            state = np.ascontiguousarray(out[:, -1])
+
+    bounds = {"lower bound: mj_step loop + 1 forward/step": lower_bound, "lower bound: mujoco.rollout + 1 forward/step": lower_bound_rollout}
+    best = {name: float("inf") for name in ("clbench evaluation", *bounds)}
     for _ in range(args.repeats):  # interleaved, best of N
-        for name, fn in (("clbench evaluation", ours), ("lower bound (mj_step + 1 forward/step)", lower_bound)):
+        for name, fn in (("clbench evaluation", ours), *bounds.items()):
             t0 = time.perf_counter()
             fn()
             best[name] = min(best[name], time.perf_counter() - t0)
     print(f"task {args.task}: {n} test conditions x {T} control steps x {fs} substeps, network {args.state_dim}-64-100-64-32-7, 1 thread")
     for name, t in best.items():
-        print(f"{name:42s} {t * 1e3:8.1f} ms  ({n * T / t:8.0f} control steps/s)")
-    ratio = best["clbench evaluation"] / best["lower bound (mj_step + 1 forward/step)"]
-    print(f"ratio clbench / lower bound: {ratio:.2f} (target <= 1.3)")
+        print(f"{name:46s} {t * 1e3:8.1f} ms  ({n * T / t:8.0f} control steps/s)")
+    ratio = best["clbench evaluation"] / min(best[name] for name in bounds)  # the faster of the two bounds
+    print(f"ratio clbench / faster lower bound: {ratio:.2f} (target <= 1.3)")
 
 
 if __name__ == "__main__":

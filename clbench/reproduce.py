@@ -132,7 +132,7 @@ def _pgpl_table1(target: Target, runs: dict[str, list[Path]], info: dict[str, An
 
 # The baselines' settings in pgpl-table2: the pgpl-sweep target's selections (see its report).
 PGPL_BASELINES: dict[str, tuple[str, ...]] = {"ewc": ("ewc_lambda=100",), "imm": ("merge=mean", "alpha=0.5")}
-EWC_LAMBDAS = (1.0, 10.0, 100.0, 1000.0, 10000.0)
+EWC_LAMBDAS = (10.0, 100.0, 1000.0, 10000.0)
 IMM_ALPHAS = (0.25, 0.5, 0.75)
 
 

@@ -190,3 +190,24 @@ def test_cost_expansion_matches_finite_differences():
     steps = sum(task.step_cost(cond, obs[t + 1], controls[t]) for t in range(n_t))
     terminal = task.cfg.final_weight * task._state_cost(states[-1, 0], states[-1, 1])
     assert steps + float(terminal) == pytest.approx(float(np.sum(ce.l)))
+
+
+def test_pendulum_rollout_backend_equals_the_loop_and_syncs_mjdata_when_read():
+    """The pendulum steps through mujoco.rollout (contact-free: warm starts don't matter); its
+    MjData are synced only when read, and must then hold the same state as the loop's."""
+    from clbench.tasks.mujoco_sim import MujocoBatch
+
+    task = make_task("pendulum@2")
+    conds = task.test_conditions()[:6]
+    fast, loop = task.batch(conds), MujocoBatch(task, conds, backend="loop")
+    assert fast.backend == "rollout"
+    rng = np.random.default_rng(3)
+    fast.reset(), loop.reset()
+    for _ in range(40):
+        u = rng.uniform(-3, 3, (len(conds), 1))
+        np.testing.assert_array_equal(fast.step(u), loop.step(u))
+    for m, a, b in zip(loop.models, fast.datas, loop.datas):
+        np.testing.assert_array_equal(a.qpos, b.qpos)
+        np.testing.assert_array_equal(a.qvel, b.qvel)
+        mujoco.mj_kinematics(m, b)  # after mj_step the loop's poses are one substep old
+        np.testing.assert_allclose(a.geom_xpos, b.geom_xpos, atol=1e-12)  # the recording's poses

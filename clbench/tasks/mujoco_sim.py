@@ -117,7 +117,8 @@ class MujocoBatch:
             raise ValueError("a batch needs at least one condition")
         self.backend = backend
         self.models = [task.model_for(c) for c in self.conditions]
-        self.datas = [mujoco.MjData(m) for m in self.models]
+        self._datas = [mujoco.MjData(m) for m in self.models]
+        self._datas_stale = False  # rollout backend without sites: MjData synced only when read
         m0 = self.models[0]
         self.nq, self.nv, self.nu = m0.nq, m0.nv, m0.nu
         self._lo = np.stack([m.actuator_ctrlrange[:, 0] for m in self.models])
@@ -137,9 +138,9 @@ class MujocoBatch:
         self._all_sites = np.zeros((self.n, m0.nsite, 3))
         self._views = [
             (m, d, d.ctrl, d.site_xpos, self._phys[i], self._all_sites[i])
-            for i, (m, d) in enumerate(zip(self.models, self.datas))
+            for i, (m, d) in enumerate(zip(self.models, self._datas))
         ]
-        self._warn = np.zeros((self.n, len(self.datas[0].warning.number)), dtype=np.int64)
+        self._warn = np.zeros((self.n, len(self._datas[0].warning.number)), dtype=np.int64)
         self._warn0 = np.zeros_like(self._warn)
         autoreset_off = int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
         self._check_warnings = any(m.opt.disableflags & autoreset_off for m in self.models)
@@ -157,6 +158,16 @@ class MujocoBatch:
             self._rdatas = [mujoco.MjData(m0) for _ in range(max(1, self._nthread))]
             self._nstate = mujoco.mj_stateSize(m0, _FULL)
             self._full = np.zeros((self.n, self._nstate))
+
+    @property
+    def datas(self) -> list[mujoco.MjData]:
+        """Each row's MjData at the current state (positions and geom poses computed)."""
+        if self._datas_stale:
+            for k, (m, d) in enumerate(zip(self.models, self._datas)):
+                mujoco.mj_setState(m, d, self._full[k], _FULL)
+                mujoco.mj_kinematics(m, d)
+            self._datas_stale = False
+        return self._datas
 
     # -- helpers ---------------------------------------------------------------------------
     def _read_row(self, i: int) -> None:
@@ -176,7 +187,7 @@ class MujocoBatch:
             return np.asarray(obs, dtype=np.float64)
         return np.stack(
             [
-                self.task.observe(self.models[i], self.datas[i], None if prev is None else prev[i])
+                self.task.observe(self.models[i], self._datas[i], None if prev is None else prev[i])
                 for i in rows
             ]
         )
@@ -187,7 +198,8 @@ class MujocoBatch:
         self._failure = [""] * self.n
         self._alive[:] = True
         self._t = 0
-        for i, (cond, model, data) in enumerate(zip(self.conditions, self.models, self.datas)):
+        self._datas_stale = False
+        for i, (cond, model, data) in enumerate(zip(self.conditions, self.models, self._datas)):
             set_physical_state(model, data, self.task.initial_state(cond))
             self._warn0[i] = data.warning.number
             self._read_row(i)
@@ -267,6 +279,9 @@ class MujocoBatch:
         dt = self.models[0].opt.timestep
         rewound = np.abs(final[:, 0] - (start[:, 0] + fs * dt)) > 0.5 * dt
         self._phys[rows] = final[:, : 1 + self.nq + self.nv]
+        if self._vector_obs and self._site_ids.size == 0:  # observations come from _phys alone
+            self._datas_stale = True
+            return self._state_ok(rows) & ~rewound
         for k, i in enumerate(rows):
             m, d, _, site_src, _, site_dst = self._views[i]
             mujoco.mj_setState(m, d, final[k], _FULL)

@@ -202,7 +202,9 @@ class PendulumTask(MujocoTask):
         return np.stack([np.cos(theta), np.sin(theta), qvel[:, 0]], axis=1)
 
     def batch(self, conditions: list[Condition]) -> MujocoBatch:
-        return MujocoBatch(self, conditions)
+        # Contact-free, so mujoco.rollout's reset of warm starts at each call changes nothing
+        # (identical states, tested); with no sites to observe it skips all per-row Python.
+        return MujocoBatch(self, conditions, backend="rollout")
 
     def make_env(self, condition: Condition | None = None) -> MujocoConditionEnv:
         return MujocoConditionEnv(self, condition if condition is not None else self.train_conditions()[0])
