@@ -5,7 +5,8 @@
 
 ``--set`` overrides ``MDGPSConfig`` fields.  ``--polish N`` adds, after the last iteration, one
 more S-step on N fresh samples per condition of the final local controllers (successful ones
-only, as SMT-GPS's "successful samples"), ``MDGPS.fit_successful``, which the ``mdgps`` method does.  Prints the
+only, as SMT-GPS's "successful samples"), ``MDGPS.fit_successful``; ``--dagger R`` then R
+rounds of global-policy rollouts labelled by the local controllers, which the ``mdgps`` method does.  Prints the
 local controllers' and the global policy's success and the wall time.
 """
 
@@ -31,6 +32,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--polish", type=int, default=0)
+    ap.add_argument("--dagger", type=int, default=0, help="with --polish: DAgger rounds after it")
     args = ap.parse_args()
     config = MDGPSConfig()
     for o in cfgmod.parse_overrides(args.overrides):
@@ -43,7 +45,7 @@ def main() -> int:
         from clbench.control.gmm import single_threaded_blas
 
         with single_threaded_blas():
-            info = alg.fit_successful(args.polish)
+            info = alg.fit_successful(args.polish, args.dagger)
         print("polish: loss", info["loss"], "successful", info["successful"])
     wall = time.perf_counter() - t0
     local = alg.evaluate_local(1)
@@ -51,7 +53,7 @@ def main() -> int:
     grid = alg.evaluate_policy(task.grid_conditions())
     quarters = [task.quarter_test_conditions(k, 30) for k in range(4)]
     q = alg.evaluate_policy([c for qs in quarters for c in qs])
-    print(f"settings {args.overrides} polish {args.polish} seed {args.seed}: "
+    print(f"settings {args.overrides} polish {args.polish} dagger {args.dagger} seed {args.seed}: "
           f"local nominal {[bool(s.outcome.success[0]) for s in local]}, "
           f"global train {train.outcome.success.tolist()}, grid {np.mean(grid.outcome.success):.3f}, "
           f"peg4-120 {np.mean(q.outcome.success):.3f} "

@@ -455,12 +455,29 @@ class MDGPS:
         keep = s.subset(np.flatnonzero(s.outcome.success)) if wins > 0 else s
         return traj, keep, wins
 
-    def fit_successful(self, n: int) -> dict[str, Any]:
+    def fit_successful(self, n: int, dagger_rounds: int = 0, dagger_samples: int = 5) -> dict[str, Any]:
         """One more S-step (with ``self.penalty``) on the successful samples of every condition
-        (``successful_samples``); returns the data it used (for the Fisher) and counts."""
+        (``successful_samples``); returns the data it used (for the Fisher) and counts.
+
+        With ``dagger_rounds`` = r > 0, r times more: ``dagger_samples`` noisy rollouts of the
+        *global* policy per condition (noise std sqrt(policy var)) are labelled by the chosen
+        controller's mean action K_t x + k_t with its precision, added to the data, and the
+        policy is refit (DAgger; GPS's on-policy sampling).  A policy fit only to the
+        controllers' state distribution drifts off it and fails at a training condition it
+        fits; the labels there say how to get back."""
         picked = [self.successful_samples(i, n) for i in range(len(self.states))]
-        o, mu, prc = self._targets([(traj, s) for traj, s, _ in picked])
+        pairs = [(traj, s) for traj, s, _ in picked]
+        o, mu, prc = self._targets(pairs)
         info = self.policy.fit(o, mu, prc, self.config, self.sstep_rng, self.penalty)
+        T, nu = self.task.horizon, self.states[0].traj.nu
+        for _ in range(dagger_rounds):
+            for st, (traj, _, _) in zip(self.states, picked):
+                eps = unit_noise(self.noise_rng, dagger_samples, T, nu, self.config.noise_smoothing) * np.sqrt(self.policy.var)
+                s = sample(self.task, [st.condition] * dagger_samples, self.policy_fn(), eps)
+                if np.any(s.ok):
+                    pairs.append((traj, s.subset(np.flatnonzero(s.ok))))
+            o, mu, prc = self._targets(pairs)
+            info = self.policy.fit(o, mu, prc, self.config, self.sstep_rng, self.penalty)
         return {"loss": info["final_loss"], "successful": [w for _, _, w in picked], "obs": o, "prc": prc}
 
     def _policy_lin(self, st: ConditionState) -> LinGauss:

@@ -63,7 +63,7 @@ class MDGPSBatch(Method):
             ctx.log("mdgps/sample_cost", float(np.mean(rec.sample_cost)), k)
             ctx.progress(k + 1, cfg.iterations + 1)
         with single_threaded_blas():
-            info = alg.fit_successful(cfg.success_samples)
+            info = alg.fit_successful(cfg.success_samples, cfg.dagger_rounds)
         ctx.log("mdgps/final_sstep_loss", float(info["loss"]), cfg.iterations)
         for i, w in enumerate(info["successful"]):
             ctx.log("mdgps/successful_samples", float(w), i)

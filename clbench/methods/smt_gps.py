@@ -58,6 +58,7 @@ class GPSMethodConfig(MethodConfig):
     sstep_iterations: int = field(default=4000, metadata={"min": 1, "help": "Adam steps per S-step"})
     sstep_weight_decay: float = field(default=0.005, metadata={"min": 0.0, "help": "S-step L2 weight decay (GPS default)"})
     sstep_history: int = field(default=1, metadata={"min": 1, "help": "S-steps use the samples of the last k iterations"})
+    dagger_rounds: int = field(default=0, metadata={"min": 0, "help": "after the successful-sample S-step: rounds of global-policy rollouts labelled by the local controllers (0 = the paper)"})
     local_init: str = field(default="lqr", metadata={"choices": ("lqr", "ilqr"), "help": "initial local controllers: GPS init_lqr holding the pose, or iLQR on the simulator (pendulum default)"})
 
     def mdgps_config(self, iterations: int) -> MDGPSConfig:
@@ -167,7 +168,7 @@ class SMTGPS(Method):
                 if k + 1 >= cfg.min_iterations and rec.sample_success[0] >= cfg.success_rate:
                     break
             with single_threaded_blas():
-                info = alg.fit_successful(cfg.success_samples)
+                info = alg.fit_successful(cfg.success_samples, cfg.dagger_rounds)
                 fisher = alg.policy.fisher(info["obs"], info["prc"])
             ctx.log("smt/iterations", float(alg.itr), step + ci)
             ctx.log("smt/successful_samples", float(info["successful"][0]), step + ci)
