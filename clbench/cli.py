@@ -210,7 +210,6 @@ def _cmd_teacher(args: argparse.Namespace) -> int:
 
 
 def _cmd_leaderboard(args: argparse.Namespace) -> int:
-    import json
 
     from clbench import leaderboard as lb
 

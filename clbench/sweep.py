@@ -15,9 +15,8 @@ import os
 import tempfile
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from clbench.errors import ClbenchError, MissingExtraError
 from clbench.protocol import RunRequest, execute, resolve

@@ -46,7 +46,7 @@ import mujoco
 import numpy as np
 
 from clbench.tasks.base import Condition, CostExpansion, MujocoTask
-from clbench.tasks.mujoco_sim import control_step, set_physical_state
+from clbench.tasks.mujoco_sim import set_physical_state
 
 
 @dataclass(frozen=True)

@@ -65,12 +65,11 @@ the ceiling a cloned policy can be compared with), per-condition lists, wall tim
 from __future__ import annotations
 
 import copy
-import dataclasses
 import pickle
 import threading
-import time
 import warnings
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -80,8 +79,9 @@ import numpy as np
 from clbench.data import TeacherDataset
 from clbench.errors import ClbenchError, MissingExtraError
 from clbench.registry import register_sequence, register_task
-from clbench.tasks.base import Condition, Task, TaskConfig
+from clbench.tasks.base import Condition, TaskConfig
 from clbench.tasks.gym_batch import EpisodeRecord, GymBatch, give_back, lease
+from clbench.tasks.variation_task import ScriptedTeacherConfig, SeededVariationTask
 
 TEACHER_VERSION = 2  # bump when generate_teacher() changes what it produces (2: states not edited by the expert)
 GYM_ID = "clbench/MetaWorld-v0"
@@ -104,7 +104,6 @@ EXTRA_TASKS = ("peg-insert-side", "door-open")
 OBS_DIM = 39
 ACTION_DIM = 4
 MAX_PATH_LENGTH = 500  # Meta-World raises when stepped past this
-TRAIN_BASE, VALIDATION_BASE, TEST_BASE = 0, 10_000, 20_000
 ENV_MB = 27.0  # measured resident memory of one env (for gym_batch's pool budget)
 
 _UNSTABLE_WARNINGS = ("mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC")
@@ -305,30 +304,18 @@ class MetaWorldConfig(TaskConfig):
     n_test: int = _positive(20, 1, 1000, "held-out test variations")
     n_validation: int = _positive(10, 0, 1000, "validation variations (hyper-parameter selection)")
 
-    def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if not f.metadata["min"] <= v <= f.metadata["max"]:
-                raise ClbenchError(f"metaworld config {f.name}={v} outside [{f.metadata['min']}, {f.metadata['max']}]")
-
 
 @dataclass(frozen=True)
-class MetaWorldTeacherConfig:
+class MetaWorldTeacherConfig(ScriptedTeacherConfig):
     """Meta-World's scripted expert with Gaussian action noise (labels are noise-free)."""
 
-    trajectories_per_condition: int = field(default=10, metadata={"min": 1, "help": "rollouts per training variation"})
-    noise_std: float = field(default=0.1, metadata={"min": 0.0, "max": 2.0, "help": "std of the noise on the applied action (range [-1, 1])"})
-    evaluate_test: bool = field(default=True, metadata={"help": "also measure the noise-free expert on the test set"})
-    seed: int = field(default=0, metadata={"min": 0, "help": "noise seed"})
 
-
-class MetaWorldTask(Task):
+class MetaWorldTask(SeededVariationTask):
     """A Meta-World v3 task; conditions are fixed variation seeds (see the module doc)."""
 
     family: ClassVar[str] = "metaworld"
     description: ClassVar[str] = "Meta-World v3 task with seeded variations and its scripted expert"
     Config: ClassVar[type[TaskConfig]] = MetaWorldConfig
-    provides: ClassVar[frozenset[str]] = frozenset({"env", "teacher_data"})
 
     def __init__(self, name: str, config: MetaWorldConfig | None = None, *, env_name: str) -> None:
         super().__init__(name, config)
@@ -337,7 +324,6 @@ class MetaWorldTask(Task):
         mw = _require_metaworld(f"task {name}")
         self.metaworld_version = getattr(mw, "__version__", None) or _dist_version("metaworld")
         _env_class(self.env_name)  # fails early on a name Meta-World does not have
-        self._conditions: dict[str, list[Condition]] = {}
 
     # -- dimensions and conditions -------------------------------------------------------
     @property
@@ -352,60 +338,31 @@ class MetaWorldTask(Task):
     def horizon(self) -> int:
         return self.config.horizon
 
-    def _variations(self, which: str) -> list[Condition]:
-        if which not in self._conditions:
-            base, n = {
-                "train": (TRAIN_BASE, self.config.n_train),
-                "validation": (VALIDATION_BASE, self.config.n_validation),
-                "test": (TEST_BASE, self.config.n_test),
-            }[which]
-            variations = list(range(base, base + n))
-            vecs = _rand_vecs(self.env_name, variations)
-            self._conditions[which] = [
-                Condition({"variation": float(v), **{f"rv{k}": float(x) for k, x in enumerate(vec)}})
-                for v, vec in zip(variations, vecs)
-            ]
-        return list(self._conditions[which])
+    def _conditions_of(self, variations: list[int]) -> list[Condition]:
+        vecs = _rand_vecs(self.env_name, variations)
+        return [
+            Condition({"variation": float(v), **{f"rv{k}": float(x) for k, x in enumerate(vec)}})
+            for v, vec in zip(variations, vecs)
+        ]
 
-    def train_conditions(self) -> list[Condition]:
-        return self._variations("train")
+    def _wrap(self, condition: Condition, raw: Any = None) -> MetaWorldEnv:
+        return MetaWorldEnv(self.env_name, condition, self.horizon, raw=raw)
 
-    def test_conditions(self) -> list[Condition]:
-        return self._variations("test")
+    def _lease_raw(self, n: int) -> list[Any]:
+        return _lease(self.env_name, n)
 
-    def validation_conditions(self) -> list[Condition]:
-        return self._variations("validation")
-
-    # -- simulation ------------------------------------------------------------------------
-    def batch(self, conditions: list[Condition]) -> GymBatch:
-        name, horizon = self.env_name, self.horizon
-
-        def envs_for(conds: list[Condition]) -> list[MetaWorldEnv]:
-            raws = _lease(name, len(conds))
-            return [MetaWorldEnv(name, c, horizon, raw=r) for c, r in zip(conds, raws)]
-
-        def release(envs: list[MetaWorldEnv]) -> None:
-            _give_back(name, [e.raw for e in envs])
-
-        return GymBatch(conditions, envs_for, judge=self.judge, release=release)
-
-    def make_env(self, condition: Condition | None = None) -> MetaWorldEnv:
-        return MetaWorldEnv(self.env_name, condition or self.train_conditions()[0], self.horizon)
+    def _give_back_raw(self, raws: list[Any]) -> None:
+        _give_back(self.env_name, raws)
 
     def judge(self, condition: Condition, record: EpisodeRecord) -> tuple[bool, float, dict[str, float]]:
         """Success at any step.  Score: the largest ``in_place_reward`` of the episode, Meta-World's
         own [0, 1] measure of how close the object came to its goal (``obj_to_target`` is not
         informative for every env: door-open reports 0 throughout)."""
-        flags = [bool(i.get("success", False)) for i in record.infos]
-        first = next((t + 1 for t, f in enumerate(flags) if f), -1)
+        success, extras = self.success_steps(record)
         dist = [i["obj_to_target"] for i in record.infos if "obj_to_target" in i]
         place = [i["in_place_reward"] for i in record.infos if "in_place_reward" in i]
-        extras = {
-            "success_at_end": float(bool(flags) and flags[-1]),
-            "first_success_step": float(first),
-            "min_obj_to_target": float(min(dist)) if dist else float("nan"),
-        }
-        return first > 0, float(max(place)) if place else 0.0, extras
+        extras["min_obj_to_target"] = float(min(dist)) if dist else float("nan")
+        return success, float(max(place)) if place else 0.0, extras
 
     # -- teacher ---------------------------------------------------------------------------
     def teacher_config(self) -> MetaWorldTeacherConfig:
@@ -423,64 +380,19 @@ class MetaWorldTask(Task):
             actions = [np.asarray(policy.get_action(np.array(o, dtype=np.float64)), dtype=np.float64) for o in obs]
         return np.clip(np.stack(actions), -1.0, 1.0)
 
+    def _expert_actor(self, sim: GymBatch) -> Callable[[np.ndarray], np.ndarray]:
+        policy = self.expert()
+        return lambda obs: self._expert_actions(policy, obs)
+
     def run_expert(
         self, conditions: list[Condition], noise_std: float = 0.0, rng: np.random.Generator | None = None
     ) -> tuple[np.ndarray, np.ndarray, Any]:
         """Closed-loop expert rollouts: (states (n, T, 39), labels (n, T, 4), outcome)."""
-        policy = self.expert()
-        with self.batch(conditions) as sim:
-            obs = sim.reset()
-            states, labels = [], []
-            for _ in range(self.horizon):
-                label = self._expert_actions(policy, obs)
-                applied = label
-                if noise_std > 0:
-                    assert rng is not None
-                    applied = label + noise_std * rng.standard_normal(label.shape)
-                states.append(obs)
-                labels.append(label)
-                obs = sim.step(applied)
-            outcome = sim.outcome()
-        return np.stack(states, axis=1), np.stack(labels, axis=1), outcome
+        return self.scripted_rollouts(conditions, self._expert_actor, noise_std, rng)
 
     def generate_teacher(self, config: MetaWorldTeacherConfig, seed: int) -> TeacherDataset:
-        t0 = time.perf_counter()
-        train = self.train_conditions()
-        rng = np.random.default_rng(np.random.SeedSequence([int(seed), zlib.crc32(self.env_name.encode())]))
-        states, actions, cond_idx, success = [], [], [], []
-        for _ in range(config.trajectories_per_condition):
-            s, a, out = self.run_expert(train, config.noise_std, rng)
-            states.append(s)
-            actions.append(a)
-            cond_idx.append(np.arange(len(train)))
-            success.append(out.success)
-        states_a = np.concatenate(states)
-        success_a = np.concatenate(success)
-        cond_a = np.concatenate(cond_idx)
-        _, _, nominal = self.run_expert(train)
-        per_cond = [float(np.mean(success_a[cond_a == k])) for k in range(len(train))]
-        metadata: dict[str, Any] = {
-            "algorithm": "metaworld-scripted-expert",
-            "expert": type(self.expert()).__name__,
-            "seed": int(seed),
-            "config": dataclasses.asdict(config),
-            "task": self.fingerprint(),
-            "teacher_success": float(np.mean(success_a)),
-            "success_per_condition": per_cond,
-            "nominal_success": float(np.mean(nominal.success)),
-            "nominal_success_per_condition": [bool(x) for x in nominal.success],
-        }
-        if config.evaluate_test:
-            _, _, test = self.run_expert(self.test_conditions())
-            metadata["expert_test_success"] = float(np.mean(test.success))
-        metadata["seconds"] = time.perf_counter() - t0
-        return TeacherDataset(
-            states=states_a,
-            actions=np.concatenate(actions),
-            condition=cond_a.astype(np.int64),
-            success=success_a.astype(bool),
-            metadata=metadata,
-        )
+        head = {"algorithm": "metaworld-scripted-expert", "expert": type(self.expert()).__name__}
+        return self.scripted_dataset(self._expert_actor, config, seed, head, "expert_test_success")
 
     # -- identity ------------------------------------------------------------------------
     def fingerprint(self) -> dict[str, Any]:

@@ -66,11 +66,9 @@ variation even without noise.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import logging
-import time
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -80,8 +78,9 @@ import numpy as np
 from clbench.data import TeacherDataset
 from clbench.errors import ClbenchError, MissingExtraError
 from clbench.registry import register_sequence, register_task
-from clbench.tasks.base import Condition, Task, TaskConfig
+from clbench.tasks.base import Condition, TaskConfig
 from clbench.tasks.gym_batch import EpisodeRecord, GymBatch, give_back, lease
+from clbench.tasks.variation_task import ScriptedTeacherConfig, SeededVariationTask
 
 TEACHER_VERSION = 2  # bump when the scripted teachers change what they produce (2: door-aligned yaw)
 GYM_ID = "clbench/Robosuite-v0"
@@ -91,7 +90,6 @@ OBS_DIMS = {"Lift": 53, "Door": 57}
 ACTION_DIM = 7
 DEFAULT_HORIZON = {"Lift": 100, "Door": 150}
 POSE_KEYS = {"Lift": ("cube_x", "cube_y", "cube_yaw"), "Door": ("door_x", "door_y", "door_yaw")}
-TRAIN_BASE, VALIDATION_BASE, TEST_BASE = 0, 10_000, 20_000
 ENV_MB = 130.0  # measured resident memory of one env (for gym_batch's pool budget)
 _BUILD_SEED = 0
 _POS_SCALE, _ROT_SCALE = 0.05, 0.5  # OSC_POSE output_max of the default Panda controller
@@ -259,21 +257,10 @@ class RobosuiteConfig(TaskConfig):
     n_test: int = field(default=10, metadata={"min": 1, "max": 500, "help": "held-out test variations"})
     n_validation: int = field(default=4, metadata={"min": 0, "max": 500, "help": "validation variations"})
 
-    def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if not f.metadata["min"] <= v <= f.metadata["max"]:
-                raise ClbenchError(f"robosuite config {f.name}={v} outside [{f.metadata['min']}, {f.metadata['max']}]")
-
 
 @dataclass(frozen=True)
-class RobosuiteTeacherConfig:
+class RobosuiteTeacherConfig(ScriptedTeacherConfig):
     """Our scripted OSC_POSE waypoint teacher with Gaussian action noise (labels noise-free)."""
-
-    trajectories_per_condition: int = field(default=10, metadata={"min": 1, "help": "rollouts per training variation"})
-    noise_std: float = field(default=0.1, metadata={"min": 0.0, "max": 2.0, "help": "std of the noise on the applied action"})
-    evaluate_test: bool = field(default=True, metadata={"help": "also measure the noise-free teacher on the test set"})
-    seed: int = field(default=0, metadata={"min": 0, "help": "noise seed"})
 
 
 # -- scripted teachers -----------------------------------------------------------------------
@@ -408,13 +395,12 @@ SCRIPTS = {"Lift": LiftScript, "Door": DoorScript}
 
 
 # -- the task ----------------------------------------------------------------------------------
-class RobosuiteTask(Task):
+class RobosuiteTask(SeededVariationTask):
     """A robosuite Panda task; conditions are seeded variations (see the module doc)."""
 
     family: ClassVar[str] = "robosuite"
     description: ClassVar[str] = "robosuite Panda task with seeded variations and a scripted teacher"
     Config: ClassVar[type[TaskConfig]] = RobosuiteConfig
-    provides: ClassVar[frozenset[str]] = frozenset({"env", "teacher_data"})
 
     def __init__(self, name: str, config: RobosuiteConfig | None = None, *, env_name: str) -> None:
         super().__init__(name, config)
@@ -424,7 +410,6 @@ class RobosuiteTask(Task):
         self.env_name = env_name
         rs = _require_robosuite(f"task {name}")
         self.robosuite_version = getattr(rs, "__version__", None)
-        self._conditions: dict[str, list[Condition]] = {}
 
     @property
     def state_dim(self) -> int:
@@ -439,15 +424,8 @@ class RobosuiteTask(Task):
         return self.config.horizon or DEFAULT_HORIZON[self.env_name]
 
     # -- conditions ------------------------------------------------------------------------
-    def _variations(self, which: str) -> list[Condition]:
-        if which not in self._conditions:
-            base, n = {
-                "train": (TRAIN_BASE, self.config.n_train),
-                "validation": (VALIDATION_BASE, self.config.n_validation),
-                "test": (TEST_BASE, self.config.n_test),
-            }[which]
-            self._conditions[which] = [self._condition(v) for v in range(base, base + n)]
-        return list(self._conditions[which])
+    def _conditions_of(self, variations: list[int]) -> list[Condition]:
+        return [self._condition(v) for v in variations]
 
     def _condition(self, variation: int) -> Condition:
         key = (self.env_name, variation)
@@ -462,37 +440,19 @@ class RobosuiteTask(Task):
         pose = _POSES[key]
         return Condition({"variation": float(variation), **dict(zip(POSE_KEYS[self.env_name], pose))})
 
-    def train_conditions(self) -> list[Condition]:
-        return self._variations("train")
+    def _wrap(self, condition: Condition, raw: Any = None) -> RobosuiteEnv:
+        return RobosuiteEnv(self.env_name, condition, self.horizon, raw=raw)
 
-    def test_conditions(self) -> list[Condition]:
-        return self._variations("test")
+    def _lease_raw(self, n: int) -> list[Any]:
+        return _lease(self.env_name, n)
 
-    def validation_conditions(self) -> list[Condition]:
-        return self._variations("validation")
-
-    # -- simulation ------------------------------------------------------------------------
-    def batch(self, conditions: list[Condition]) -> GymBatch:
-        name, horizon = self.env_name, self.horizon
-
-        def envs_for(conds: list[Condition]) -> list[RobosuiteEnv]:
-            raws = _lease(name, len(conds))
-            return [RobosuiteEnv(name, c, horizon, raw=r) for c, r in zip(conds, raws)]
-
-        def release(envs: list[RobosuiteEnv]) -> None:
-            _give_back(name, [e.raw for e in envs])
-
-        return GymBatch(conditions, envs_for, judge=self.judge, release=release)
-
-    def make_env(self, condition: Condition | None = None) -> RobosuiteEnv:
-        return RobosuiteEnv(self.env_name, condition or self.train_conditions()[0], self.horizon)
+    def _give_back_raw(self, raws: list[Any]) -> None:
+        _give_back(self.env_name, raws)
 
     def judge(self, condition: Condition, record: EpisodeRecord) -> tuple[bool, float, dict[str, float]]:
         """Success at any step; score = the largest shaped reward of the episode (1 = solved)."""
-        flags = [bool(i.get("success", False)) for i in record.infos]
-        first = next((t + 1 for t, f in enumerate(flags) if f), -1)
-        extras = {"success_at_end": float(bool(flags) and flags[-1]), "first_success_step": float(first)}
-        return first > 0, float(max(record.rewards)) if record.rewards else 0.0, extras
+        success, extras = self.success_steps(record)
+        return success, float(max(record.rewards)) if record.rewards else 0.0, extras
 
     # -- teacher ---------------------------------------------------------------------------
     def teacher_config(self) -> RobosuiteTeacherConfig:
@@ -502,59 +462,16 @@ class RobosuiteTask(Task):
         self, conditions: list[Condition], noise_std: float = 0.0, rng: np.random.Generator | None = None
     ) -> tuple[np.ndarray, np.ndarray, Any]:
         """Closed-loop scripted rollouts: (states (n, T, d), labels (n, T, 7), outcome)."""
-        script_cls = SCRIPTS[self.env_name]
-        with self.batch(conditions) as sim:
-            obs = sim.reset()
-            raws = [env.raw for env in sim.envs]
-            scripts = [script_cls(raw) for raw in raws]
-            states, labels = [], []
-            for _ in range(self.horizon):
-                label = np.stack([s.act(raw) for s, raw in zip(scripts, raws)])
-                applied = label
-                if noise_std > 0:
-                    assert rng is not None
-                    applied = label + noise_std * rng.standard_normal(label.shape)
-                states.append(obs)
-                labels.append(label)
-                obs = sim.step(applied)
-            outcome = sim.outcome()
-        return np.stack(states, axis=1), np.stack(labels, axis=1), outcome
+        return self.scripted_rollouts(conditions, self._script_actor, noise_std, rng)
+
+    def _script_actor(self, sim: GymBatch) -> Callable[[np.ndarray], np.ndarray]:
+        raws = [env.raw for env in sim.envs]
+        scripts = [SCRIPTS[self.env_name](raw) for raw in raws]  # fresh phase state per episode
+        return lambda obs: np.stack([s.act(raw) for s, raw in zip(scripts, raws)])
 
     def generate_teacher(self, config: RobosuiteTeacherConfig, seed: int) -> TeacherDataset:
-        t0 = time.perf_counter()
-        train = self.train_conditions()
-        rng = np.random.default_rng(np.random.SeedSequence([int(seed), zlib.crc32(self.env_name.encode())]))
-        states, actions, cond_idx, success = [], [], [], []
-        for _ in range(config.trajectories_per_condition):
-            s, a, out = self.run_teacher(train, config.noise_std, rng)
-            states.append(s)
-            actions.append(a)
-            cond_idx.append(np.arange(len(train)))
-            success.append(out.success)
-        success_a = np.concatenate(success)
-        cond_a = np.concatenate(cond_idx)
-        _, _, nominal = self.run_teacher(train)
-        metadata: dict[str, Any] = {
-            "algorithm": f"scripted-osc-waypoints-{self.env_name.lower()}",
-            "seed": int(seed),
-            "config": dataclasses.asdict(config),
-            "task": self.fingerprint(),
-            "teacher_success": float(np.mean(success_a)),
-            "success_per_condition": [float(np.mean(success_a[cond_a == k])) for k in range(len(train))],
-            "nominal_success": float(np.mean(nominal.success)),
-            "nominal_success_per_condition": [bool(x) for x in nominal.success],
-        }
-        if config.evaluate_test:
-            _, _, test = self.run_teacher(self.test_conditions())
-            metadata["teacher_test_success"] = float(np.mean(test.success))
-        metadata["seconds"] = time.perf_counter() - t0
-        return TeacherDataset(
-            states=np.concatenate(states),
-            actions=np.concatenate(actions),
-            condition=cond_a.astype(np.int64),
-            success=success_a.astype(bool),
-            metadata=metadata,
-        )
+        head = {"algorithm": f"scripted-osc-waypoints-{self.env_name.lower()}"}
+        return self.scripted_dataset(self._script_actor, config, seed, head, "teacher_test_success")
 
     def fingerprint(self) -> dict[str, Any]:
         out = super().fingerprint()
