@@ -8,6 +8,7 @@ stays fast.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -93,7 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--runs", type=Path, default=Path("runs"), help="root of the run dirs (default runs/)")
     rep.add_argument("--leaderboards", type=Path, default=Path("leaderboards"))
     rep.add_argument("--executor", choices=("local", "ray"), default="local")
-    rep.add_argument("--workers", type=int, default=1)
+    rep.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                     help="parallel runs (default: one per core; runs pin torch to 1 thread, so numbers do not depend on it)")
 
     view = sub.add_parser("view", help="open a run's recording in the rerun viewer")
     view.add_argument("run", type=Path)

@@ -17,7 +17,7 @@ TINY_DDPG = ["steps=100", "learning_starts=20", "batch_size=16", "net=16,16", "p
 
 def test_reproduce_writes_leaderboard_and_report(tmp_path: Path, capsys):
     args = ["reproduce", "smtgps-table2", "--methods", "ddpg", "--seeds", "0:2", "--runs", str(tmp_path / "runs"),
-            "--leaderboards", str(tmp_path / "boards")]
+            "--leaderboards", str(tmp_path / "boards"), "--workers", "1"]
     for o in TINY_DDPG:
         args += ["--set", o]
     assert main(args) == 0
@@ -49,7 +49,7 @@ def test_selection_sweep_runs_on_validation_and_publishes_nothing(tmp_path: Path
                    for lr in ("1e-3", "1e-4"))
     monkeypatch.setitem(TARGETS, "tiny-sweep", dataclasses.replace(sweep_target, name="tiny-sweep", groups=groups, seeds=(0,)))
     boards = tmp_path / "boards"
-    args = ["reproduce", "tiny-sweep", "--runs", str(tmp_path / "runs"), "--leaderboards", str(boards)]
+    args = ["reproduce", "tiny-sweep", "--runs", str(tmp_path / "runs"), "--leaderboards", str(boards), "--workers", "1"]
     for o in TINY_DDPG:
         args += ["--set", o]
     assert main(args) == 0
