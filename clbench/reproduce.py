@@ -194,14 +194,22 @@ def _smtgps_table2(target: Target, runs: dict[str, list[Path]], info: dict[str, 
 
 
 def _smtgps_table3(target: Target, runs: dict[str, list[Path]], info: dict[str, Any]) -> str:
-    lines = ["| method | test positions | distance to target (m) | average cost | success rate | paper distance | paper success |", "|---|---|---|---|---|---|---|"]
+    """Final-row distance, cost and success over all test positions; beside them each task's
+    success right after learning it and the forgetting (after-learning minus final), which is
+    what separates SMT-GPS from policy1.  Batch methods are labelled as the upper bound."""
+    lines = ["| method | test positions | distance to target (m) | average cost | success rate | success right after learning each task | forgetting | paper distance | paper success |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for g in target.groups:
         rows = _per_task_last_row(runs[g.name])
         by_seed = rows.groupby("seed")
+        ms = _metrics(runs[g.name])
+        diag = [float(np.mean(np.diag(np.asarray(m["R"], float)[1:]))) for m in ms]  # R: init row first
+        forget = [float(np.mean(m["forgetting_per_task"])) for m in ms]
+        label = f"{g.name} (batch upper bound)" if any(m.get("upper_bound") for m in ms) else g.name
         paper = target.paper.get(g.name, ("n/a", "n/a"))
         lines.append(
-            f"| {g.name} | {int(by_seed.size().iloc[0])} | {_fmt(list(by_seed['score'].mean()), digits=4)} | {_fmt(list(-by_seed['return'].mean()), digits=1)} "
-            f"| {_fmt(list(by_seed['success'].mean()))} | {paper[0]} | {paper[1]} |"
+            f"| {label} | {int(by_seed.size().iloc[0])} | {_fmt(list(by_seed['score'].mean()), digits=4)} | {_fmt(list(-by_seed['return'].mean()), digits=1)} "
+            f"| {_fmt(list(by_seed['success'].mean()))} | {_fmt(diag)} | {_fmt(forget)} | {paper[0]} | {paper[1]} |"
         )
     return "\n".join(lines)
 
