@@ -63,11 +63,11 @@ def test_check_env_passes_on_the_wrapper(name):
 
 def test_conditions_are_fixed_disjoint_and_deterministic(door):
     train, val, test = door.train_conditions(), door.validation_conditions(), door.test_conditions()
-    assert (len(train), len(val), len(test)) == (4, 10, 20)
+    assert (len(train), len(val), len(test)) == (40, 10, 20)
     seeds = [{c.params["variation"] for c in s} for s in (train, val, test)]
     assert not (seeds[0] & seeds[1]) and not (seeds[0] & seeds[2]) and not (seeds[1] & seeds[2])
     vecs = {tuple(rand_vec_of(c)) for c in train + val + test}
-    assert len(vecs) == 34  # every variation places the object differently
+    assert len(vecs) == 70  # every variation places the object differently
     again = MetaWorldTask("mw-door-open", env_name="door-open")
     assert [c.params for c in again.test_conditions()] == [c.params for c in test]
 
@@ -240,3 +240,16 @@ def test_batch_releases_envs_between_episodes(door):
     assert sim.envs == []  # every row truncated: the envs went back to the pool
     assert gym_batch.pooled(("metaworld", "door-open-v3")) >= 3
     assert sim.outcome().success.shape == (3,)  # the records outlive the lease
+
+
+def test_teacher_rollouts_in_chunks_equal_one_batch(monkeypatch):
+    """A dataset is made in batches of at most ``teacher_batch`` envs (robosuite's are heavy);
+    noise-free, the chunking must not change a single state."""
+    task = MetaWorldTask("mw-door-open", MetaWorldConfig(horizon=25, n_train=3, n_test=1), env_name="door-open")
+    conds = task.train_conditions()
+    whole = task._chunked_rollouts(conds, task._expert_actor)
+    monkeypatch.setattr(MetaWorldTask, "teacher_batch", 2)
+    chunked = task._chunked_rollouts(conds, task._expert_actor)
+    for a, b in zip(whole, chunked):
+        np.testing.assert_array_equal(a, b)
+    assert whole[0].shape == (3, 25, 39)

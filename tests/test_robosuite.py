@@ -55,11 +55,11 @@ def test_check_env_passes_on_the_wrapper(name, dim):
 
 def test_conditions_are_fixed_disjoint_and_deterministic(lift):
     train, val, test = lift.train_conditions(), lift.validation_conditions(), lift.test_conditions()
-    assert (len(train), len(val), len(test)) == (4, 4, 10)
+    assert (len(train), len(val), len(test)) == (40, 4, 10)
     seeds = [{c.params["variation"] for c in s} for s in (train, val, test)]
     assert not (seeds[0] & seeds[1]) and not (seeds[0] & seeds[2]) and not (seeds[1] & seeds[2])
     poses = {(c.params["cube_x"], c.params["cube_y"], c.params["cube_yaw"]) for c in train + val + test}
-    assert len(poses) == 18  # every variation places the cube differently
+    assert len(poses) == 54  # every variation places the cube differently
 
 
 def test_same_condition_same_start_different_conditions_differ(lift):

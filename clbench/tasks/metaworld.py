@@ -41,7 +41,7 @@ own layout) is drawn by Meta-World's own seeded sampler (``env.seed(s)`` with
 honoured, with s = SeedSequence([crc32(env name), v]); it is then frozen (``set_task``), and
 every reset of that condition starts from the same state.  Condition parameters are
 ``variation`` and the rand_vec components ``rv0..rvK`` (for grids.csv).  Training variations
-0..n_train-1 (4), validation 10000.. (10), test 20000.. (20): disjoint by construction,
+0..n_train-1 (40), validation 10000.. (10), test 20000.. (20): disjoint by construction,
 deterministic, the same on every machine with the same metaworld version (recorded in the
 task fingerprint).
 
@@ -52,7 +52,7 @@ env steps/s with the expert in the loop on this machine.
 
 Teacher.  Meta-World's scripted expert of the env (``metaworld.policies.ENV_POLICY_MAP``),
 stepped through the same ``GymBatch`` as the evaluation: per training condition
-``trajectories_per_condition`` (10) rollouts of ``horizon`` steps where the applied action is
+``trajectories_per_condition`` (1) rollouts of ``horizon`` steps where the applied action is
 clip(expert(obs) + noise_std * N(0, I)) (noise from the teacher seed; 0.1 by default, so the
 dataset covers states around the expert's path) and the label is the noise-free clipped expert
 action at the visited observation (the experts edit the array they are given in place, so they
@@ -300,7 +300,7 @@ def _positive(default: int, lo: int, hi: int, help: str) -> Any:
 @dataclass(frozen=True)
 class MetaWorldConfig(TaskConfig):
     horizon: int = _positive(200, 1, MAX_PATH_LENGTH, "control steps per episode (Continual World: 200)")
-    n_train: int = _positive(4, 1, 100, "training variations (teacher data)")
+    n_train: int = _positive(40, 1, 200, "training variations (teacher data; one trajectory each by default)")
     n_test: int = _positive(20, 1, 1000, "held-out test variations")
     n_validation: int = _positive(10, 0, 1000, "validation variations (hyper-parameter selection)")
 
@@ -424,7 +424,7 @@ for _env in CW10 + EXTRA_TASKS:
         f"mw-{_env}",
         MetaWorldTask,
         env_name=_env,
-        description=f"Meta-World {_env}-v3 (extra metaworld): 4 train / 20 test variations, scripted expert",
+        description=f"Meta-World {_env}-v3 (extra metaworld): 40 train / 20 test variations, scripted expert",
     )
 register_sequence("cw10", [f"mw-{e}" for e in CW10], description="Continual World CW10 (Meta-World v3)")
 register_sequence(

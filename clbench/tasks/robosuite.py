@@ -30,7 +30,7 @@ built under ``np.random.seed(0)`` (same model for all conditions) and every rese
 v runs under ``np.random.seed(s)``, s = SeedSequence([crc32(env), v]); the global state is
 restored afterwards, so nothing else sees it.  Condition = variation seed v; parameters are
 ``variation`` and the initial object pose it produces (Lift ``cube_x, cube_y, cube_yaw``;
-Door ``door_x, door_y, door_yaw``).  Training variations 0..3, validation 10000.. (4), test
+Door ``door_x, door_y, door_yaw``).  Training variations 0..39, validation 10000.. (4), test
 20000.. (10): disjoint, deterministic; a reused env reproduces a fresh one exactly (tested).
 
 Horizon.  Lift 100, Door 150 control steps (5 s, 7.5 s) by default (``--set task.horizon=``).
@@ -253,7 +253,7 @@ class RobosuiteEnv(gym.Env):
 @dataclass(frozen=True)
 class RobosuiteConfig(TaskConfig):
     horizon: int = field(default=0, metadata={"min": 0, "max": 2000, "help": "control steps per episode (0 = the task's default: Lift 100, Door 150)"})
-    n_train: int = field(default=4, metadata={"min": 1, "max": 100, "help": "training variations (teacher data)"})
+    n_train: int = field(default=40, metadata={"min": 1, "max": 200, "help": "training variations (teacher data; one trajectory each by default)"})
     n_test: int = field(default=10, metadata={"min": 1, "max": 500, "help": "held-out test variations"})
     n_validation: int = field(default=4, metadata={"min": 0, "max": 500, "help": "validation variations"})
 
@@ -401,6 +401,7 @@ class RobosuiteTask(SeededVariationTask):
     family: ClassVar[str] = "robosuite"
     description: ClassVar[str] = "robosuite Panda task with seeded variations and a scripted teacher"
     Config: ClassVar[type[TaskConfig]] = RobosuiteConfig
+    teacher_batch: ClassVar[int] = 10  # ~130 MB and seconds to build per env
 
     def __init__(self, name: str, config: RobosuiteConfig | None = None, *, env_name: str) -> None:
         super().__init__(name, config)
@@ -490,8 +491,8 @@ def make_robosuite_env(env_name: str = "Lift", variation: int = 0, horizon: int 
 
 
 # -- registration (no robosuite import) ----------------------------------------------------------
-register_task("rs-lift", RobosuiteTask, env_name="Lift", description="robosuite Lift, Panda OSC_POSE (extra robosuite): 4 train / 10 test variations")
-register_task("rs-door", RobosuiteTask, env_name="Door", description="robosuite Door (latched), Panda OSC_POSE (extra robosuite): 4 train / 10 test variations")
+register_task("rs-lift", RobosuiteTask, env_name="Lift", description="robosuite Lift, Panda OSC_POSE (extra robosuite): 40 train / 10 test variations")
+register_task("rs-door", RobosuiteTask, env_name="Door", description="robosuite Door (latched), Panda OSC_POSE (extra robosuite): 40 train / 10 test variations")
 register_sequence("rs-lift-door", ["rs-lift", "rs-door"], description="robosuite Lift, then Door")
 if GYM_ID not in gym.registry:
     gym.register(GYM_ID, entry_point="clbench.tasks.robosuite:make_robosuite_env")

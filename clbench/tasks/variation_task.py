@@ -34,9 +34,15 @@ TRAIN_BASE, VALIDATION_BASE, TEST_BASE = 0, 10_000, 20_000
 
 @dataclass(frozen=True)
 class ScriptedTeacherConfig:
-    """A scripted teacher's dataset: noisy rollouts per training condition, noise-free labels."""
+    """A scripted teacher's dataset: noisy rollouts per training condition, noise-free labels.
 
-    trajectories_per_condition: int = field(default=10, metadata={"min": 1, "help": "rollouts per training variation"})
+    One trajectory for each of 40 training variations by default, not ten for each of four (the
+    paper tasks' layout), at the same number of pairs: a clone has to generalise to held-out
+    placements, and measured on ``mw-peg-insert-side`` (finetune, seed 0, 20 test variations)
+    4 x 10 gave 0.00, 20 x 2 gave 0.50 and 40 x 1 gave 0.90 success.
+    """
+
+    trajectories_per_condition: int = field(default=1, metadata={"min": 1, "help": "rollouts per training variation"})
     noise_std: float = field(default=0.1, metadata={"min": 0.0, "max": 2.0, "help": "std of the noise on the applied action (range [-1, 1])"})
     evaluate_test: bool = field(default=True, metadata={"help": "also measure the noise-free teacher on the test set"})
     seed: int = field(default=0, metadata={"min": 0, "help": "noise seed"})
@@ -46,6 +52,7 @@ class SeededVariationTask(Task):
     """Training, validation and test conditions from disjoint ranges of variation seeds."""
 
     provides: ClassVar[frozenset[str]] = frozenset({"env", "teacher_data"})  # a scripted teacher
+    teacher_batch: ClassVar[int] = 40  # at most this many envs alive at once while making a dataset
     env_name: str
 
     def __init__(self, name: str, config: TaskConfig | None = None) -> None:
@@ -132,6 +139,15 @@ class SeededVariationTask(Task):
             outcome = sim.outcome()
         return np.stack(states, axis=1), np.stack(labels, axis=1), outcome
 
+    def _chunked_rollouts(
+        self, conditions: list[Condition], make_actor: ActorFactory, noise_std: float = 0.0, rng: np.random.Generator | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``scripted_rollouts`` in batches of at most ``teacher_batch`` envs: (states, labels, success)."""
+        parts = [self.scripted_rollouts(conditions[i : i + self.teacher_batch], make_actor, noise_std, rng)
+                 for i in range(0, len(conditions), self.teacher_batch)]
+        return (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
+                np.concatenate([np.asarray(p[2].success, bool) for p in parts]))
+
     def scripted_dataset(
         self, make_actor: ActorFactory, config: Any, seed: int, metadata: dict[str, Any], test_key: str
     ) -> TeacherDataset:
@@ -144,14 +160,14 @@ class SeededVariationTask(Task):
         rng = np.random.default_rng(np.random.SeedSequence([int(seed), zlib.crc32(self.env_name.encode())]))
         states, actions, cond_idx, success = [], [], [], []
         for _ in range(config.trajectories_per_condition):
-            s, a, out = self.scripted_rollouts(train, make_actor, config.noise_std, rng)
+            s, a, ok = self._chunked_rollouts(train, make_actor, config.noise_std, rng)
             states.append(s)
             actions.append(a)
             cond_idx.append(np.arange(len(train)))
-            success.append(out.success)
+            success.append(ok)
         success_a = np.concatenate(success)
         cond_a = np.concatenate(cond_idx)
-        _, _, nominal = self.scripted_rollouts(train, make_actor)
+        nominal = self._chunked_rollouts(train, make_actor)[2]
         metadata = {
             **metadata,
             "seed": int(seed),
@@ -159,12 +175,11 @@ class SeededVariationTask(Task):
             "task": self.fingerprint(),
             "teacher_success": float(np.mean(success_a)),
             "success_per_condition": [float(np.mean(success_a[cond_a == k])) for k in range(len(train))],
-            "nominal_success": float(np.mean(nominal.success)),
-            "nominal_success_per_condition": [bool(x) for x in nominal.success],
+            "nominal_success": float(np.mean(nominal)),
+            "nominal_success_per_condition": [bool(x) for x in nominal],
         }
         if config.evaluate_test:
-            _, _, test = self.scripted_rollouts(self.test_conditions(), make_actor)
-            metadata[test_key] = float(np.mean(test.success))
+            metadata[test_key] = float(np.mean(self._chunked_rollouts(self.test_conditions(), make_actor)[2]))
         metadata["seconds"] = time.perf_counter() - t0
         return TeacherDataset(
             states=np.concatenate(states),
