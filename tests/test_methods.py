@@ -170,7 +170,7 @@ def test_running_moments_floor_keeps_near_constant_dims_sane():
 def test_pgpl_reconstruction_reduction_scales_only_the_training_term(tmp_path: Path):
     from clbench.methods.pgpl import PGPLConfig
 
-    assert PGPLConfig().rec_reduction in ("sum", "mean") and PGPLConfig().head_input == "sample"
+    assert PGPLConfig().rec_reduction == "sum" and PGPLConfig().head_input == "sample"  # eq. 4, eq. 2
     import pandas as pd
 
     losses = {}

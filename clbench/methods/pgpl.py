@@ -7,12 +7,14 @@ earlier heads are untouched and cannot be forgotten.  At test time the task is t
 reconstruction loss: the probe's mean reconstruction loss is compared with each learned task's
 stored mean training reconstruction loss, and the closest wins (the paper's equation 9).
 
-The reconstruction term is the per-dimension mean squared error, the same reduction as the
-policy loss: the paper gives alpha = 0.7 between the two terms but not their reduction, and a
-sum over the 38 state dims would weigh reconstruction 38 times more per dimension than the
-policy (measured on ``peg``, seeds 0-2: sum 0.17 / 0.00 / 0.00, mean 0.44 / 0.06 / 0.36
-grid success; the sum's policy loss stays at 0.20, the mean's reaches 0.10).  The stored
-per-task losses for task identity are sums, like the probe's: both sides of eq. 9 agree.
+The reconstruction term is the squared error summed over the state dims — the Gaussian
+negative log-likelihood the paper's equation 4 names — beside the policy MSE averaged over the
+action dims.  ``rec_reduction=mean`` averages it instead (the paper gives alpha = 0.7 but no
+reduction).  Measured (seed 0): on ``peg`` alone the mean gives the better peg clone (grid
+0.44 vs 0.17; seeds 1-2: 0.06 / 0.36 vs 0.00 / 0.00), but on ``peg,door`` it ruins the door
+(0.03 vs 0.69): primitives trained with less pressure to describe the state carry less that a
+later task can use, which is the method's premise.  The stored per-task losses for task
+identity are sums, like the probe's, whatever the training reduction.
 
 Inputs are standardised with the first task's statistics, frozen with the VAE; each head has
 its own target scale.  Primitives are sampled (mu + std * eps) in training and taken at the
@@ -41,8 +43,8 @@ class PGPLConfig(MethodConfig):
     head: tuple[int, ...] = field(default=(32,), metadata={"help": "policy head hidden sizes"})
     rec_weight: float = field(default=0.7, metadata={"min": 0.0, "help": "alpha: weight of the reconstruction loss"})
     rec_reduction: str = field(
-        default="mean",
-        metadata={"help": "reconstruction error over state dims: averaged (MSE, like the policy loss) or summed", "choices": ("sum", "mean")},
+        default="sum",
+        metadata={"help": "reconstruction error over state dims: summed (the Gaussian negative log-likelihood, eq. 4) or averaged", "choices": ("sum", "mean")},
     )
     kl_weight: float = field(default=0.001, metadata={"min": 0.0, "help": "beta: weight of the KL term"})
     lr: float = field(default=1e-3, metadata={"gt": 0.0, "help": "Adam learning rate"})
