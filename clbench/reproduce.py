@@ -130,6 +130,9 @@ def _pgpl_table1(target: Target, runs: dict[str, list[Path]], info: dict[str, An
     return "\n".join(lines)
 
 
+# Figure 7's series is recorded in the Table II runs too (evaluation draws no random numbers, so
+# it changes no result), which lets Tables I and II share their PGPL runs.
+PGPL_FIG7 = ("curve_every=10",)
 # The baselines' settings in pgpl-table2: the pgpl-sweep target's selections (see its report).
 PGPL_BASELINES: dict[str, tuple[str, ...]] = {"ewc": ("ewc_lambda=100",), "imm": ("merge=mean", "alpha=0.5")}
 EWC_LAMBDAS = (10.0, 100.0, 1000.0, 10000.0)
@@ -219,7 +222,7 @@ TARGETS: dict[str, Target] = {
     for t in (
         Target(
             "pgpl-table2", "PGPL paper Table II: PGPL, finetune, EWC, IMM learning peg then door",
-            (RunGroup("pgpl", "peg,door"), RunGroup("finetune", "peg,door"),
+            (RunGroup("pgpl", "peg,door", PGPL_FIG7), RunGroup("finetune", "peg,door"),
              RunGroup("ewc", "peg,door", PGPL_BASELINES["ewc"]), RunGroup("imm", "peg,door", PGPL_BASELINES["imm"])),
             _pgpl_table2, {"pgpl": "96.29 / 95.87"},
         ),
@@ -229,7 +232,7 @@ TARGETS: dict[str, Target] = {
         ),
         Target(
             "pgpl-table1", "PGPL paper Table I and Figure 7: task identity from reconstruction loss",
-            (RunGroup("pgpl", "peg,door", ("curve_every=10",)),),
+            (RunGroup("pgpl", "peg,door", PGPL_FIG7),),
             _pgpl_table1,
         ),
         Target(

@@ -179,3 +179,14 @@ def test_pgpl_reconstruction_reduction_scales_only_the_training_term(tmp_path: P
         curves = pd.read_csv(res.path / "curves.csv")
         losses[reduction] = curves[curves["name"] == "train/reconstruction_loss"]["value"].iloc[0]
     assert losses["mean"] < losses["sum"] / 2  # averaged over the state dims, not summed
+
+
+def test_pgpl_figure7_series_changes_no_result(tmp_path: Path):
+    """pgpl-table1 and -table2 share runs recorded with curve_every: evaluating during training
+    must leave every number of the run as it is."""
+    plain = run("pgpl", SEQ, seed=0, out=tmp_path / "plain", overrides=TINY)
+    curves = run("pgpl", SEQ, seed=0, out=tmp_path / "curves", overrides=[*TINY, "curve_every=1"])
+    a, b = (json.loads((r.path / "metrics.json").read_text()) for r in (plain, curves))
+    assert a["R"] == b["R"] and a["task_id_accuracy"] == b["task_id_accuracy"]
+    assert (plain.path / "grids.csv").read_bytes() == (curves.path / "grids.csv").read_bytes()
+    assert "eval/success/" in (curves.path / "curves.csv").read_text()
