@@ -22,7 +22,7 @@ FIT = MDGPSConfig(sstep_iterations=300, sstep_batch=20, sstep_lr=3e-3, sstep_wei
 
 
 def _restore(name: str, res, overrides: list[str], after: int):
-    resolved = resolve(RunRequest(method=name, seq=SEQ2, out=res.path.parents[3], overrides=overrides, resume=True))
+    resolved = resolve(RunRequest(method=name, seq=SEQ2, out=res.path.parents[2], overrides=overrides, resume=True))
     method = resolved.method_cls(resolved.method_config, resolved.spec, 0)
     method.load_state_dict(load_checkpoint(res.path / "checkpoints" / f"after-task-{after}.pt")["method"])
     return method
@@ -129,3 +129,20 @@ def test_smt_gps_on_a_task_without_cost_is_a_one_line_error(tmp_path: Path, caps
     err = capsys.readouterr().err.strip()
     assert code == 2
     assert len(err.splitlines()) == 1 and "needs cost" in err and "mw-door-open" in err
+
+
+def test_smt_gps_resumed_after_task_0_equals_the_unbroken_run(smt_runs, tmp_path: Path):
+    """The state (policy, anchors with their Fisher) is all a later task needs."""
+    import shutil
+
+    from clbench.protocol import execute
+
+    whole, other, _ = smt_runs
+    shutil.copytree(other.path.parents[2], tmp_path / "b")  # a finished copy, then broken after task 0
+    broken = tmp_path / "b" / other.path.relative_to(other.path.parents[2])
+    (broken / "metrics.json").unlink()
+    (broken / "checkpoints" / "after-task-1.pt").unlink()
+    resumed = execute(resolve(RunRequest(method="smt_gps", seq=SEQ2, seed=0, out=tmp_path / "b", overrides=TINY, resume=True)))
+    assert resumed.resumed_from == 0
+    for f in ("metrics.json", "grids.csv"):
+        assert (resumed.path / f).read_bytes() == (whole.path / f).read_bytes(), f

@@ -22,6 +22,14 @@ Iteration (``MDGPS.iteration``):
    ``sstep_history`` = k > 1 the states of the last k iterations' samples are used (GPS: the
    current ones only, k = 1).
 
+For SMT-GPS (``clbench.methods.smt_gps``) an instance can continue a given ``GlobalPolicy``
+(warm start from the previous condition) and add EWC terms (``Anchor``: theta*, diagonal
+Fisher ``GlobalPolicy.fisher``, weight) to every S-step; ``fit_successful`` is the extra
+S-step on the successful rollouts of each condition's best recent controller (optionally with
+DAgger rounds of global-policy rollouts).  A C-step whose LQR backward pass fails for every
+eta (a fault left the fitted dynamics unusable) keeps the condition's controller for the next
+iteration instead of aborting the run.
+
 Step-size rule ('laplace'): with Laplace cost estimates prev = pi_lin(prev) under the previous
 dynamics and cost, pred = the controller the current samples came from under the previous
 dynamics and cost, cur = pi_lin(cur) under the current ones, each averaged over the

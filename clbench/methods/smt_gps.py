@@ -25,6 +25,13 @@ makes each earlier condition's term the quadratic model of its own S-step loss, 
 much as the current condition's loss — the batch MDGPS objective, up to the diagonal
 approximation (the paper gives no value; its analysis assumes 0 < lambda_i < 1).
 
+Our additions, each a key: ``local_init="ilqr"`` starts the local controllers from the
+teacher's iLQR solution instead of GPS's pose-holding ``init_lqr`` (the pendulum default:
+from ``init_lqr`` the KL-bounded steps never find the pumping swing-up); ``dagger_rounds``
+(default 0, the paper) adds global-policy rollouts labelled by the local controllers after the
+final S-step.  Measured numbers and what falls short of the paper: README, "SMT-GPS and the
+MDGPS upper bound", and ``benchmarks/README.md``.
+
 The method needs the task's simulator and cost (``needs = {"cost"}``): tasks without a cost
 expansion (Meta-World, robosuite) are refused by the protocol with a one-line error.
 """
