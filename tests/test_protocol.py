@@ -104,10 +104,13 @@ def test_sigkill_mid_task_2_then_resume_is_byte_identical(tmp_path: Path):
 
 
 def test_ctrl_c_leaves_a_resumable_run_and_says_how(tmp_path: Path):
-    proc = _cli(["run", *KILL_ARGS, "--out", str(tmp_path)])
+    # a longer second task than KILL_ARGS', so that on a loaded machine the signal still lands in it
+    args = [a if a != "epochs=60" else "epochs=200" for a in KILL_ARGS]
+    proc = _cli(["run", *args, "--out", str(tmp_path)])
     deadline = time.time() + 300
     while time.time() < deadline and not list(tmp_path.glob("*/*/*/checkpoints/after-task-0.pt")):
         time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before the signal could be sent"
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130
