@@ -430,3 +430,24 @@ def test_gps_teacher_best_tested_controllers():
         assert rec["dataset_controller_age"] == int(np.argmin(costs))
         assert costs[1] == pytest.approx(md["iteration_records"][-1]["sample_cost"][ci])
         assert costs[3] == pytest.approx(md["iteration_records"][0]["sample_cost"][ci])
+
+
+def test_mdgps_on_peg_is_deterministic_in_a_fresh_process():
+    """The same seed gives the same local controllers and global policy, also in another
+    process (no hash-seed or import-order dependence): two MDGPS iterations on the peg."""
+    import subprocess
+    import sys
+
+    code = (
+        "import dataclasses, hashlib, numpy as np, torch\n"
+        "from clbench.control.mdgps import MDGPS, MDGPSConfig\n"
+        "from clbench.registry import make_task\n"
+        "torch.set_num_threads(1); torch.manual_seed(0)\n"
+        "alg = MDGPS(make_task('peg'), dataclasses.replace(MDGPSConfig(), iterations=2, sstep_iterations=200), seed=0)\n"
+        "alg.run()\n"
+        "k = np.concatenate([st.traj.K.ravel() for st in alg.states])\n"
+        "w = torch.cat([p.detach().ravel() for p in alg.policy.net.parameters()]).numpy()\n"
+        "print(hashlib.sha256(k.tobytes() + w.tobytes()).hexdigest())\n"
+    )
+    digests = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() for _ in range(2)]
+    assert len(digests[0]) == 64 and digests[0] == digests[1]
