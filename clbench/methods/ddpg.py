@@ -11,7 +11,6 @@ Defaults follow the RL Zoo's Pendulum settings (gamma 0.98, buffer 200000, learn
 
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass, field
 from typing import Any
 

@@ -138,6 +138,7 @@ class TeacherLearner(Method):
         x, y, mask = self.task_pairs(ctx)
         xt, yt = self._normalized(x, y, mask)
         mask_t = torch.as_tensor(mask, dtype=torch.float32)
+        n_actions = mask_t.sum()  # once, not per minibatch
         self.start_task(ctx, xt, yt)
         opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
         n = xt.shape[0]
@@ -149,7 +150,7 @@ class TeacherLearner(Method):
             for b in range(steps_per_epoch):
                 idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
                 pred = self.net(xt[idx])
-                loss = (((pred - yt[idx]) ** 2) * mask_t).sum(1).mean() / mask_t.sum()
+                loss = (((pred - yt[idx]) ** 2) * mask_t).sum(1).mean() / n_actions
                 extra = self.penalty()
                 full = loss + extra if extra is not None else loss
                 opt.zero_grad()

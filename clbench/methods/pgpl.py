@@ -114,6 +114,7 @@ class PGPL(Method):
         y = (torch.as_tensor(ctx.pad_actions(actions), dtype=torch.float32) - ym) / ys
         mask = torch.zeros(self.spec.action_dim)
         mask[: actions.shape[-1]] = 1.0
+        n_actions = mask.sum()  # the task's real action dims, once (not per minibatch)
 
         head = mlp([cfg.latent, *cfg.head, self.spec.action_dim])
         self.heads.append(head)
@@ -140,7 +141,7 @@ class PGPL(Method):
                     mu, log_std = frozen_mu[idx], frozen_log_std[idx]
                 z = mu + torch.exp(log_std) * torch.randn(mu.shape, generator=gen)
                 head_in = z if cfg.head_input == "sample" else mu
-                policy = (((head(head_in) - y[idx]) ** 2) * mask).sum(-1).mean() / mask.sum()
+                policy = (((head(head_in) - y[idx]) ** 2) * mask).sum(-1).mean() / n_actions
                 if train_vae:
                     rec = ((self.vae.decoder(z) - xb) ** 2).sum(-1).mean()
                     if cfg.rec_reduction == "mean":

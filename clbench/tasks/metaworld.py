@@ -316,6 +316,8 @@ class MetaWorldTask(SeededVariationTask):
     family: ClassVar[str] = "metaworld"
     description: ClassVar[str] = "Meta-World v3 task with seeded variations and its scripted expert"
     Config: ClassVar[type[TaskConfig]] = MetaWorldConfig
+    raw_lease = staticmethod(_lease)
+    raw_give_back = staticmethod(_give_back)
 
     def __init__(self, name: str, config: MetaWorldConfig | None = None, *, env_name: str) -> None:
         super().__init__(name, config)
@@ -347,12 +349,6 @@ class MetaWorldTask(SeededVariationTask):
 
     def _wrap(self, condition: Condition, raw: Any = None) -> MetaWorldEnv:
         return MetaWorldEnv(self.env_name, condition, self.horizon, raw=raw)
-
-    def _lease_raw(self, n: int) -> list[Any]:
-        return _lease(self.env_name, n)
-
-    def _give_back_raw(self, raws: list[Any]) -> None:
-        _give_back(self.env_name, raws)
 
     def judge(self, condition: Condition, record: EpisodeRecord) -> tuple[bool, float, dict[str, float]]:
         """Success at any step.  Score: the largest ``in_place_reward`` of the episode, Meta-World's

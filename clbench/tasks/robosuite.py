@@ -401,6 +401,8 @@ class RobosuiteTask(SeededVariationTask):
     family: ClassVar[str] = "robosuite"
     description: ClassVar[str] = "robosuite Panda task with seeded variations and a scripted teacher"
     Config: ClassVar[type[TaskConfig]] = RobosuiteConfig
+    raw_lease = staticmethod(_lease)
+    raw_give_back = staticmethod(_give_back)
     teacher_batch: ClassVar[int] = 10  # ~130 MB and seconds to build per env
 
     def __init__(self, name: str, config: RobosuiteConfig | None = None, *, env_name: str) -> None:
@@ -443,12 +445,6 @@ class RobosuiteTask(SeededVariationTask):
 
     def _wrap(self, condition: Condition, raw: Any = None) -> RobosuiteEnv:
         return RobosuiteEnv(self.env_name, condition, self.horizon, raw=raw)
-
-    def _lease_raw(self, n: int) -> list[Any]:
-        return _lease(self.env_name, n)
-
-    def _give_back_raw(self, raws: list[Any]) -> None:
-        _give_back(self.env_name, raws)
 
     def judge(self, condition: Condition, record: EpisodeRecord) -> tuple[bool, float, dict[str, float]]:
         """Success at any step; score = the largest shaped reward of the episode (1 = solved)."""

@@ -6,7 +6,7 @@ condition sets are disjoint by construction — training seeds 0.., validation 1
 20000.. — so no test variation is ever seen by a teacher or a hyper-parameter sweep.  Envs are
 leased from ``gym_batch``'s pool for the length of an episode, because these envs are heavy.
 A subclass says how a seed becomes a placement (``_conditions_of``), how an env is wrapped for a
-condition (``_wrap``) and where its raw envs come from (``_lease_raw`` / ``_give_back_raw``).
+condition (``_wrap``) and where its raw envs come from (``raw_lease`` / ``raw_give_back``).
 """
 
 from __future__ import annotations
@@ -68,11 +68,15 @@ class SeededVariationTask(Task):
     def _wrap(self, condition: Condition, raw: Any = None) -> gym.Env:
         """The Gymnasium env of one condition, around a leased raw env (or a new one)."""
 
-    @abstractmethod
-    def _lease_raw(self, n: int) -> list[Any]: ...
+    # the family's pool functions for raw envs: lease(env_name, n), give_back(env_name, raws)
+    raw_lease: ClassVar[Callable[[str, int], list[Any]]]
+    raw_give_back: ClassVar[Callable[[str, list[Any]], None]]
 
-    @abstractmethod
-    def _give_back_raw(self, raws: list[Any]) -> None: ...
+    def _lease_raw(self, n: int) -> list[Any]:
+        return type(self).raw_lease(self.env_name, n)
+
+    def _give_back_raw(self, raws: list[Any]) -> None:
+        type(self).raw_give_back(self.env_name, raws)
 
     # -- conditions -------------------------------------------------------------------------
     def _variations(self, which: str) -> list[Condition]:
