@@ -288,7 +288,9 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
         return _finished_result(run)
 
     torch.set_num_threads(1)
-    torch.use_deterministic_algorithms(True)
+    # torch.use_deterministic_algorithms(True) would also import the compiler (1.5 s, measured)
+    # only to set its flag; clbench never compiles, so set the ATen switch alone.
+    torch._C._set_deterministic_algorithms(True)
     log_lines: list[str] = []
 
     def message(text: str) -> None:

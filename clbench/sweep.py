@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import shutil
 import tempfile
 import time
 from collections.abc import Callable, Iterable
@@ -120,6 +121,7 @@ def run_ray(requests: list[RunRequest], workers: int, address: str | None, on_do
         import ray
     except ImportError:
         raise MissingExtraError("ray", "--executor ray") from None
+    own_temp = not os.environ.get("CLBENCH_RAY_TMP")
     temp = Path(os.environ.get("CLBENCH_RAY_TMP") or tempfile.mkdtemp(prefix="clbench-ray-"))
     token = temp / "auth-token"
     if not token.exists():
@@ -148,6 +150,8 @@ def run_ray(requests: list[RunRequest], workers: int, address: str | None, on_do
     finally:
         if started:
             ray.shutdown()
+            if own_temp:  # a private cluster's session files are of no use once it is down
+                shutil.rmtree(temp, ignore_errors=True)
 
 
 def sweep(spec: SweepSpec, executor: str = "local", workers: int = 1, ray_address: str | None = None,

@@ -46,6 +46,7 @@ def test_every_method_is_deterministic_and_seed_sensitive(name: str, tmp_path: P
         assert (a.path / f).read_bytes() == (b.path / f).read_bytes(), f
     differs = [(a.path / f).read_bytes() != (c.path / f).read_bytes() for f in ("curves.csv", "grids.csv")]
     assert any(differs)
+    assert torch.are_deterministic_algorithms_enabled()  # the run switched torch's deterministic mode on
 
 
 @pytest.mark.parametrize("name", sorted(BUDGETS))

@@ -79,15 +79,20 @@ class DDPG(Method):
 
     def _build(self, env: gym.Env, cfg: DDPGConfig, seed: int) -> Any:
         from stable_baselines3 import DDPG as SB3DDPG
+        from stable_baselines3.common.logger import Logger
         from stable_baselines3.common.noise import NormalActionNoise
 
         noise = NormalActionNoise(np.zeros(self.spec.action_dim), cfg.noise_std * np.ones(self.spec.action_dim))
-        return SB3DDPG(
+        model = SB3DDPG(
             "MlpPolicy", env, learning_rate=cfg.lr, buffer_size=cfg.buffer_size, learning_starts=cfg.learning_starts,
             batch_size=cfg.batch_size, tau=cfg.tau, gamma=cfg.gamma, train_freq=cfg.train_freq,
             gradient_steps=cfg.gradient_steps, action_noise=noise, policy_kwargs={"net_arch": list(cfg.net)},
             seed=seed, device="cpu", verbose=0,
         )
+        # SB3's default logger makes an empty SB3-<date> folder in the temp dir on every learn();
+        # clbench logs through ctx.log, so the agent gets a logger with no outputs.
+        model.set_logger(Logger(folder=None, output_formats=[]))
+        return model
 
     def learn(self, ctx: LearnContext) -> None:
         cfg: DDPGConfig = ctx.config

@@ -24,6 +24,7 @@ from torch import nn
 
 from clbench.methods.base import LearnContext, Method, MethodConfig, SequenceSpec
 from clbench.methods.nets import mlp
+from clbench.methods.optim import FusedAdam
 
 
 @dataclass(frozen=True)
@@ -140,7 +141,7 @@ class TeacherLearner(Method):
         mask_t = torch.as_tensor(mask, dtype=torch.float32)
         n_actions = mask_t.sum()  # once, not per minibatch
         self.start_task(ctx, xt, yt)
-        opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
+        opt = FusedAdam(self.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         n = xt.shape[0]
         gen = torch.Generator().manual_seed(int(ctx.rng.integers(2**31)))
         steps_per_epoch = (n + cfg.batch_size - 1) // cfg.batch_size

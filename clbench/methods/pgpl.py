@@ -33,6 +33,7 @@ from torch import nn
 from clbench.methods.base import LearnContext, Method, MethodConfig, SequenceSpec
 from clbench.methods.learner import RunningMoments
 from clbench.methods.nets import mlp
+from clbench.methods.optim import FusedAdam
 from clbench.registry import register_method
 
 
@@ -122,7 +123,7 @@ class PGPL(Method):
         for p in self.vae.parameters():
             p.requires_grad_(train_vae)
         params = list(head.parameters()) + (list(self.vae.parameters()) if train_vae else [])
-        opt = torch.optim.Adam(params, lr=cfg.lr, fused=True)
+        opt = FusedAdam(params, lr=cfg.lr)
         if not train_vae:  # a frozen encoder gives the same mean and std every epoch
             with torch.no_grad():
                 frozen_mu, frozen_log_std = self.vae.encode(x)
