@@ -7,6 +7,13 @@ the whole grid) is timed against the lower bound of the same work: raw stepping 
 — plus one batched forward of the same network per step on the same-shaped observations,
 nothing else.  Target: ratio <= 1.3.
 
+A bound counts as the lower bound only if it steps the same physics: the script compares each
+bound's final (qpos, qvel) with clbench's.  For contact tasks ``mujoco.rollout`` called once
+per control step does not: it restarts the constraint solver's warm start at every call (the
+API takes an initial warm start but returns none), so its trajectories drift (1e-4 to 1e-2
+after 100 steps) and it is cheaper than the work clbench must do.  For those tasks the
+headline is the ``mj_step`` loop; the ratio to the fastest bound of all is printed beside it.
+
     python benchmarks/eval_lower_bound.py [--task peg] [--repeats 5]
 """
 
@@ -105,11 +112,35 @@ def main() -> None:
             t0 = time.perf_counter()
             fn()
             best[name] = min(best[name], time.perf_counter() - t0)
+
+    # Is a bound the same physics?  Compare its final (qpos, qvel) with clbench's, row by row.
+    nq, nv = models[0].nq, models[0].nv
+    ours()
+    reference = np.stack([np.concatenate([d.qpos, d.qvel]) for d in sim.datas])
+    lower_bound()
+    gap = {"lower bound: mj_step loop + 1 forward/step": np.stack([np.concatenate([d.qpos, d.qvel]) for d in datas])}
+    state = np.empty((n, nstate))
+    for k, (m, d, x) in enumerate(zip(models, datas, x0)):
+        set_physical_state(m, d, x)
+        mujoco.mj_getState(m, d, state[k], full)
+    out = np.empty((n, fs, nstate))
+    for t in range(T):
+        ctrl = np.ascontiguousarray(np.repeat(controls[t][:, None, :], fs, axis=1))
+        pool.rollout(models, scratch, state, ctrl, skip_checks=True, nstep=fs, state=out)
+        state = np.ascontiguousarray(out[:, -1])
+    gap["lower bound: mujoco.rollout + 1 forward/step"] = state[:, 1 : 1 + nq + nv]
+    same = {name: float(np.max(np.abs(x - reference))) for name, x in gap.items()}
+
     print(f"task {args.task}: {n} test conditions x {T} control steps x {fs} substeps, network {args.state_dim}-64-100-64-32-7, 1 thread")
     for name, t in best.items():
-        print(f"{name:46s} {t * 1e3:8.1f} ms  ({n * T / t:8.0f} control steps/s)")
-    ratio = best["clbench evaluation"] / min(best[name] for name in bounds)  # the faster of the two bounds
-    print(f"ratio clbench / faster lower bound: {ratio:.2f} (target <= 1.3)")
+        note = "" if name not in same else f"  final state vs clbench: max |diff| {same[name]:.1e}"
+        print(f"{name:46s} {t * 1e3:8.1f} ms  ({n * T / t:8.0f} control steps/s){note}")
+    exact = [name for name in bounds if same[name] == 0.0]
+    if exact:  # the lower bound is the fastest stepping that reproduces clbench's trajectories
+        ratio = best["clbench evaluation"] / min(best[name] for name in exact)
+        print(f"ratio clbench / fastest bound with identical states: {ratio:.2f} (target <= 1.3)")
+    ratio = best["clbench evaluation"] / min(best[name] for name in bounds)
+    print(f"ratio clbench / fastest bound of all: {ratio:.2f}")
 
 
 if __name__ == "__main__":

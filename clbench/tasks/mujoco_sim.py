@@ -149,6 +149,7 @@ class MujocoBatch:
         self._returns = np.zeros(self.n)
         self._failure = [""] * self.n
         self._alive = np.ones(self.n, dtype=bool)
+        self._every = np.arange(self.n)
         self._pool: Any = None
         if backend == "rollout":
             from mujoco import rollout
@@ -214,12 +215,15 @@ class MujocoBatch:
         if action.shape != (self.n, self.nu):
             raise ValueError(f"action must have shape {(self.n, self.nu)}, got {action.shape}")
         prev = self._obs[-1]
+        finite = np.isfinite(action).all(axis=1)
+        if finite.all() and self._alive.all():  # the common case, without row bookkeeping
+            rows = self._every
+        else:
+            bad = np.flatnonzero(self._alive & ~finite)
+            if bad.size:
+                self.mark_failure(bad, "nan_action")
+            rows = np.flatnonzero(self._alive)
         out = prev.copy()
-        finite = np.all(np.isfinite(action), axis=1)
-        bad = np.flatnonzero(self._alive & ~finite)
-        if bad.size:
-            self.mark_failure(bad, "nan_action")
-        rows = np.flatnonzero(self._alive)
         if rows.size:
             u = np.clip(action, self._lo, self._hi)
             if self.backend == "rollout":
@@ -227,13 +231,17 @@ class MujocoBatch:
             else:
                 ok = self._step_loop(rows, u)
             obs = self._observe_rows(rows, prev)
-            ok &= np.all(np.isfinite(obs), axis=1)
-            good, failed = rows[ok], rows[~ok]
-            out[good] = obs[ok]
-            if failed.size:
-                self.mark_failure(failed, "unstable_sim")
-            if good.size:
-                self._returns[good] -= self._step_costs(good, out[good], u[good])
+            ok &= np.isfinite(obs).all(axis=1)
+            if rows.size == self.n and ok.all():
+                out = obs
+                self._returns -= self._step_costs(rows, obs, u)
+            else:
+                good, failed = rows[ok], rows[~ok]
+                out[good] = obs[ok]
+                if failed.size:
+                    self.mark_failure(failed, "unstable_sim")
+                if good.size:
+                    self._returns[good] -= self._step_costs(good, out[good], u[good])
         self._obs.append(out)
         self._t += 1
         return out.copy()
@@ -244,7 +252,7 @@ class MujocoBatch:
         t_before = self._phys[rows, 0].copy()
         check_warnings = self._check_warnings or self._t == 0
         needs_sites, views, us = self._vector_obs and self._site_ids.size > 0, self._views, list(u)
-        for i in rows:
+        for i in rows.tolist():
             m, d, ctrl, site_src, phys_row, site_dst = views[i]
             copyto(ctrl, us[i])
             step(m, d, fs)
@@ -270,7 +278,7 @@ class MujocoBatch:
         state = np.empty((rows.size, fs, self._nstate))
         sens = np.empty((rows.size, fs, self.models[0].nsensordata))
         self._pool.rollout(
-            [self.models[i] for i in rows], self._rdatas, start, control,
+            self.models if rows.size == self.n else [self.models[i] for i in rows], self._rdatas, start, control,
             skip_checks=True, nstep=fs, state=state, sensordata=sens,
             chunk_size=max(1, rows.size // (4 * max(1, self._nthread))),
         )
@@ -298,7 +306,7 @@ class MujocoBatch:
         return finite & calm
 
     def _step_costs(self, rows: np.ndarray, obs: np.ndarray, u: np.ndarray) -> np.ndarray:
-        conds = [self.conditions[i] for i in rows]
+        conds = self.conditions if rows.size == self.n else [self.conditions[i] for i in rows]
         if self._cost_batch is not None:
             return np.asarray(self._cost_batch(conds, obs, u), dtype=np.float64)
         return np.array([self.task.step_cost(c, o, a) for c, o, a in zip(conds, obs, u)])
