@@ -8,11 +8,12 @@ the whole grid) is timed against the lower bound of the same work: raw stepping 
 nothing else.  Target: ratio <= 1.3.
 
 A bound counts as the lower bound only if it steps the same physics: the script compares each
-bound's final (qpos, qvel) with clbench's.  For contact tasks ``mujoco.rollout`` called once
-per control step does not: it restarts the constraint solver's warm start at every call (the
-API takes an initial warm start but returns none), so its trajectories drift (1e-4 to 1e-2
-after 100 steps) and it is cheaper than the work clbench must do.  For those tasks the
-headline is the ``mj_step`` loop; the ratio to the fastest bound of all is printed beside it.
+bound's final (qpos, qvel) with clbench's.  ``mujoco.rollout`` called once per control step
+restarts the constraint solver's warm start at every call (the API takes an initial warm start
+but returns none), so once contacts are active its trajectories drift from ``mj_step``'s (up to
+7e-4 in a peg observation after 100 random-torque steps) — which is why clbench steps contact
+tasks with the loop.  With this benchmark's near-still arm there are no contacts, the states
+agree, and the rollout bound counts; the loop bound is printed beside it.
 
     python benchmarks/eval_lower_bound.py [--task peg] [--repeats 5]
 """
@@ -91,7 +92,7 @@ def main() -> None:
     nstate = mujoco.mj_stateSize(models[0], full)
     scratch = [mujoco.MjData(models[0])]
 
-    def lower_bound_rollout() -> None:
+    def lower_bound_rollout() -> np.ndarray:
         """The same physics in C: one mujoco.rollout call per control step for all rows."""
         state = np.empty((n, nstate))
         for k, (m, d, x) in enumerate(zip(models, datas, x0)):
@@ -104,6 +105,7 @@ def main() -> None:
             ctrl = np.ascontiguousarray(np.repeat(controls[t][:, None, :], fs, axis=1))
             pool.rollout(models, scratch, state, ctrl, skip_checks=True, nstep=fs, state=out)
             state = np.ascontiguousarray(out[:, -1])
+        return state
 
     bounds = {"lower bound: mj_step loop + 1 forward/step": lower_bound, "lower bound: mujoco.rollout + 1 forward/step": lower_bound_rollout}
     best = {name: float("inf") for name in ("clbench evaluation", *bounds)}
@@ -119,15 +121,7 @@ def main() -> None:
     reference = np.stack([np.concatenate([d.qpos, d.qvel]) for d in sim.datas])
     lower_bound()
     gap = {"lower bound: mj_step loop + 1 forward/step": np.stack([np.concatenate([d.qpos, d.qvel]) for d in datas])}
-    state = np.empty((n, nstate))
-    for k, (m, d, x) in enumerate(zip(models, datas, x0)):
-        set_physical_state(m, d, x)
-        mujoco.mj_getState(m, d, state[k], full)
-    out = np.empty((n, fs, nstate))
-    for t in range(T):
-        ctrl = np.ascontiguousarray(np.repeat(controls[t][:, None, :], fs, axis=1))
-        pool.rollout(models, scratch, state, ctrl, skip_checks=True, nstep=fs, state=out)
-        state = np.ascontiguousarray(out[:, -1])
+    state = lower_bound_rollout()
     gap["lower bound: mujoco.rollout + 1 forward/step"] = state[:, 1 : 1 + nq + nv]
     same = {name: float(np.max(np.abs(x - reference))) for name, x in gap.items()}
 
