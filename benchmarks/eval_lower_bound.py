@@ -12,10 +12,12 @@ bound's final (qpos, qvel) with clbench's.  ``mujoco.rollout`` called once per c
 restarts the constraint solver's warm start at every call (the API takes an initial warm start
 but returns none), so once contacts are active its trajectories drift from ``mj_step``'s (up to
 7e-4 in a peg observation after 100 random-torque steps) — which is why clbench steps contact
-tasks with the loop.  With this benchmark's near-still arm there are no contacts, the states
-agree, and the rollout bound counts; the loop bound is printed beside it.
+tasks with the loop.  The policy evaluated is by default a behaviour clone of the task's teacher
+(20 epochs of finetune on the cached teacher pairs), which reaches for the hole or handle and
+touches it, as the policies of a real evaluation do; ``--policy still`` (tiny random weights,
+the arm hangs and touches nothing) is the case where the rollout bound is the same physics.
 
-    python benchmarks/eval_lower_bound.py [--task peg] [--repeats 5]
+    python benchmarks/eval_lower_bound.py [--task peg] [--repeats 5] [--policy cloned|still]
 """
 
 from __future__ import annotations
@@ -29,9 +31,10 @@ from mujoco import rollout as mujoco_rollout
 import torch
 
 from clbench.evaluation import rollout
-from clbench.methods.base import SequenceSpec
+from clbench.methods.base import LearnContext, SequenceSpec
 from clbench.methods.finetune import Finetune
 from clbench.methods.learner import LearnerConfig
+from clbench.protocol import teacher_dataset
 from clbench.registry import make_task
 from clbench.tasks.mujoco_sim import set_physical_state
 
@@ -41,6 +44,9 @@ def main() -> None:
     ap.add_argument("--task", default="peg")
     ap.add_argument("--state-dim", type=int, default=38, help="network input (padded), as in peg,door")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--policy", choices=("cloned", "still"), default="cloned",
+                    help="cloned: finetune on the task's teacher data (cached or generated); still: tiny random weights")
+    ap.add_argument("--epochs", type=int, default=20, help="behaviour-cloning epochs for --policy cloned")
     args = ap.parse_args()
     torch.set_num_threads(1)
     task = make_task(args.task)
@@ -48,10 +54,15 @@ def main() -> None:
     n, T, fs = len(conds), task.horizon, task.frame_skip
     spec = SequenceSpec((task.name,), args.state_dim, max(7, task.action_dim), (task.state_dim,), (task.action_dim,))
     torch.manual_seed(0)
-    method = Finetune(LearnerConfig(), spec, 0)
-    with torch.no_grad():  # small weights: the arm moves, but nothing blows up
-        for p in method.net.parameters():
-            p.mul_(0.01)
+    method = Finetune(LearnerConfig(epochs=args.epochs), spec, 0)
+    if args.policy == "cloned":  # what an evaluation runs: a clone of the teacher, which reaches and touches
+        data = teacher_dataset(task, task.teacher_config())
+        method.learn(LearnContext(task=task, task_index=0, config=method.config, seed=0, rng=np.random.default_rng(0),
+                                  spec=spec, teacher_data=lambda: data, log=lambda *a: None, progress=lambda *a: None))
+    else:
+        with torch.no_grad():  # small weights: the arm barely moves and touches nothing
+            for p in method.net.parameters():
+                p.mul_(0.01)
 
     models = [task.model_for(c) for c in conds]
     datas = [mujoco.MjData(m) for m in models]
@@ -117,7 +128,13 @@ def main() -> None:
 
     # Is a bound the same physics?  Compare its final (qpos, qvel) with clbench's, row by row.
     nq, nv = models[0].nq, models[0].nv
-    ours()
+    touching = [0]
+
+    def count_contacts(batch: object, t: int) -> None:
+        touching[0] += sum(d.ncon > 0 for d in batch.datas)  # type: ignore[attr-defined]
+
+    rollout(method, task, 0, conds, args.state_dim, sim=sim, on_step=count_contacts)
+    contacts = touching[0]
     reference = np.stack([np.concatenate([d.qpos, d.qvel]) for d in sim.datas])
     lower_bound()
     gap = {"lower bound: mj_step loop + 1 forward/step": np.stack([np.concatenate([d.qpos, d.qvel]) for d in datas])}
@@ -125,7 +142,8 @@ def main() -> None:
     gap["lower bound: mujoco.rollout + 1 forward/step"] = state[:, 1 : 1 + nq + nv]
     same = {name: float(np.max(np.abs(x - reference))) for name, x in gap.items()}
 
-    print(f"task {args.task}: {n} test conditions x {T} control steps x {fs} substeps, network {args.state_dim}-64-100-64-32-7, 1 thread")
+    print(f"task {args.task}: {n} test conditions x {T} control steps x {fs} substeps, network {args.state_dim}-64-100-64-32-7, "
+          f"policy {args.policy}, 1 thread; contacts in clbench's rollout: {contacts} row-steps")
     for name, t in best.items():
         note = "" if name not in same else f"  final state vs clbench: max |diff| {same[name]:.1e}"
         print(f"{name:46s} {t * 1e3:8.1f} ms  ({n * T / t:8.0f} control steps/s){note}")

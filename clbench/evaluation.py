@@ -52,8 +52,8 @@ def rollout(
                 f"{type(method).__name__}.act returned shape {action.shape}, expected ({sim.n}, >= {task.action_dim})"
             )
         action = action[:, : task.action_dim]
-        bad = ~np.all(np.isfinite(action), axis=1)
-        if bad.any():
+        if not np.isfinite(action).all():
+            bad = ~np.isfinite(action).all(axis=1)
             sim.mark_failure(np.flatnonzero(bad), "nan_action")
             action = np.where(bad[:, None], 0.0, action)
         obs = sim.step(action)

@@ -59,7 +59,7 @@ class RunningMoments(nn.Module):
         self.register_buffer("total", torch.zeros(dim, dtype=torch.float64))
         self.register_buffer("squares", torch.zeros(dim, dtype=torch.float64))
 
-        self._cache: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._cache: tuple[torch.Tensor, torch.Tensor, np.ndarray, np.ndarray] | None = None
 
     def update(self, x: np.ndarray) -> None:
         x64 = torch.as_tensor(x, dtype=torch.float64)
@@ -75,8 +75,20 @@ class RunningMoments(nn.Module):
     def mean_std(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Cached between updates: acting calls this at every control step."""
         if self._cache is None:
-            self._cache = self._mean_std()
-        return self._cache
+            mean, std = self._mean_std()
+            self._cache = (mean, std, mean.numpy(), std.numpy())
+        return self._cache[0], self._cache[1]
+
+    def standardise(self, x: np.ndarray) -> torch.Tensor:
+        """(x - mean) / std in float32, as torch would compute it, but in numpy: acting does this
+        once per control step, and each torch op on a small array costs ~15 us, numpy's ~2 us."""
+        self.mean_std()
+        return torch.from_numpy((np.asarray(x).astype(np.float32) - self._cache[2]) / self._cache[3])
+
+    def unstandardise(self, y: torch.Tensor) -> np.ndarray:
+        """y * std + mean in float32 (numpy, as ``standardise``), returned as float64."""
+        self.mean_std()
+        return (y.numpy() * self._cache[3] + self._cache[2]).astype(np.float64)
 
     def _mean_std(self) -> tuple[torch.Tensor, torch.Tensor]:
         if float(self.count) == 0:
@@ -165,10 +177,7 @@ class TeacherLearner(Method):
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, task_id: int) -> np.ndarray:
-        xm, xs = self.x_stats.mean_std()
-        ym, ys = self.y_stats.mean_std()
-        x = (torch.as_tensor(obs, dtype=torch.float32) - xm) / xs
-        return (self.net(x) * ys + ym).double().numpy()
+        return self.y_stats.unstandardise(self.net(self.x_stats.standardise(obs)))
 
     def state_dict(self) -> dict[str, Any]:
         return {

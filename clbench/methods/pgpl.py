@@ -97,8 +97,7 @@ class PGPL(Method):
         self.primitive_means: list[list[float]] = []  # mean primitive per task (Figures 5-6)
 
     def _x(self, states: np.ndarray) -> torch.Tensor:
-        mean, std = self.x_stats.mean_std()
-        return (torch.as_tensor(states, dtype=torch.float32) - mean) / std
+        return self.x_stats.standardise(states)
 
     def learn(self, ctx: LearnContext) -> None:
         cfg: PGPLConfig = ctx.config
@@ -179,8 +178,7 @@ class PGPL(Method):
             return np.zeros((obs.shape[0], self.spec.action_dim))
         k = min(max(task_id, 0), len(self.heads) - 1)
         mu, _ = self.vae.encode(self._x(obs))
-        ym, ys = self.y_stats[k].mean_std()
-        return (self.heads[k](mu) * ys + ym).double().numpy()
+        return self.y_stats[k].unstandardise(self.heads[k](mu))
 
     @torch.no_grad()
     def probe_loss(self, probe: np.ndarray) -> float:

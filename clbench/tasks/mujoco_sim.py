@@ -159,6 +159,11 @@ class MujocoBatch:
             self._rdatas = [mujoco.MjData(m0) for _ in range(max(1, self._nthread))]
             self._nstate = mujoco.mj_stateSize(m0, _FULL)
             self._full = np.zeros((self.n, self._nstate))
+            fs = task.frame_skip
+            self._rollout_buffers = (
+                np.zeros((self.n, fs, self.nu)), np.empty((self.n, fs, self._nstate)),
+                np.empty((self.n, fs, m0.nsensordata)),
+            )
 
     @property
     def datas(self) -> list[mujoco.MjData]:
@@ -178,13 +183,20 @@ class MujocoBatch:
             mujoco.mj_kinematics(m, d)
             np.copyto(site_dst, site_src)
 
+    def _take(self, array: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """``array[rows]``, without the copy when ``rows`` is every row (the common case)."""
+        return array if rows.size == self.n else array[rows]
+
     def _observe_rows(self, rows: np.ndarray, prev: np.ndarray | None) -> np.ndarray:
         """Observations of ``rows`` from the state already in their data."""
         if self._vector_obs:
-            p = self._phys[rows]
+            p = self._take(self._phys, rows)
             q, v = p[:, 1 : 1 + self.nq], p[:, 1 + self.nq :]
-            sites = self._all_sites[rows][:, self._site_ids].reshape(rows.size, 3 * self._site_ids.size)
-            obs = self.task.observe_arrays(q, v, sites, None if prev is None else prev[rows])
+            if self._site_ids.size:
+                sites = self._take(self._all_sites, rows)[:, self._site_ids].reshape(rows.size, 3 * self._site_ids.size)
+            else:
+                sites = np.zeros((rows.size, 0))
+            obs = self.task.observe_arrays(q, v, sites, None if prev is None else self._take(prev, rows))
             return np.asarray(obs, dtype=np.float64)
         return np.stack(
             [
@@ -215,15 +227,14 @@ class MujocoBatch:
         if action.shape != (self.n, self.nu):
             raise ValueError(f"action must have shape {(self.n, self.nu)}, got {action.shape}")
         prev = self._obs[-1]
-        finite = np.isfinite(action).all(axis=1)
-        if finite.all() and self._alive.all():  # the common case, without row bookkeeping
+        if np.isfinite(action).all() and self._alive.all():  # the common case, without row bookkeeping
             rows = self._every
         else:
-            bad = np.flatnonzero(self._alive & ~finite)
+            bad = np.flatnonzero(self._alive & ~np.isfinite(action).all(axis=1))
             if bad.size:
                 self.mark_failure(bad, "nan_action")
             rows = np.flatnonzero(self._alive)
-        out = prev.copy()
+        out = prev
         if rows.size:
             u = np.clip(action, self._lo, self._hi)
             if self.backend == "rollout":
@@ -237,6 +248,7 @@ class MujocoBatch:
                 self._returns -= self._step_costs(rows, obs, u)
             else:
                 good, failed = rows[ok], rows[~ok]
+                out = prev.copy()
                 out[good] = obs[ok]
                 if failed.size:
                     self.mark_failure(failed, "unstable_sim")
@@ -249,7 +261,7 @@ class MujocoBatch:
     def _step_loop(self, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
         fs = self.task.frame_skip
         step, get_state, kin, copyto = mujoco.mj_step, mujoco.mj_getState, mujoco.mj_kinematics, np.copyto
-        t_before = self._phys[rows, 0].copy()
+        t_before = self._take(self._phys, rows)[:, 0].copy()
         check_warnings = self._check_warnings or self._t == 0
         needs_sites, views, us = self._vector_obs and self._site_ids.size > 0, self._views, list(u)
         for i in rows.tolist():
@@ -273,20 +285,29 @@ class MujocoBatch:
 
     def _step_rollout(self, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
         fs = self.task.frame_skip
-        start = np.ascontiguousarray(self._full[rows])
-        control = np.ascontiguousarray(np.repeat(u[rows][:, None, :], fs, axis=1))
-        state = np.empty((rows.size, fs, self._nstate))
-        sens = np.empty((rows.size, fs, self.models[0].nsensordata))
+        everyone = rows.size == self.n
+        start = self._full if everyone else np.ascontiguousarray(self._full[rows])
+        if everyone:  # buffers reused from step to step
+            control, state, sens = self._rollout_buffers
+            np.copyto(control, u[:, None, :])
+        else:
+            control = np.repeat(u[rows][:, None, :], fs, axis=1)
+            state = np.empty((rows.size, fs, self._nstate))
+            sens = np.empty((rows.size, fs, self.models[0].nsensordata))
         self._pool.rollout(
             self.models if rows.size == self.n else [self.models[i] for i in rows], self._rdatas, start, control,
             skip_checks=True, nstep=fs, state=state, sensordata=sens,
             chunk_size=max(1, rows.size // (4 * max(1, self._nthread))),
         )
         final = state[:, -1]
-        self._full[rows] = final
         dt = self.models[0].opt.timestep
         rewound = np.abs(final[:, 0] - (start[:, 0] + fs * dt)) > 0.5 * dt
-        self._phys[rows] = final[:, : 1 + self.nq + self.nv]
+        if everyone:
+            np.copyto(self._full, final)
+            np.copyto(self._phys, final[:, : 1 + self.nq + self.nv])
+        else:
+            self._full[rows] = final
+            self._phys[rows] = final[:, : 1 + self.nq + self.nv]
         if self._vector_obs and self._site_ids.size == 0:  # observations come from _phys alone
             self._datas_stale = True
             return self._state_ok(rows) & ~rewound
@@ -299,10 +320,9 @@ class MujocoBatch:
         return self._state_ok(rows) & ~rewound
 
     def _state_ok(self, rows: np.ndarray) -> np.ndarray:
-        p = self._phys[rows]
-        finite = np.all(np.isfinite(p[:, 1:]), axis=1)
-        with np.errstate(invalid="ignore"):
-            calm = np.max(np.abs(p[:, 1 + self.nq :]), axis=1, initial=0.0) < _STATE_LIMIT
+        p = self._take(self._phys, rows)
+        finite = np.isfinite(p[:, 1:]).all(axis=1)
+        calm = np.abs(p[:, 1 + self.nq :]).max(axis=1, initial=0.0) < _STATE_LIMIT  # NaN compares False
         return finite & calm
 
     def _step_costs(self, rows: np.ndarray, obs: np.ndarray, u: np.ndarray) -> np.ndarray:
