@@ -131,17 +131,21 @@ class PGPL(Method):
         steps = (n + cfg.batch_size - 1) // cfg.batch_size
         for epoch in range(cfg.epochs):
             order = torch.randperm(n, generator=gen)
+            # the epoch's data in its shuffled order once, so each minibatch is a view, not a gather
+            shuffled_y = y[order]
+            shuffled_x = x[order] if train_vae else None
+            shuffled_mu, shuffled_log_std = (None, None) if train_vae else (frozen_mu[order], frozen_log_std[order])
             sums = torch.zeros(3)
             for b in range(steps):
-                idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
+                batch = slice(b * cfg.batch_size, (b + 1) * cfg.batch_size)
                 if train_vae:
-                    xb = x[idx]
+                    xb = shuffled_x[batch]
                     mu, log_std = self.vae.encode(xb)
                 else:
-                    mu, log_std = frozen_mu[idx], frozen_log_std[idx]
+                    mu, log_std = shuffled_mu[batch], shuffled_log_std[batch]
                 z = mu + torch.exp(log_std) * torch.randn(mu.shape, generator=gen)
                 head_in = z if cfg.head_input == "sample" else mu
-                policy = (((head(head_in) - y[idx]) ** 2) * mask).sum(-1).mean() / n_actions
+                policy = (((head(head_in) - shuffled_y[batch]) ** 2) * mask).sum(-1).mean() / n_actions
                 if train_vae:
                     rec = ((self.vae.decoder(z) - xb) ** 2).sum(-1).mean()
                     if cfg.rec_reduction == "mean":
