@@ -211,3 +211,21 @@ def test_pendulum_rollout_backend_equals_the_loop_and_syncs_mjdata_when_read():
         np.testing.assert_array_equal(a.qvel, b.qvel)
         mujoco.mj_kinematics(m, b)  # after mj_step the loop's poses are one substep old
         np.testing.assert_allclose(a.geom_xpos, b.geom_xpos, atol=1e-12)  # the recording's poses
+
+
+def test_mujoco_warnings_go_to_the_log_not_the_working_directory(tmp_path, monkeypatch, caplog):
+    """An unstable step still counts as a fault (data warning counters), but MuJoCo's text
+    warning is logged at debug level instead of printed and written to ./MUJOCO_LOG.TXT."""
+    import logging
+
+    import clbench.tasks.mujoco_sim as sim
+
+    monkeypatch.chdir(tmp_path)
+    model = mujoco.MjModel.from_xml_string('<mujoco><worldbody><body><joint/><geom size=".1"/></body></worldbody></mujoco>')
+    data = mujoco.MjData(model)
+    data.qvel[0] = np.inf
+    with caplog.at_level(logging.DEBUG, logger="clbench.mujoco"):
+        ok = sim.control_step(model, data, np.zeros(0), 1)
+    assert not ok
+    assert any("QVEL" in r.getMessage() for r in caplog.records)
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()

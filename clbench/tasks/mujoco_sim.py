@@ -9,6 +9,7 @@ variant: conditions move bodies (``body_pos``), so a grid of 81 conditions is 81
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 import gymnasium as gym
@@ -18,6 +19,21 @@ import numpy as np
 from clbench.tasks.base import Condition, MujocoTask, Outcome
 
 _STATE_LIMIT = 1e6  # |qpos|, |qvel| beyond this is a blown-up simulation
+_log = logging.getLogger("clbench.mujoco")
+
+
+def _mujoco_warning(message: str) -> None:
+    """MuJoCo's text warnings (a blown-up qacc, too many contacts) go to the debug log.
+
+    clbench detects those states itself from the per-data warning counters, which this does not
+    touch, and records the row as ``unstable_sim``; MuJoCo's default handler would instead print
+    every one and append it to MUJOCO_LOG.TXT in the user's working directory.
+    """
+    _log.debug("%s", message.strip())
+
+
+if mujoco.get_mju_user_warning() is None:  # a handler the user installed stays
+    mujoco.set_mju_user_warning(_mujoco_warning)
 
 
 def set_physical_state(model: mujoco.MjModel, data: mujoco.MjData, x: np.ndarray) -> None:
