@@ -229,3 +229,16 @@ def test_mujoco_warnings_go_to_the_log_not_the_working_directory(tmp_path, monke
     assert not ok
     assert any("QVEL" in r.getMessage() for r in caplog.records)
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
+def test_batch_history_does_not_alias_its_state_buffers(monkeypatch):
+    """The all-rows step hands observe_arrays views of the batch's state buffer; an observation
+    that is itself a view (here a broadcast of qpos) must still be kept as a copy in the history."""
+    task = make_task("pendulum@0")
+    batch = task.batch(task.test_conditions()[:4])
+    monkeypatch.setattr(task, "observe_arrays", lambda q, v, sites, prev: np.broadcast_to(q[:, :1], (q.shape[0], 3)))
+    batch.reset()
+    for _ in range(3):
+        batch.step(np.ones((4, 1)))
+    history = batch.observations()
+    assert not np.allclose(history[:, 1], history[:, 3])  # each step kept its own state

@@ -212,8 +212,11 @@ class MujocoBatch:
                 sites = self._take(self._all_sites, rows)[:, self._site_ids].reshape(rows.size, 3 * self._site_ids.size)
             else:
                 sites = np.zeros((rows.size, 0))
-            obs = self.task.observe_arrays(q, v, sites, None if prev is None else self._take(prev, rows))
-            return np.asarray(obs, dtype=np.float64)
+            obs = np.asarray(self.task.observe_arrays(q, v, sites, None if prev is None else self._take(prev, rows)), dtype=np.float64)
+            # q and v may be views of the batch's own buffers now: the history must not alias them
+            if np.may_share_memory(obs, self._phys) or np.may_share_memory(obs, self._all_sites):
+                obs = obs.copy()
+            return obs
         return np.stack(
             [
                 self.task.observe(self.models[i], self._datas[i], None if prev is None else prev[i])
