@@ -127,7 +127,10 @@ def run_ray(requests: list[RunRequest], workers: int, address: str | None, on_do
     if not token.exists():
         token.parent.mkdir(parents=True, exist_ok=True)
         token.write_text(os.urandom(16).hex())
-    os.environ.setdefault("RAY_AUTH_TOKEN_PATH", str(token))  # keeps ~/.ray untouched
+    # keeps ~/.ray untouched; a user's own setting wins, ours is undone with the temp dir below
+    ours = "RAY_AUTH_TOKEN_PATH" not in os.environ
+    if ours:
+        os.environ["RAY_AUTH_TOKEN_PATH"] = str(token)
     started = False
     if not ray.is_initialized():
         if address:
@@ -150,8 +153,10 @@ def run_ray(requests: list[RunRequest], workers: int, address: str | None, on_do
     finally:
         if started:
             ray.shutdown()
-            if own_temp:  # a private cluster's session files are of no use once it is down
-                shutil.rmtree(temp, ignore_errors=True)
+        if ours:
+            del os.environ["RAY_AUTH_TOKEN_PATH"]
+        if own_temp:  # a private cluster's session files are of no use once it is down
+            shutil.rmtree(temp, ignore_errors=True)
 
 
 def sweep(spec: SweepSpec, executor: str = "local", workers: int = 1, ray_address: str | None = None,

@@ -354,6 +354,21 @@ def test_mdgps_improves_cost():
     assert all(bool(s.outcome.success[0]) for s in nominal)
 
 
+def test_sstep_weighting_uniform_replaces_each_precision_by_the_mean():
+    task = Sliders()
+    alg = MDGPS(task, dataclasses.replace(SMALL_MDGPS, iterations=1), seed=0)
+    alg.run()
+    pairs = [(st.traj, s) for st in alg.states for s in st.history[-1:]]
+    o, mu, prc = alg._targets(pairs)
+    uniform = MDGPS(task, dataclasses.replace(SMALL_MDGPS, iterations=1, sstep_weighting="uniform"), seed=0)
+    o2, mu2, prc2 = uniform._targets(pairs)
+    assert np.array_equal(o, o2) and np.array_equal(mu, mu2)
+    assert not np.allclose(prc, prc[0])  # the controllers' precisions differ over steps
+    assert np.allclose(prc2, prc.mean(axis=0))
+    with pytest.raises(ValueError, match="sstep_weighting"):
+        MDGPS(task, dataclasses.replace(SMALL_MDGPS, sstep_weighting="nope"), seed=0)._targets(pairs)
+
+
 def test_pilqr_improves_cost():
     task = Sliders()
     cfg = PILQRConfig(iterations=6, samples=8, init_var=0.5, prior_min_samples_per_cluster=20,

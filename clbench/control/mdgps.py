@@ -88,6 +88,9 @@ class MDGPSConfig:
     sstep_lr: float = 1e-3
     sstep_weight_decay: float = 0.005
     sstep_history: int = 1  # S-step on the samples of the last k iterations (GPS: 1, the current ones)
+    # "precision": each pair weighted by its controller's precision at that step (GPS);
+    # "uniform": every pair by the data's mean precision (same scale, no per-step weighting)
+    sstep_weighting: str = "precision"
 
 
 # -- global policy -------------------------------------------------------------------------
@@ -432,6 +435,10 @@ class MDGPS:
         o = np.concatenate(obs).reshape(-1, obs[0].shape[-1])
         mu = np.concatenate(mus).reshape(-1, mus[0].shape[-1])
         prc = np.concatenate(prcs).reshape(-1, *prcs[0].shape[-2:])
+        if self.config.sstep_weighting == "uniform":
+            prc = np.broadcast_to(prc.mean(axis=0), prc.shape)
+        elif self.config.sstep_weighting != "precision":
+            raise ValueError(f"sstep_weighting must be 'precision' or 'uniform', got {self.config.sstep_weighting!r}")
         return o, mu, prc
 
     def _sstep(self, trajs: list[LinGauss]) -> float:

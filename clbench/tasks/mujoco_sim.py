@@ -111,7 +111,9 @@ class MujocoBatch:
     - ``obs_sites`` (site names) and ``observe_arrays(qpos, qvel, sites, prev_obs)`` -> (n, d):
       the batch runs ``mj_kinematics`` per row (so site positions belong to the new qpos), gathers
       the sites' world positions as ``sites`` (n, 3 k) and builds all observations in one call;
-      ``prev_obs`` is None at reset.  The task's ``observe`` must compute the same thing.
+      ``prev_obs`` is None at reset.  The task's ``observe`` must compute the same thing.  The
+      hooks get views of the batch's buffers and of its stored history, so they must not modify
+      their inputs in place.
     - ``step_cost_batch(conditions, obs, actions)`` -> (n,), equal to ``step_cost`` row by row.
 
     ``backend="rollout"`` steps the live rows with one ``mujoco.rollout`` call per control step
