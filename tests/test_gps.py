@@ -354,19 +354,26 @@ def test_mdgps_improves_cost():
     assert all(bool(s.outcome.success[0]) for s in nominal)
 
 
-def test_sstep_weighting_uniform_replaces_each_precision_by_the_mean():
+@pytest.mark.parametrize("weighting", ["uniform", "standardised"])
+def test_sstep_weighting_changes_the_loss_weights_not_the_policy_variance(weighting):
     task = Sliders()
     alg = MDGPS(task, dataclasses.replace(SMALL_MDGPS, iterations=1), seed=0)
     alg.run()
     pairs = [(st.traj, s) for st in alg.states for s in st.history[-1:]]
     o, mu, prc = alg._targets(pairs)
-    uniform = MDGPS(task, dataclasses.replace(SMALL_MDGPS, iterations=1, sstep_weighting="uniform"), seed=0)
-    o2, mu2, prc2 = uniform._targets(pairs)
-    assert np.array_equal(o, o2) and np.array_equal(mu, mu2)
     assert not np.allclose(prc, prc[0])  # the controllers' precisions differ over steps
-    assert np.allclose(prc2, prc.mean(axis=0))
+    other = MDGPS(task, dataclasses.replace(SMALL_MDGPS, iterations=1, sstep_weighting=weighting), seed=0)
+    seen = {}
+    other.policy.fit = lambda o_, mu_, w, *a, policy_var=None, **k: seen.update(w=w, var=policy_var) or {}
+    other._fit(o, mu, prc)
+    w = seen["w"]
+    assert np.allclose(w, w[0]) and np.isclose(np.trace(w[0]), np.trace(prc.mean(axis=0)))
+    if weighting == "standardised":  # MSE on standardised targets: weights 1 / var per action dim
+        ratio = np.diag(w[0]) * mu.var(axis=0)
+        assert np.allclose(ratio, ratio[0]) and np.allclose(w[0], np.diag(np.diag(w[0])))
+    assert np.allclose(seen["var"], 1.0 / np.diag(prc.mean(axis=0)))
     with pytest.raises(ValueError, match="sstep_weighting"):
-        MDGPS(task, dataclasses.replace(SMALL_MDGPS, sstep_weighting="nope"), seed=0)._targets(pairs)
+        MDGPS(task, dataclasses.replace(SMALL_MDGPS, sstep_weighting="nope"), seed=0)._fit(o, mu, prc)
 
 
 def test_pilqr_improves_cost():

@@ -88,8 +88,10 @@ class MDGPSConfig:
     sstep_lr: float = 1e-3
     sstep_weight_decay: float = 0.005
     sstep_history: int = 1  # S-step on the samples of the last k iterations (GPS: 1, the current ones)
-    # "precision": each pair weighted by its controller's precision at that step (GPS);
-    # "uniform": every pair by the data's mean precision (same scale, no per-step weighting)
+    # S-step loss weights (the policy variance always comes from the controllers' precisions):
+    # "precision": each pair by its controller's precision at that step (GPS); "uniform": every
+    # pair by the data's mean precision; "standardised": by 1 / the targets' variance per action
+    # dim, scaled to the mean precision's trace (behaviour cloning's MSE on standardised targets)
     sstep_weighting: str = "precision"
 
 
@@ -157,6 +159,7 @@ class GlobalPolicy:
         config: MDGPSConfig,
         rng: np.random.Generator,
         penalty: list[Anchor] | None = None,
+        policy_var: np.ndarray | None = None,
     ) -> dict[str, float]:
         """Precision-weighted regression: obs (M, d), targets (M, nu), precisions (M, nu, nu).
 
@@ -227,8 +230,7 @@ class GlobalPolicy:
                 a2 *= b2
                 a2 += (1.0 - b2) * gr * gr
                 p -= c1 * a1 / (np.sqrt(a2 * c2) + eps)
-        A = np.mean(prc, axis=0)
-        self.var = 1.0 / np.diag(A)
+        self.var = 1.0 / np.diag(np.mean(prc, axis=0)) if policy_var is None else np.asarray(policy_var, dtype=np.float64)
         return {"final_loss": float(np.mean(losses)) if losses else float("nan")}
 
     def fisher(self, obs: np.ndarray, prc: np.ndarray, chunk: int = 500) -> list[np.ndarray]:
@@ -435,16 +437,28 @@ class MDGPS:
         o = np.concatenate(obs).reshape(-1, obs[0].shape[-1])
         mu = np.concatenate(mus).reshape(-1, mus[0].shape[-1])
         prc = np.concatenate(prcs).reshape(-1, *prcs[0].shape[-2:])
-        if self.config.sstep_weighting == "uniform":
-            prc = np.broadcast_to(prc.mean(axis=0), prc.shape)
-        elif self.config.sstep_weighting != "precision":
-            raise ValueError(f"sstep_weighting must be 'precision' or 'uniform', got {self.config.sstep_weighting!r}")
         return o, mu, prc
+
+    def _fit(self, o: np.ndarray, mu: np.ndarray, prc: np.ndarray) -> dict[str, float]:
+        """The S-step regression with the configured loss weights."""
+        mean_prc = prc.mean(axis=0)
+        weighting = self.config.sstep_weighting
+        if weighting == "precision":
+            weights = prc
+        elif weighting == "uniform":
+            weights = np.broadcast_to(mean_prc, prc.shape)
+        elif weighting == "standardised":
+            inv_var = 1.0 / np.maximum(mu.var(axis=0), 1e-8)
+            inv_var *= np.trace(mean_prc) / inv_var.sum()
+            weights = np.broadcast_to(np.diag(inv_var), prc.shape)
+        else:
+            raise ValueError(f"sstep_weighting must be 'precision', 'uniform' or 'standardised', got {weighting!r}")
+        return self.policy.fit(o, mu, weights, self.config, self.sstep_rng, self.penalty, policy_var=1.0 / np.diag(mean_prc))
 
     def _sstep(self, trajs: list[LinGauss]) -> float:
         pairs = [(traj, s) for st, traj in zip(self.states, trajs) for s in st.history[-self.config.sstep_history:]]
         o, mu, prc = self._targets(pairs)
-        info = self.policy.fit(o, mu, prc, self.config, self.sstep_rng, self.penalty)
+        info = self._fit(o, mu, prc)
         return info["final_loss"]
 
     # -- "successful samples" (SMT-GPS Algorithm 2, lines 9-11) ---------------------------------
@@ -483,7 +497,7 @@ class MDGPS:
         picked = [self.successful_samples(i, n) for i in range(len(self.states))]
         pairs = [(traj, s) for traj, s, _ in picked]
         o, mu, prc = self._targets(pairs)
-        info = self.policy.fit(o, mu, prc, self.config, self.sstep_rng, self.penalty)
+        info = self._fit(o, mu, prc)
         T, nu = self.task.horizon, self.states[0].traj.nu
         for _ in range(dagger_rounds):
             for st, (traj, _, _) in zip(self.states, picked):
@@ -492,7 +506,7 @@ class MDGPS:
                 if np.any(s.ok):
                     pairs.append((traj, s.subset(np.flatnonzero(s.ok))))
             o, mu, prc = self._targets(pairs)
-            info = self.policy.fit(o, mu, prc, self.config, self.sstep_rng, self.penalty)
+            info = self._fit(o, mu, prc)
         return {"loss": info["final_loss"], "successful": [w for _, _, w in picked], "obs": o, "prc": prc}
 
     def _policy_lin(self, st: ConditionState) -> LinGauss:
