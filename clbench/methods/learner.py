@@ -72,23 +72,27 @@ class RunningMoments(nn.Module):
         self._cache = None
         super()._load_from_state_dict(*args, **kwargs)
 
-    def mean_std(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Cached between updates: acting calls this at every control step."""
+    def _cached(self) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, np.ndarray]:
+        """Mean and std as tensors and as numpy views, recomputed only after an update."""
         if self._cache is None:
             mean, std = self._mean_std()
             self._cache = (mean, std, mean.numpy(), std.numpy())
-        return self._cache[0], self._cache[1]
+        return self._cache
+
+    def mean_std(self) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, std, _, _ = self._cached()
+        return mean, std
 
     def standardise(self, x: np.ndarray) -> torch.Tensor:
         """(x - mean) / std in float32, as torch would compute it, but in numpy: acting does this
         once per control step, and each torch op on a small array costs ~15 us, numpy's ~2 us."""
-        self.mean_std()
-        return torch.from_numpy((np.asarray(x).astype(np.float32) - self._cache[2]) / self._cache[3])
+        _, _, mean, std = self._cached()
+        return torch.from_numpy((np.asarray(x).astype(np.float32) - mean) / std)
 
     def unstandardise(self, y: torch.Tensor) -> np.ndarray:
         """y * std + mean in float32 (numpy, as ``standardise``), returned as float64."""
-        self.mean_std()
-        return (y.numpy() * self._cache[3] + self._cache[2]).astype(np.float64)
+        _, _, mean, std = self._cached()
+        return (y.numpy() * std + mean).astype(np.float64)
 
     def _mean_std(self) -> tuple[torch.Tensor, torch.Tensor]:
         if float(self.count) == 0:
@@ -140,11 +144,7 @@ class TeacherLearner(Method):
         if cfg.normalize == "running" or (cfg.normalize == "first" and self.tasks_learned == 0):
             self.x_stats.update(x)
             self.y_stats.update(y)
-        xm, xs = self.x_stats.mean_std()
-        ym, ys = self.y_stats.mean_std()
-        xt = (torch.as_tensor(x, dtype=torch.float32) - xm) / xs
-        yt = (torch.as_tensor(y, dtype=torch.float32) - ym) / ys
-        return xt, yt
+        return self.x_stats.standardise(x), self.y_stats.standardise(y)
 
     def learn(self, ctx: LearnContext) -> None:
         cfg: LearnerConfig = ctx.config

@@ -110,8 +110,7 @@ class PGPL(Method):
             y_stats.update(ctx.pad_actions(actions))
         self.y_stats.append(y_stats)
         x = self._x(ctx.pad_states(states))
-        ym, ys = y_stats.mean_std()
-        y = (torch.as_tensor(ctx.pad_actions(actions), dtype=torch.float32) - ym) / ys
+        y = y_stats.standardise(ctx.pad_actions(actions))
         mask = torch.zeros(self.spec.action_dim)
         mask[: actions.shape[-1]] = 1.0
         n_actions = mask.sum()  # the task's real action dims, once (not per minibatch)
