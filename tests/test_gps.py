@@ -376,6 +376,65 @@ def test_sstep_weighting_changes_the_loss_weights_not_the_policy_variance(weight
         MDGPS(task, dataclasses.replace(SMALL_MDGPS, sstep_weighting="nope"), seed=0)._fit(o, mu, prc)
 
 
+def test_mdgps_on_policy_samples_the_global_policy():
+    task = Sliders()
+    cfg = dataclasses.replace(SMALL_MDGPS, sample_on_policy=True)
+    alg = MDGPS(task, cfg, seed=0)
+    alg.iteration()  # iteration 0 samples the initial controllers, then catches the policy up
+    assert len(alg.states[0].tested) == 1
+    for _ in range(cfg.iterations - 1):
+        before = alg.policy.copy()
+        rec = alg.iteration()
+        for st in alg.states:  # every action = the pre-S-step policy's mean + its scaled noise
+            s = st.samples
+            o = s.obs[:, :-1].reshape(-1, s.obs.shape[-1])
+            u = np.clip(before.act(o).reshape(s.U.shape) + s.eps, -5.0, 5.0)
+            assert np.allclose(s.U, u)
+            assert np.allclose(np.std(s.eps, axis=1) / np.sqrt(before.var), 1.0)
+    assert all(len(st.tested) == 1 for st in alg.states)  # local controllers were never sampled again
+    costs = np.array([r.sample_cost for r in alg.history])
+    assert np.all(costs[-1] < 0.5 * costs[0]), costs
+    assert np.all(alg.evaluate_policy(task.train_conditions()).outcome.success)
+    traj, keep, wins = alg.successful_samples(0, 8)  # the policy's rollouts, labelled by the controller
+    assert traj is alg.states[0].traj and wins == keep.N >= 1 and np.all(keep.outcome.success)
+
+
+def test_sstep_normalise_first_or_every():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(60, 4)), 5.0 * rng.normal(size=(60, 4)) + 3.0
+    mu, prc = np.zeros((60, 2)), np.broadcast_to(np.eye(2), (60, 2, 2))
+    for mode, expect in (("first", a), ("every", b)):
+        cfg = dataclasses.replace(SMALL_MDGPS, sstep_iterations=2, sstep_normalise=mode)
+        pol = MDGPS(Sliders(), cfg, seed=0).policy
+        pol.fit(a, mu, prc, cfg, rng)
+        pol.fit(b, mu, prc, cfg, rng)
+        assert np.allclose(pol.scale, 1.0 / np.std(expect, axis=0))
+    with pytest.raises(ValueError, match="sstep_normalise"):
+        pol.fit(a, mu, prc, dataclasses.replace(cfg, sstep_normalise="nope"), rng)
+
+
+def test_policy_selection_on_validation_keeps_the_best_iterate_and_changes_no_iterate():
+    task = Sliders()
+    plain = MDGPS(task, SMALL_MDGPS, seed=0)
+    plain.run()
+    with pytest.raises(ValueError, match="validation conditions"):
+        MDGPS(task, dataclasses.replace(SMALL_MDGPS, policy_selection="validation"), seed=0)
+    with pytest.raises(ValueError, match="policy_selection"):
+        MDGPS(task, dataclasses.replace(SMALL_MDGPS, policy_selection="best"), seed=0)
+    val = [Condition({"x0": v}) for v in (-0.25, -0.05)]
+    alg = MDGPS(task, dataclasses.replace(SMALL_MDGPS, policy_selection="validation"), seed=0, validation=val)
+    kept = []
+    alg.run(callback=lambda r: kept.append((r.validation, alg.policy.copy())))
+    assert [r.sample_cost for r in alg.history] == [r.sample_cost for r in plain.history]
+    keys = [(w, -sc, i + 1) for i, ((w, sc), _) in enumerate(kept)]
+    best = max(range(len(keys)), key=lambda i: keys[i])
+    assert alg.use_selected_policy() == best + 1
+    o = np.random.default_rng(0).normal(size=(5, 4))
+    assert np.array_equal(alg.policy.act(o), kept[best][1].act(o))
+    again = alg.evaluate_policy(val)
+    assert (int(np.sum(again.outcome.success)), float(np.mean(again.outcome.score))) == kept[best][0]
+
+
 def test_pilqr_improves_cost():
     task = Sliders()
     cfg = PILQRConfig(iterations=6, samples=8, init_var=0.5, prior_min_samples_per_cluster=20,

@@ -121,6 +121,13 @@ def test_mdgps_is_a_marked_batch_upper_bound(tmp_path: Path):
         assert torch.equal(v, m1.policy.net.state_dict()[k]), k
     R = metrics["R"]
     assert R[0] == R[1]  # rows after task 0 and after task 1
+    # the upper bound's defaults: on-policy samples, the policy chosen on validation conditions
+    curves = (res.path / "curves.csv").read_text()
+    assert "mdgps/validation_success" in curves and "mdgps/selected_iterations" in curves
+    gps = run("mdgps", SEQ2, seed=0, out=tmp_path / "gps",
+              overrides=[*overrides, "sample_on_policy=false", "policy_selection=last"])
+    assert "mdgps/validation_success" not in (gps.path / "curves.csv").read_text()
+    assert gps.path.name != res.path.name  # another config hash
 
 
 @pytest.mark.skipif(__import__("importlib").util.find_spec("metaworld") is None, reason="metaworld not installed")

@@ -22,6 +22,12 @@ Iteration (``MDGPS.iteration``):
    ``sstep_history`` = k > 1 the states of the last k iterations' samples are used (GPS: the
    current ones only, k = 1).
 
+Options beyond GPS's defaults (each off by default; measured in ``benchmarks/README.md``):
+``sample_on_policy`` (GPS's on-policy variant: from iteration 1 the samples are the global
+policy's), ``sstep_normalise="every"``, ``sstep_history``, ``sstep_weighting`` and
+``policy_selection="validation"`` (end with the iterate that does best on validation
+conditions disjoint from the test sets, instead of the last).
+
 For SMT-GPS (``clbench.methods.smt_gps``) an instance can continue a given ``GlobalPolicy``
 (warm start from the previous condition) and add EWC terms (``Anchor``: theta*, diagonal
 Fisher ``GlobalPolicy.fisher``, weight) to every S-step; ``fit_successful`` is the extra
@@ -93,6 +99,21 @@ class MDGPSConfig:
     # pair by the data's mean precision; "standardised": by 1 / the targets' variance per action
     # dim, scaled to the mean precision's trace (behaviour cloning's MSE on standardised targets)
     sstep_weighting: str = "precision"
+    # from iteration 1 on, sample the global policy (mean + sqrt(var) x the smoothed noise)
+    # instead of the local controllers: GPS's ``sample_on_policy`` (its mjc_mdgps_example
+    # on_policy variant); dynamics, policy linearisation and S-step then use the policy's states
+    sample_on_policy: bool = False
+    # observation normalisation of the global policy: "first" = computed at the first S-step and
+    # frozen (GPS; needed when the policy continues across conditions, as in SMT-GPS), "every" =
+    # recomputed from each S-step's data (batch MDGPS: the first S-step sees only the initial
+    # controllers' near-still states, whose tiny joint spreads later blow the inputs up ~10x)
+    sstep_normalise: str = "first"
+    # which global policy the run ends with: "last" (GPS: the last S-step's) or "validation":
+    # after every iteration the noise-free policy is rolled out on the validation conditions
+    # (``MDGPS(validation=...)``, by default the task's, disjoint from every test set) and the
+    # iterate with the most successes there (ties: lower mean score, then the later) is kept;
+    # the rollouts draw no random numbers, so the iterates are the same either way
+    policy_selection: str = "last"
 
 
 # -- global policy -------------------------------------------------------------------------
@@ -172,7 +193,9 @@ class GlobalPolicy:
         permutation of the data, redrawn every epoch.
         """
         M = obs.shape[0]
-        if self.scale is None:  # computed once, at the first S-step
+        if config.sstep_normalise not in ("first", "every"):
+            raise ValueError(f"sstep_normalise must be 'first' or 'every', got {config.sstep_normalise!r}")
+        if self.scale is None or config.sstep_normalise == "every":  # GPS: once, at the first S-step
             self.scale = 1.0 / np.maximum(np.std(obs, axis=0), 1e-3)
             self.bias = -np.mean(obs, axis=0) * self.scale
         o = np.ascontiguousarray(self.normalise(obs))
@@ -378,6 +401,7 @@ class IterationRecord:
     laplace: dict[str, Any]  # the step rule's estimates (empty at iteration 0)
     sstep_loss: float
     timings: dict[str, float] = field(default_factory=dict)
+    validation: tuple[int, float] | None = None  # with policy_selection="validation": successes, mean score
 
 
 class MDGPS:
@@ -385,9 +409,13 @@ class MDGPS:
 
     def __init__(self, task: MujocoTask, config: MDGPSConfig, seed: int = 0,
                  conditions: list[Condition] | None = None, policy: GlobalPolicy | None = None,
-                 penalty: list[Anchor] | None = None) -> None:
+                 penalty: list[Anchor] | None = None, validation: list[Condition] | None = None) -> None:
         """``policy``: a global policy to continue from (SMT-GPS warm-starts each condition from
-        the previous one's) instead of a fresh one; ``penalty``: EWC terms added to every S-step."""
+        the previous one's) instead of a fresh one; ``penalty``: EWC terms added to every S-step;
+        ``validation``: the conditions ``policy_selection="validation"`` selects on (default: the
+        task's ``validation_conditions()``)."""
+        if config.policy_selection not in ("last", "validation"):
+            raise ValueError(f"policy_selection must be 'last' or 'validation', got {config.policy_selection!r}")
         self.task = task
         self.config = config
         self.conditions = list(conditions) if conditions is not None else task.train_conditions()
@@ -412,17 +440,31 @@ class MDGPS:
         self.initial_sstep = policy is None  # a continued policy is not refit to the initial controllers
         self.policy = policy
         self.penalty = list(penalty or [])
+        self.validation: list[Condition] = []
+        if config.policy_selection == "validation":
+            self.validation = list(validation) if validation is not None else list(task.validation_conditions())
+            if not self.validation:
+                raise ValueError(f"policy_selection='validation' needs validation conditions; task {task.name!r} has none")
+        self.best: tuple[tuple[int, float, int], GlobalPolicy] | None = None  # (key, policy copy)
         self.itr = 0
         self.history: list[IterationRecord] = []
 
     # -- pieces ------------------------------------------------------------------------------
-    def draw(self, n: int) -> list[Samples]:
-        """n samples per condition from the local controllers (one batch for all)."""
+    def on_policy(self) -> bool:
+        """Whether this iteration samples the global policy (``sample_on_policy``, from
+        iteration 1: iteration 0's S-step first catches the policy up to the initial controllers)."""
+        return self.config.sample_on_policy and self.itr > 0
+
+    def draw(self, n: int, on_policy: bool = False) -> list[Samples]:
+        """n samples per condition (one batch for all) from the local controllers, or with
+        ``on_policy`` from the global policy with noise std sqrt(policy var)."""
         T, nu = self.task.horizon, self.states[0].traj.nu
         eps = unit_noise(self.noise_rng, n * len(self.states), T, nu, self.config.noise_smoothing)
         rows = [st.condition for st in self.states for _ in range(n)]
-        pols = [st.traj for st in self.states for _ in range(n)]
-        alls = sample(self.task, rows, pols, eps)
+        if on_policy:
+            alls = sample(self.task, rows, self.policy_fn(), eps * np.sqrt(self.policy.var))
+        else:
+            alls = sample(self.task, rows, [st.traj for st in self.states for _ in range(n)], eps)
         return [alls.subset(np.arange(i * n, (i + 1) * n)) for i in range(len(self.states))]
 
     def _targets(self, pairs: list[tuple[LinGauss, Samples]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -466,14 +508,22 @@ class MDGPS:
         """n noisy rollouts of each candidate controller of condition ``index`` (the current one
         and the last ones the algorithm sampled: a C-step is untested, and near contact it can
         be worse than its predecessor); the candidate with the most successes (ties: lowest mean
-        cost), its successful rollouts and their number.  If no rollout of any candidate
+        cost), its successful rollouts and their number.  With ``sample_on_policy`` the rollouts
+        are the global policy's (noise std sqrt(var)) and the candidate is the current controller,
+        whose actions label them.  If no rollout of any candidate
         succeeded, all rollouts of the lowest-cost candidate are returned (count 0)."""
         st = self.states[index]
         T, nu = self.task.horizon, st.traj.nu
         best: tuple[int, float, LinGauss, Samples] | None = None
-        for traj in [st.traj] + [t for _, t in reversed(st.tested)]:
+        # on-policy: the samples are the global policy's own noisy rollouts, labelled (in
+        # ``_targets``) by the current controller, as every on-policy S-step is
+        candidates = [st.traj] if self.config.sample_on_policy else [st.traj] + [t for _, t in reversed(st.tested)]
+        for traj in candidates:
             eps = unit_noise(self.noise_rng, n, T, nu, self.config.noise_smoothing)
-            s = sample(self.task, [st.condition] * n, traj, eps)
+            if self.config.sample_on_policy:
+                s = sample(self.task, [st.condition] * n, self.policy_fn(), eps * np.sqrt(self.policy.var))
+            else:
+                s = sample(self.task, [st.condition] * n, traj, eps)
             ok = s.subset(np.flatnonzero(s.ok)) if int(np.sum(s.ok)) >= 1 else s
             wins = int(np.sum(ok.outcome.success & ok.ok))
             cost = float(np.mean(sample_costs(self.task, st.condition, ok)[1].sum(axis=1))) if np.all(s.ok) else np.inf
@@ -546,7 +596,8 @@ class MDGPS:
         cfg, task = self.config, self.task
         tm: dict[str, float] = {}
         t0 = time.perf_counter()
-        per_cond = self.draw(cfg.samples)
+        on_policy = self.on_policy()
+        per_cond = self.draw(cfg.samples, on_policy)
         tm["sample"] = time.perf_counter() - t0
         costs, succ = [], []
         t0 = time.perf_counter()
@@ -559,7 +610,8 @@ class MDGPS:
             st.history = (st.history + [s])[-max(cfg.sstep_history, 1):]
             st.cost, terms = sample_costs(task, st.condition, s)
             costs.append(float(np.mean(terms.sum(axis=1))))
-            st.tested = (st.tested + [(np.inf if faulted else costs[-1], st.traj)])[-3:]
+            if not on_policy:  # the controllers that were sampled, for ``successful_samples``
+                st.tested = (st.tested + [(np.inf if faulted else costs[-1], st.traj)])[-3:]
         tm["cost"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         for st in self.states:
@@ -599,14 +651,34 @@ class MDGPS:
         loss = self._sstep([st.traj for st in self.states])
         tm["sstep"] = time.perf_counter() - t0
         tm["total"] = sum(tm.values())
+        self.itr += 1
+        validation = self.consider_policy() if self.validation else None
         rec = IterationRecord(
-            iteration=self.itr, sample_cost=costs, sample_success=succ,
+            iteration=self.itr - 1, sample_cost=costs, sample_success=succ,
             step_mult=[st.step_mult for st in self.states], eta=etas, kl=kls, kl_target=targets,
-            laplace=laplace, sstep_loss=loss if np.isfinite(loss) else loss0, timings=tm,
+            laplace=laplace, sstep_loss=loss if np.isfinite(loss) else loss0, timings=tm, validation=validation,
         )
         self.history.append(rec)
-        self.itr += 1
         return rec
+
+    # -- policy selection on validation conditions -------------------------------------------
+    def consider_policy(self) -> tuple[int, float]:
+        """Roll the current global policy out noise-free on the validation conditions and keep a
+        copy if it is the best so far: most successes, then lowest mean score, then the latest."""
+        s = self.evaluate_policy(self.validation)
+        wins, score = int(np.sum(s.outcome.success)), float(np.mean(s.outcome.score))
+        key = (wins, -score, self.itr)
+        if self.best is None or key >= self.best[0]:
+            self.best = (key, self.policy.copy())
+        return wins, score
+
+    def use_selected_policy(self) -> int | None:
+        """With ``policy_selection="validation"``: make the kept iterate the global policy;
+        returns the number of iterations it had seen (None without selection)."""
+        if self.best is None:
+            return None
+        self.policy = self.best[1].copy()
+        return self.best[0][2]
 
     def run(self, callback: Callable[[IterationRecord], None] | None = None) -> list[IterationRecord]:
         for _ in range(self.config.iterations - self.itr):

@@ -5,8 +5,15 @@ On the first ``learn`` call it runs MDGPS (``clbench.control.mdgps``) on the tra
 conditions of *all* tasks of the sequence together (``LearnContext.tasks``; the tasks must be
 of one family, e.g. ``peg4``'s peg@0..3 or the pendulum's four starts, because one simulator and
 cost serve every condition), ``iterations`` iterations, then one more S-step on the successful
-samples of the final controllers (as ``smt_gps`` does at each condition, so the two methods'
-global policies are trained the same way).  Every later ``learn`` call does nothing: the policy
+samples of the final controllers (as ``smt_gps`` does at each condition).  Two defaults differ
+from GPS's and from ``smt_gps``, because an upper bound should be the strongest batch MDGPS we
+can measure, not the weakest: ``sample_on_policy`` (GPS's on-policy variant: from iteration 1
+the samples are the global policy's, so the S-step sees the states the policy itself reaches)
+and ``policy_selection="validation"`` (the run ends with whichever of the 12 iterates and the
+final fit succeeds most, noise-free, on the tasks' validation conditions, which are disjoint
+from every test set; the MDGPS iterates on the peg swing by 0.3-0.5 in grid success from one
+iteration to the next).  Measured on peg4 (5 seeds): 0.763 with them, 0.295 with GPS's
+off-policy last iterate (``--set sample_on_policy=false --set policy_selection=last``).  Every later ``learn`` call does nothing: the policy
 already covers those tasks, so the rows after task 2, 3, ... repeat the same policy and its
 "forgetting" is zero by construction.  ``upper_bound = True`` marks it in config.json,
 metrics.json and the leaderboard.
@@ -14,13 +21,14 @@ metrics.json and the leaderboard.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from clbench.control.gmm import single_threaded_blas
-from clbench.control.mdgps import GlobalPolicy
+from clbench.control.mdgps import GlobalPolicy, MDGPSConfig
 from clbench.errors import ClbenchError
 from clbench.methods.base import LearnContext, Method, SequenceSpec
 from clbench.methods.smt_gps import GPSMethodConfig, check_uniform_dims, load_policy, policy_act, policy_state, start_mdgps
@@ -30,6 +38,13 @@ from clbench.registry import register_method
 @dataclass(frozen=True)
 class MDGPSMethodConfig(GPSMethodConfig):
     iterations: int = field(default=12, metadata={"min": 1, "help": "MDGPS iterations over all conditions (paper budget: 12)"})
+    # the upper bound's defaults are the strongest MDGPS we measured (benchmarks/README.md), not
+    # GPS's off-policy last iterate: sample_on_policy=false policy_selection=last gives that one
+    sample_on_policy: bool = field(default=True, metadata={"help": "from the second iteration on, sample the global policy (GPS's on-policy MDGPS; false: the local controllers)"})
+    policy_selection: str = field(default="validation", metadata={"choices": ("last", "validation"), "help": "end with the iterate (or the final successful-sample fit) that succeeds most on the tasks' validation conditions, or with the last global policy (GPS)"})
+
+    def mdgps_config(self, iterations: int) -> MDGPSConfig:
+        return dataclasses.replace(super().mdgps_config(iterations), policy_selection=self.policy_selection)
 
 
 @register_method("mdgps", description="batch MDGPS on all conditions of the sequence at once (upper bound, not continual)")
@@ -56,17 +71,28 @@ class MDGPSBatch(Method):
                                f"one family with one task config, got {', '.join(t.name for t in tasks)}")
         conditions = [c for t in tasks for c in t.train_conditions()]
         cfg: MDGPSMethodConfig = ctx.config
-        alg = start_mdgps(ctx.task, cfg, cfg.iterations, conditions, int(ctx.rng.integers(2**31)))
+        validation = [c for t in tasks for c in t.validation_conditions()] if cfg.policy_selection == "validation" else None
+        if validation is not None and not validation:
+            raise ClbenchError("policy_selection=validation needs validation conditions; "
+                               f"{', '.join(t.name for t in tasks)} define none")
+        alg = start_mdgps(ctx.task, cfg, cfg.iterations, conditions, int(ctx.rng.integers(2**31)), validation=validation)
         for k in range(cfg.iterations):
             rec = alg.iteration()
             ctx.log("mdgps/sample_success", float(np.mean(rec.sample_success)), k)
             ctx.log("mdgps/sample_cost", float(np.mean(rec.sample_cost)), k)
+            if rec.validation is not None:
+                ctx.log("mdgps/validation_success", rec.validation[0] / len(alg.validation), k)
             ctx.progress(k + 1, cfg.iterations + 1)
         with single_threaded_blas():
             info = alg.fit_successful(cfg.success_samples, cfg.dagger_rounds)
+            if alg.validation:  # the final fit is one more candidate
+                ctx.log("mdgps/validation_success", alg.consider_policy()[0] / len(alg.validation), cfg.iterations)
         ctx.log("mdgps/final_sstep_loss", float(info["loss"]), cfg.iterations)
         for i, w in enumerate(info["successful"]):
             ctx.log("mdgps/successful_samples", float(w), i)
+        chosen = alg.use_selected_policy()
+        if chosen is not None:
+            ctx.log("mdgps/selected_iterations", float(chosen), 0)
         self.policy = alg.policy
         ctx.progress(cfg.iterations + 1, cfg.iterations + 1)
 

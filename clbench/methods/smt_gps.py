@@ -66,6 +66,7 @@ class GPSMethodConfig(MethodConfig):
     sstep_weight_decay: float = field(default=0.005, metadata={"min": 0.0, "help": "S-step L2 weight decay (GPS default)"})
     sstep_history: int = field(default=1, metadata={"min": 1, "help": "S-steps use the samples of the last k iterations"})
     dagger_rounds: int = field(default=0, metadata={"min": 0, "help": "after the successful-sample S-step: rounds of global-policy rollouts labelled by the local controllers (0 = the paper)"})
+    sample_on_policy: bool = field(default=False, metadata={"help": "from the second MDGPS iteration on, sample the global policy instead of the local controllers (GPS's on-policy variant)"})
     local_init: str = field(default="lqr", metadata={"choices": ("lqr", "ilqr"), "help": "initial local controllers: GPS init_lqr holding the pose, or iLQR on the simulator (pendulum default)"})
 
     def mdgps_config(self, iterations: int) -> MDGPSConfig:
@@ -73,6 +74,7 @@ class GPSMethodConfig(MethodConfig):
             MDGPSConfig(), iterations=iterations, samples=self.samples, kl_step=self.kl_step, init_var=self.init_var,
             policy_hidden=tuple(self.policy_hidden), sstep_iterations=self.sstep_iterations,
             sstep_weight_decay=self.sstep_weight_decay, sstep_history=self.sstep_history,
+            sample_on_policy=self.sample_on_policy,
         )
 
 
