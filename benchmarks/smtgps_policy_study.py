@@ -79,7 +79,8 @@ def run_one(seed: int, overrides: list[str], polish: int, dagger: int, verbose: 
     if polish and alg.validation:
         alg.consider_policy()
     selected = alg.use_selected_policy()
-    if selected is not None:  # policy_selection=validation: the kept iterate as well as the last
+    if selected is not None and alg.best is not None:
+        out["validation"] = alg.best[0][0] / len(alg.validation)  # policy_selection=validation: the kept iterate as well as the last
         out["last_grid"], out["last_peg4"] = out["grid"], out["peg4"]
         out.update(policy_scores())
         out["selected"] = selected
@@ -113,7 +114,8 @@ def main() -> int:
     peg4 = [r["peg4"] for r in results]
     if all("selected" in r for r in results):
         print(f"last iterates: grid {np.mean([r['last_grid'] for r in results]):.3f}, "
-              f"peg4-120 {np.mean([r['last_peg4'] for r in results]):.3f}")
+              f"peg4-120 {np.mean([r['last_peg4'] for r in results]):.3f}; chosen iterates' validation "
+              f"success {np.mean([r['validation'] for r in results]):.3f} (what a setting should be picked by)")
     print(f"mean over seeds {seeds}: grid {np.mean(grid):.3f} (per seed {' / '.join(f'{g:.3f}' for g in grid)}), "
           f"peg4-120 {np.mean(peg4):.3f}, global at training {sum(sum(r['train']) for r in results)} "
           f"of {4 * len(results)}, local {sum(sum(r['local']) for r in results)} of {4 * len(results)}")

@@ -130,6 +130,14 @@ def test_mdgps_is_a_marked_batch_upper_bound(tmp_path: Path):
     assert gps.path.name != res.path.name  # another config hash
 
 
+def test_smt_gps_policy_selection_on_the_current_tasks_validation_conditions(tmp_path: Path):
+    res = run("smt_gps", SEQ2, seed=0, out=tmp_path, overrides=[*TINY, "policy_selection=validation"])
+    rows = [line.split(",") for line in (res.path / "curves.csv").read_text().splitlines()[1:]]
+    chosen = [float(r[3]) for r in rows if r[1] == "smt/selected_iterations"]
+    learned = [float(r[3]) for r in rows if r[1] == "smt/iterations"]
+    assert len(chosen) == 2 and all(1 <= c <= n for c, n in zip(chosen, learned))  # one per condition
+
+
 @pytest.mark.skipif(__import__("importlib").util.find_spec("metaworld") is None, reason="metaworld not installed")
 def test_smt_gps_on_a_task_without_cost_is_a_one_line_error(tmp_path: Path, capsys):
     code = main(["run", "--method", "smt_gps", "--seq", "mw-door-open", "--out", str(tmp_path), "--no-record"])

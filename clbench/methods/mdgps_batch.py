@@ -12,8 +12,11 @@ the samples are the global policy's, so the S-step sees the states the policy it
 and ``policy_selection="validation"`` (the run ends with whichever of the 12 iterates and the
 final fit succeeds most, noise-free, on the tasks' validation conditions, which are disjoint
 from every test set; the MDGPS iterates on the peg swing by 0.3-0.5 in grid success from one
-iteration to the next).  Measured on peg4 (5 seeds): 0.763 with them, 0.295 with GPS's
-off-policy last iterate (``--set sample_on_policy=false --set policy_selection=last``).  Every later ``learn`` call does nothing: the policy
+iteration to the next), and a smaller KL step with more S-step weight decay (``kl_step`` 0.5,
+``sstep_weight_decay`` 0.1 against GPS's 1.0 and 0.005: steadier iterates and a smoother
+interpolation between the training conditions).  Measurements, and how the values were picked
+on validation conditions: ``benchmarks/README.md``.  GPS's MDGPS is ``--set
+sample_on_policy=false --set policy_selection=last --set kl_step=1 --set sstep_weight_decay=0.005``.  Every later ``learn`` call does nothing: the policy
 already covers those tasks, so the rows after task 2, 3, ... repeat the same policy and its
 "forgetting" is zero by construction.  ``upper_bound = True`` marks it in config.json,
 metrics.json and the leaderboard.
@@ -21,14 +24,13 @@ metrics.json and the leaderboard.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from clbench.control.gmm import single_threaded_blas
-from clbench.control.mdgps import GlobalPolicy, MDGPSConfig
+from clbench.control.mdgps import GlobalPolicy
 from clbench.errors import ClbenchError
 from clbench.methods.base import LearnContext, Method, SequenceSpec
 from clbench.methods.smt_gps import GPSMethodConfig, check_uniform_dims, load_policy, policy_act, policy_state, start_mdgps
@@ -39,12 +41,13 @@ from clbench.registry import register_method
 class MDGPSMethodConfig(GPSMethodConfig):
     iterations: int = field(default=12, metadata={"min": 1, "help": "MDGPS iterations over all conditions (paper budget: 12)"})
     # the upper bound's defaults are the strongest MDGPS we measured (benchmarks/README.md), not
-    # GPS's off-policy last iterate: sample_on_policy=false policy_selection=last gives that one
+    # GPS's off-policy last iterate (sample_on_policy=false policy_selection=last kl_step=1
+    # sstep_weight_decay=0.005 gives that one); kl_step and weight decay were chosen by the
+    # validation success of the chosen iterates over seeds 0-7, then checked on seeds 8-15
+    kl_step: float = field(default=0.5, metadata={"gt": 0.0, "help": "MDGPS KL step (per time step; GPS: 1.0)"})
+    sstep_weight_decay: float = field(default=0.1, metadata={"min": 0.0, "help": "S-step L2 weight decay (GPS: 0.005)"})
     sample_on_policy: bool = field(default=True, metadata={"help": "from the second iteration on, sample the global policy (GPS's on-policy MDGPS; false: the local controllers)"})
     policy_selection: str = field(default="validation", metadata={"choices": ("last", "validation"), "help": "end with the iterate (or the final successful-sample fit) that succeeds most on the tasks' validation conditions, or with the last global policy (GPS)"})
-
-    def mdgps_config(self, iterations: int) -> MDGPSConfig:
-        return dataclasses.replace(super().mdgps_config(iterations), policy_selection=self.policy_selection)
 
 
 @register_method("mdgps", description="batch MDGPS on all conditions of the sequence at once (upper bound, not continual)")

@@ -29,7 +29,9 @@ Our additions, each a key: ``local_init="ilqr"`` starts the local controllers fr
 teacher's iLQR solution instead of GPS's pose-holding ``init_lqr`` (the pendulum default:
 from ``init_lqr`` the KL-bounded steps never find the pumping swing-up); ``dagger_rounds``
 (default 0, the paper) adds global-policy rollouts labelled by the local controllers after the
-final S-step.  Measured numbers and what falls short of the paper: README, "SMT-GPS and the
+final S-step; ``sample_on_policy`` and ``policy_selection="validation"`` (default off) are
+MDGPS's options (``clbench.control.mdgps``), the second choosing per condition on the current
+task's validation conditions only.  Measured numbers and what falls short of the paper: README, "SMT-GPS and the
 MDGPS upper bound", and ``benchmarks/README.md``.
 
 The method needs the task's simulator and cost (``needs = {"cost"}``): tasks without a cost
@@ -67,6 +69,7 @@ class GPSMethodConfig(MethodConfig):
     sstep_history: int = field(default=1, metadata={"min": 1, "help": "S-steps use the samples of the last k iterations"})
     dagger_rounds: int = field(default=0, metadata={"min": 0, "help": "after the successful-sample S-step: rounds of global-policy rollouts labelled by the local controllers (0 = the paper)"})
     sample_on_policy: bool = field(default=False, metadata={"help": "from the second MDGPS iteration on, sample the global policy instead of the local controllers (GPS's on-policy variant)"})
+    policy_selection: str = field(default="last", metadata={"choices": ("last", "validation"), "help": "per condition, end with the last global policy (GPS) or with the iterate (or the successful-sample fit) that succeeds most on the task's validation conditions"})
     local_init: str = field(default="lqr", metadata={"choices": ("lqr", "ilqr"), "help": "initial local controllers: GPS init_lqr holding the pose, or iLQR on the simulator (pendulum default)"})
 
     def mdgps_config(self, iterations: int) -> MDGPSConfig:
@@ -74,7 +77,7 @@ class GPSMethodConfig(MethodConfig):
             MDGPSConfig(), iterations=iterations, samples=self.samples, kl_step=self.kl_step, init_var=self.init_var,
             policy_hidden=tuple(self.policy_hidden), sstep_iterations=self.sstep_iterations,
             sstep_weight_decay=self.sstep_weight_decay, sstep_history=self.sstep_history,
-            sample_on_policy=self.sample_on_policy,
+            sample_on_policy=self.sample_on_policy, policy_selection=self.policy_selection,
         )
 
 
@@ -166,9 +169,15 @@ class SMTGPS(Method):
         conditions = ctx.task.train_conditions()
         total = cfg.max_iterations * len(conditions)
         step = ctx.task_index * total
+        # policy_selection=validation: the current task's validation conditions only (an earlier
+        # task's would be data of that task kept, which SMT-GPS does not keep)
+        validation = ctx.task.validation_conditions() if cfg.policy_selection == "validation" else None
+        if validation is not None and not validation:
+            raise ClbenchError(f"policy_selection=validation needs validation conditions; task {ctx.task.name!r} defines none")
         for ci, cond in enumerate(conditions):
             seed = int(ctx.rng.integers(2**31))
-            alg = start_mdgps(ctx.task, cfg, cfg.max_iterations, [cond], seed, policy=self.policy, penalty=self.anchors)
+            alg = start_mdgps(ctx.task, cfg, cfg.max_iterations, [cond], seed, policy=self.policy, penalty=self.anchors,
+                              validation=validation)
             for k in range(cfg.max_iterations):
                 rec = alg.iteration()
                 ctx.log("smt/sample_success", rec.sample_success[0], step + ci * cfg.max_iterations + k)
@@ -178,6 +187,9 @@ class SMTGPS(Method):
                     break
             with single_threaded_blas():
                 info = alg.fit_successful(cfg.success_samples, cfg.dagger_rounds)
+                if alg.validation:  # the successful-sample fit is one more candidate
+                    alg.consider_policy()
+                    ctx.log("smt/selected_iterations", float(alg.use_selected_policy() or 0), step + ci)
                 fisher = alg.policy.fisher(info["obs"], info["prc"])
             ctx.log("smt/iterations", float(alg.itr), step + ci)
             ctx.log("smt/successful_samples", float(info["successful"][0]), step + ci)
