@@ -12,7 +12,7 @@ the samples are the global policy's, so the S-step sees the states the policy it
 and ``policy_selection="validation"`` (the run ends with whichever of the 12 iterates and the
 final fit succeeds most, noise-free, on the tasks' validation conditions, which are disjoint
 from every test set; the MDGPS iterates on the peg swing by 0.3-0.5 in grid success from one
-iteration to the next), and a smaller KL step with more S-step weight decay (``kl_step`` 0.5,
+iteration to the next), and a smaller KL step with more S-step weight decay (``kl_step`` 0.25,
 ``sstep_weight_decay`` 0.1 against GPS's 1.0 and 0.005: steadier iterates and a smoother
 interpolation between the training conditions).  Measurements, and how the values were picked
 on validation conditions: ``benchmarks/README.md``.  GPS's MDGPS is ``--set
@@ -44,7 +44,7 @@ class MDGPSMethodConfig(GPSMethodConfig):
     # GPS's off-policy last iterate (sample_on_policy=false policy_selection=last kl_step=1
     # sstep_weight_decay=0.005 gives that one); kl_step and weight decay were chosen by the
     # validation success of the chosen iterates over seeds 0-7, then checked on seeds 8-15
-    kl_step: float = field(default=0.5, metadata={"gt": 0.0, "help": "MDGPS KL step (per time step; GPS: 1.0)"})
+    kl_step: float = field(default=0.25, metadata={"gt": 0.0, "help": "MDGPS KL step (per time step; GPS: 1.0)"})
     sstep_weight_decay: float = field(default=0.1, metadata={"min": 0.0, "help": "S-step L2 weight decay (GPS: 0.005)"})
     sample_on_policy: bool = field(default=True, metadata={"help": "from the second iteration on, sample the global policy (GPS's on-policy MDGPS; false: the local controllers)"})
     policy_selection: str = field(default="validation", metadata={"choices": ("last", "validation"), "help": "end with the iterate (or the final successful-sample fit) that succeeds most on the tasks' validation conditions, or with the last global policy (GPS)"})
