@@ -51,6 +51,7 @@ class Target:
     paper: dict[str, Any] = field(default_factory=dict)
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4)  # the default budget; --seeds overrides it
     publish: bool = True  # False for selection sweeps: validation runs are not leaderboard rows
+    note: str = ""  # printed under the title: how a method's defaults differ from the paper's
 
 
 def _fmt(values: list[float], scale: float = 1.0, digits: int = 3) -> str:
@@ -246,6 +247,10 @@ TARGETS: dict[str, Target] = {
             "smtgps-table3", "SMT-GPS paper Table III: SMT-GPS and the batch MDGPS upper bound on peg4, 120 test positions",
             (RunGroup("smt_gps", "peg4"), RunGroup("mdgps", "peg4")),
             _smtgps_table3, {"smt_gps": ("0.009096", "0.9667"), "mdgps": ("0.007466", "0.9833")},
+            note=("The `mdgps` upper bound runs with clbench's defaults for it, not GPS's: on-policy samples, the "
+                  "iterate chosen on the tasks' validation offsets (disjoint from these 120 positions), `kl_step` 0.25 "
+                  "and S-step weight decay 0.1 (`benchmarks/README.md`). GPS's MDGPS: `--set sample_on_policy=false "
+                  "--set policy_selection=last --set kl_step=1 --set sstep_weight_decay=0.005`."),
         ),
         Target(
             "smtgps-fig4", "SMT-GPS paper Figure 4: SMT-GPS against policy1 (no EWC penalty) on 280 peg positions",
@@ -287,6 +292,8 @@ def reproduce(
     shown = dataclasses.replace(target, groups=tuple(groups), seeds=seeds)
     body = target.report(shown, by_group, {})
     header = [f"# {target.name}: {target.description}", ""]
+    if target.note and any(g.method in target.note for g in groups):
+        header += [target.note, ""]
     if overrides:
         header += [f"**Not the paper's budget**: run with `--set {' --set '.join(overrides)}`.", ""]
     header += [f"Seeds: {', '.join(map(str, seeds))}. Mean and 90 % bootstrap CI across seeds. Wall time of this call: {seconds:.0f} s (finished runs are reused).", "", ""]
