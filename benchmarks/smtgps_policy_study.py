@@ -76,8 +76,6 @@ def run_one(seed: int, overrides: list[str], polish: int, dagger: int, verbose: 
 
     out: dict[str, object] = {"seed": seed, "local": [bool(s.outcome.success[0]) for s in local], "wall": wall}
     out.update(policy_scores())
-    if polish and alg.validation:
-        alg.consider_policy()
     selected = alg.use_selected_policy()
     if selected is not None and alg.best is not None:
         out["validation"] = alg.best[0][0] / len(alg.validation)  # policy_selection=validation: the kept iterate as well as the last

@@ -462,10 +462,14 @@ class MDGPS:
         eps = unit_noise(self.noise_rng, n * len(self.states), T, nu, self.config.noise_smoothing)
         rows = [st.condition for st in self.states for _ in range(n)]
         if on_policy:
-            alls = sample(self.task, rows, self.policy_fn(), eps * np.sqrt(self.policy.var))
+            alls = self._sample_policy(rows, eps)
         else:
             alls = sample(self.task, rows, [st.traj for st in self.states for _ in range(n)], eps)
         return [alls.subset(np.arange(i * n, (i + 1) * n)) for i in range(len(self.states))]
+
+    def _sample_policy(self, rows: list[Condition], eps: np.ndarray) -> Samples:
+        """Rollouts of the global policy's mean plus sqrt(var) x the unit noise ``eps``."""
+        return sample(self.task, rows, self.policy_fn(), eps * np.sqrt(self.policy.var))
 
     def _targets(self, pairs: list[tuple[LinGauss, Samples]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """S-step data of (controller, samples) pairs: policy inputs (M, d), the controllers'
@@ -521,7 +525,7 @@ class MDGPS:
         for traj in candidates:
             eps = unit_noise(self.noise_rng, n, T, nu, self.config.noise_smoothing)
             if self.config.sample_on_policy:
-                s = sample(self.task, [st.condition] * n, self.policy_fn(), eps * np.sqrt(self.policy.var))
+                s = self._sample_policy([st.condition] * n, eps)
             else:
                 s = sample(self.task, [st.condition] * n, traj, eps)
             ok = s.subset(np.flatnonzero(s.ok)) if int(np.sum(s.ok)) >= 1 else s
@@ -536,7 +540,9 @@ class MDGPS:
 
     def fit_successful(self, n: int, dagger_rounds: int = 0, dagger_samples: int = 5) -> dict[str, Any]:
         """One more S-step (with ``self.penalty``) on the successful samples of every condition
-        (``successful_samples``); returns the data it used (for the Fisher) and counts.
+        (``successful_samples``); returns the data it used (for the Fisher) and counts.  With
+        ``policy_selection="validation"`` the fitted policy is one more candidate, and its
+        validation (successes, mean score) is returned too.
 
         With ``dagger_rounds`` = r > 0, r times more: ``dagger_samples`` noisy rollouts of the
         *global* policy per condition (noise std sqrt(policy var)) are labelled by the chosen
@@ -551,13 +557,15 @@ class MDGPS:
         T, nu = self.task.horizon, self.states[0].traj.nu
         for _ in range(dagger_rounds):
             for st, (traj, _, _) in zip(self.states, picked):
-                eps = unit_noise(self.noise_rng, dagger_samples, T, nu, self.config.noise_smoothing) * np.sqrt(self.policy.var)
-                s = sample(self.task, [st.condition] * dagger_samples, self.policy_fn(), eps)
+                eps = unit_noise(self.noise_rng, dagger_samples, T, nu, self.config.noise_smoothing)
+                s = self._sample_policy([st.condition] * dagger_samples, eps)
                 if np.any(s.ok):
                     pairs.append((traj, s.subset(np.flatnonzero(s.ok))))
             o, mu, prc = self._targets(pairs)
             info = self._fit(o, mu, prc)
-        return {"loss": info["final_loss"], "successful": [w for _, _, w in picked], "obs": o, "prc": prc}
+        validation = self.consider_policy() if self.validation else None  # one more candidate
+        return {"loss": info["final_loss"], "successful": [w for _, _, w in picked], "obs": o, "prc": prc,
+                "validation": validation}
 
     def _policy_lin(self, st: ConditionState) -> LinGauss:
         s = st.samples
@@ -651,10 +659,10 @@ class MDGPS:
         loss = self._sstep([st.traj for st in self.states])
         tm["sstep"] = time.perf_counter() - t0
         tm["total"] = sum(tm.values())
-        self.itr += 1
+        iteration, self.itr = self.itr, self.itr + 1  # the policy now has seen self.itr iterations
         validation = self.consider_policy() if self.validation else None
         rec = IterationRecord(
-            iteration=self.itr - 1, sample_cost=costs, sample_success=succ,
+            iteration=iteration, sample_cost=costs, sample_success=succ,
             step_mult=[st.step_mult for st in self.states], eta=etas, kl=kls, kl_target=targets,
             laplace=laplace, sstep_loss=loss if np.isfinite(loss) else loss0, timings=tm, validation=validation,
         )

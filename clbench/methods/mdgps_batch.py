@@ -74,11 +74,7 @@ class MDGPSBatch(Method):
                                f"one family with one task config, got {', '.join(t.name for t in tasks)}")
         conditions = [c for t in tasks for c in t.train_conditions()]
         cfg: MDGPSMethodConfig = ctx.config
-        validation = [c for t in tasks for c in t.validation_conditions()] if cfg.policy_selection == "validation" else None
-        if validation is not None and not validation:
-            raise ClbenchError("policy_selection=validation needs validation conditions; "
-                               f"{', '.join(t.name for t in tasks)} define none")
-        alg = start_mdgps(ctx.task, cfg, cfg.iterations, conditions, int(ctx.rng.integers(2**31)), validation=validation)
+        alg = start_mdgps(ctx.task, cfg, cfg.iterations, conditions, int(ctx.rng.integers(2**31)), validation_tasks=tasks)
         for k in range(cfg.iterations):
             rec = alg.iteration()
             ctx.log("mdgps/sample_success", float(np.mean(rec.sample_success)), k)
@@ -88,8 +84,8 @@ class MDGPSBatch(Method):
             ctx.progress(k + 1, cfg.iterations + 1)
         with single_threaded_blas():
             info = alg.fit_successful(cfg.success_samples, cfg.dagger_rounds)
-            if alg.validation:  # the final fit is one more candidate
-                ctx.log("mdgps/validation_success", alg.consider_policy()[0] / len(alg.validation), cfg.iterations)
+        if info["validation"] is not None:  # the final fit is one more candidate
+            ctx.log("mdgps/validation_success", info["validation"][0] / len(alg.validation), cfg.iterations)
         ctx.log("mdgps/final_sstep_loss", float(info["loss"]), cfg.iterations)
         for i, w in enumerate(info["successful"]):
             ctx.log("mdgps/successful_samples", float(w), i)

@@ -41,6 +41,7 @@ expansion (Meta-World, robosuite) are refused by the protocol with a one-line er
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -96,8 +97,16 @@ def ilqr_controller(task: Any, condition: Any, init_var: float, seed: int) -> Li
     return LinGauss(K, k, np.broadcast_to(init_var * np.eye(K.shape[1]), (T, K.shape[1], K.shape[1])).copy())
 
 
-def start_mdgps(task: Any, cfg: GPSMethodConfig, iterations: int, conditions: list[Any], seed: int, **kw: Any) -> MDGPS:
-    """An MDGPS instance on these conditions, its local controllers from ``cfg.local_init``."""
+def start_mdgps(task: Any, cfg: GPSMethodConfig, iterations: int, conditions: list[Any], seed: int,
+                validation_tasks: Sequence[Any] = (), **kw: Any) -> MDGPS:
+    """An MDGPS instance on these conditions, its local controllers from ``cfg.local_init``;
+    with ``policy_selection="validation"`` it chooses on ``validation_tasks``' validation
+    conditions (a one-line error if they have none)."""
+    if cfg.policy_selection == "validation":
+        kw["validation"] = [c for t in validation_tasks for c in t.validation_conditions()]
+        if not kw["validation"]:
+            raise ClbenchError("policy_selection=validation needs validation conditions; "
+                               f"{', '.join(t.name for t in validation_tasks)} define none")
     alg = MDGPS(task, cfg.mdgps_config(iterations), seed=seed, conditions=conditions, **kw)
     if cfg.local_init == "ilqr":
         for i, st in enumerate(alg.states):
@@ -169,15 +178,12 @@ class SMTGPS(Method):
         conditions = ctx.task.train_conditions()
         total = cfg.max_iterations * len(conditions)
         step = ctx.task_index * total
-        # policy_selection=validation: the current task's validation conditions only (an earlier
-        # task's would be data of that task kept, which SMT-GPS does not keep)
-        validation = ctx.task.validation_conditions() if cfg.policy_selection == "validation" else None
-        if validation is not None and not validation:
-            raise ClbenchError(f"policy_selection=validation needs validation conditions; task {ctx.task.name!r} defines none")
         for ci, cond in enumerate(conditions):
             seed = int(ctx.rng.integers(2**31))
-            alg = start_mdgps(ctx.task, cfg, cfg.max_iterations, [cond], seed, policy=self.policy, penalty=self.anchors,
-                              validation=validation)
+            # policy_selection=validation: the current task's validation conditions only (an
+            # earlier task's would be data of that task kept, which SMT-GPS does not keep)
+            alg = start_mdgps(ctx.task, cfg, cfg.max_iterations, [cond], seed, validation_tasks=[ctx.task],
+                              policy=self.policy, penalty=self.anchors)
             for k in range(cfg.max_iterations):
                 rec = alg.iteration()
                 ctx.log("smt/sample_success", rec.sample_success[0], step + ci * cfg.max_iterations + k)
@@ -187,9 +193,9 @@ class SMTGPS(Method):
                     break
             with single_threaded_blas():
                 info = alg.fit_successful(cfg.success_samples, cfg.dagger_rounds)
-                if alg.validation:  # the successful-sample fit is one more candidate
-                    alg.consider_policy()
-                    ctx.log("smt/selected_iterations", float(alg.use_selected_policy() or 0), step + ci)
+                chosen = alg.use_selected_policy()
+                if chosen is not None:
+                    ctx.log("smt/selected_iterations", float(chosen), step + ci)
                 fisher = alg.policy.fisher(info["obs"], info["prc"])
             ctx.log("smt/iterations", float(alg.itr), step + ci)
             ctx.log("smt/successful_samples", float(info["successful"][0]), step + ci)
