@@ -35,7 +35,7 @@ def seeds_arg(text: str) -> list[int]:
     return [int(s) for s in text.split(",")]
 
 
-def run_one(seed: int, overrides: list[str], polish: int, dagger: int, verbose: bool) -> dict[str, object]:
+def run_one(seed: int, overrides: list[str], polish: int, dagger: int, verbose: bool, trace: bool = False) -> dict[str, object]:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
 
@@ -50,10 +50,23 @@ def run_one(seed: int, overrides: list[str], polish: int, dagger: int, verbose: 
     task = make_task("peg")
     t0 = time.perf_counter()
     alg = MDGPS(task, config, seed=seed)
-    alg.run(callback=(lambda r: print(
-        f"  seed {seed} itr {r.iteration}: sample success {[round(x, 1) for x in r.sample_success]} "
-        f"cost {[round(c) for c in r.sample_cost]} step_mult {[round(m, 2) for m in r.step_mult]} "
-        f"sstep loss {r.sstep_loss:.3g}", flush=True)) if verbose else None)
+    iterates: list[dict[str, object]] = []
+
+    def after_iteration(r: object) -> None:
+        if verbose:
+            print(f"  seed {seed} itr {r.iteration}: sample success {[round(x, 1) for x in r.sample_success]} "
+                  f"cost {[round(c) for c in r.sample_cost]} step_mult {[round(m, 2) for m in r.step_mult]} "
+                  f"sstep loss {r.sstep_loss:.3g}", flush=True)
+        if trace:  # noise-free rollouts draw no random numbers: the iterates stay the same
+            iterates.append({
+                "iteration": r.iteration,
+                "validation": None if r.validation is None else r.validation[0],
+                "train": int(np.sum(alg.evaluate_policy(task.train_conditions()).outcome.success)),
+                "local": int(sum(bool(s.outcome.success[0]) for s in alg.evaluate_local(1))),
+                "grid": float(np.mean(alg.evaluate_policy(task.grid_conditions()).outcome.success)),
+            })
+
+    alg.run(callback=after_iteration)
     if polish:
         from clbench.control.gmm import single_threaded_blas
 
@@ -74,7 +87,8 @@ def run_one(seed: int, overrides: list[str], polish: int, dagger: int, verbose: 
             "quarters": [round(float(np.mean(q.outcome.success[30 * k:30 * k + 30])), 2) for k in range(4)],
         }
 
-    out: dict[str, object] = {"seed": seed, "local": [bool(s.outcome.success[0]) for s in local], "wall": wall}
+    out: dict[str, object] = {"seed": seed, "local": [bool(s.outcome.success[0]) for s in local], "wall": wall,
+                              "iterates": iterates}
     out.update(policy_scores())
     selected = alg.use_selected_policy()
     if selected is not None and alg.best is not None:
@@ -82,6 +96,8 @@ def run_one(seed: int, overrides: list[str], polish: int, dagger: int, verbose: 
         out["last_grid"], out["last_peg4"] = out["grid"], out["peg4"]
         out.update(policy_scores())
         out["selected"] = selected
+    # design.md's "teacher success": the noisy sampling controllers, 10 rollouts per condition
+    out["local_noisy"] = [float(np.mean(s.outcome.success)) for s in alg.evaluate_local(10, noise=True)]
     return out
 
 
@@ -94,19 +110,25 @@ def main() -> int:
     ap.add_argument("--polish", type=int, default=0)
     ap.add_argument("--dagger", type=int, default=0, help="with --polish: DAgger rounds after it")
     ap.add_argument("--verbose", action="store_true", help="print each iteration's sample success and cost")
+    ap.add_argument("--trace", action="store_true",
+                    help="after every iteration: the global policy's successes at the training conditions and on "
+                         "the grid, and the local controllers' nominal successes (does not change the iterates)")
     args = ap.parse_args()
     seeds = [args.seed] if args.seed is not None else args.seeds
-    jobs = [(s, args.overrides, args.polish, args.dagger, args.verbose) for s in seeds]
+    jobs = [(s, args.overrides, args.polish, args.dagger, args.verbose, args.trace) for s in seeds]
     if args.workers > 1:
         with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
             results = pool.starmap(run_one, jobs)
     else:
         results = [run_one(*j) for j in jobs]
     for r in results:
+        for it in r["iterates"]:
+            print(f"  seed {r['seed']} after iteration {it['iteration']}: validation {it['validation']}, global at "
+                  f"training {it['train']} of 4, local nominal {it['local']} of 4, grid {it['grid']:.3f}")
         chosen = (f" [policy after {r['selected']} iterations, chosen on validation; the last one: grid "
                   f"{r['last_grid']:.3f}, peg4-120 {r['last_peg4']:.3f}]") if "selected" in r else ""
         print(f"settings {args.overrides} polish {args.polish} dagger {args.dagger} seed {r['seed']}: "
-              f"local nominal {r['local']}, global train {r['train']}, grid {r['grid']:.3f}, "
+              f"local nominal {r['local']}, noisy {r['local_noisy']}, global train {r['train']}, grid {r['grid']:.3f}, "
               f"peg4-120 {r['peg4']:.3f} (per quarter {r['quarters']}), wall {r['wall']:.0f} s{chosen}")
     grid = [r["grid"] for r in results]
     peg4 = [r["peg4"] for r in results]
@@ -116,7 +138,8 @@ def main() -> int:
               f"success {np.mean([r['validation'] for r in results]):.3f} (what a setting should be picked by)")
     print(f"mean over seeds {seeds}: grid {np.mean(grid):.3f} (per seed {' / '.join(f'{g:.3f}' for g in grid)}), "
           f"peg4-120 {np.mean(peg4):.3f}, global at training {sum(sum(r['train']) for r in results)} "
-          f"of {4 * len(results)}, local {sum(sum(r['local']) for r in results)} of {4 * len(results)}")
+          f"of {4 * len(results)}, local {sum(sum(r['local']) for r in results)} of {4 * len(results)} "
+          f"(noisy {np.mean([r['local_noisy'] for r in results]):.3f})")
     return 0
 
 

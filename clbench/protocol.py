@@ -94,6 +94,7 @@ def resolve(req: RunRequest) -> ResolvedRun:
         per_task = dataclasses.replace(method_cls.Config(), **paper)
         per_task = cfg.apply(per_task, overrides, "method", None, where)
         method_configs.append(cfg.apply(per_task, overrides, "method", n, where))
+        method_cls.check_config(method_configs[-1], n)
 
     tasks: list[Task] = []
     teacher_configs: list[Any] = []

@@ -435,6 +435,38 @@ def test_policy_selection_on_validation_keeps_the_best_iterate_and_changes_no_it
     assert (int(np.sum(again.outcome.success)), float(np.mean(again.outcome.score))) == kept[best][0]
 
 
+def test_cstep_against_the_controller_optimises_the_local_controllers_alone():
+    """cstep_anchor='controller' (SMT-GPS's Algorithm 2 read literally): each C-step is bounded in
+    KL to the controller just sampled, the global policy is left alone until fit_successful."""
+    from clbench.control.lingauss import kl_divergence
+    from clbench.control.lqr import forward
+
+    task = Sliders()
+    cfg = dataclasses.replace(SMALL_MDGPS, cstep_anchor="controller")
+    alg = MDGPS(task, cfg, seed=0)
+    o = np.random.default_rng(0).normal(size=(5, 4))
+    for _ in range(cfg.iterations):
+        sampled = [st.traj for st in alg.states]
+        rec = alg.iteration()
+        assert np.isnan(rec.sstep_loss) and alg.policy.scale is None  # no S-step: still the untrained policy
+        for st, prev, kl, target in zip(alg.states, sampled, rec.kl, rec.kl_target):
+            assert st.pol_lin is prev and st.traj is not prev
+            assert kl <= 1.1 * target
+            mu, sigma = forward(st.traj, st.dyn)  # the bound is on the KL to the sampled controller
+            nx = st.dyn.nx
+            assert np.isclose(kl, np.sum(kl_divergence(st.traj, prev, mu[:, :nx], sigma[:, :nx, :nx])))
+    costs = np.array([r.sample_cost for r in alg.history])
+    assert np.all(costs[-1] < 0.35 * costs[0])
+    assert np.allclose(alg.policy.act(o), 0.0)
+    info = alg.fit_successful(8)
+    assert info["successful"] == [8, 8] and alg.policy.scale is not None
+    assert np.all(alg.evaluate_policy(task.train_conditions()).outcome.success)
+    with pytest.raises(ValueError, match="cstep_anchor"):
+        MDGPS(task, dataclasses.replace(cfg, cstep_anchor="nope"), seed=0)
+    with pytest.raises(ValueError, match="cannot sample the global policy"):
+        MDGPS(task, dataclasses.replace(cfg, sample_on_policy=True), seed=0)
+
+
 def test_pilqr_improves_cost():
     task = Sliders()
     cfg = PILQRConfig(iterations=6, samples=8, init_var=0.5, prior_min_samples_per_cluster=20,

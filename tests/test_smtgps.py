@@ -138,6 +138,22 @@ def test_smt_gps_policy_selection_on_the_current_tasks_validation_conditions(tmp
     assert len(chosen) == 2 and all(1 <= c <= n for c, n in zip(chosen, learned))  # one per condition
 
 
+def test_smt_gps_trajopt_fits_the_policy_once_per_condition(tmp_path: Path, capsys):
+    """local_update=trajopt (Algorithm 2 read literally): no S-step inside a condition's loop, so
+    each condition's only fit is the successful-sample one; its anchors are kept as usual."""
+    over = [*TINY, "local_update=trajopt", "max_iterations=3"]
+    res = run("smt_gps", SEQ2, seed=0, out=tmp_path, overrides=over)
+    method = _restore("smt_gps", res, over, 1)
+    assert len(method.anchors) == 2 and method.penalty_value() > 0.0
+    first = _restore("smt_gps", res, over, 0)
+    assert not np.array_equal(first.act(np.zeros((1, 3)), 0), method.act(np.zeros((1, 3)), 0))
+    code = main(["run", "--method", "smt_gps", "--seq", SEQ2, "--out", str(tmp_path / "bad"), "--no-record",
+                 *[a for o in over for a in ("--set", o)], "--set", "sample_on_policy=true"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "cannot sample_on_policy" in err
+    assert not any((tmp_path / "bad").rglob("metrics.json"))
+
+
 @pytest.mark.skipif(__import__("importlib").util.find_spec("metaworld") is None, reason="metaworld not installed")
 def test_smt_gps_on_a_task_without_cost_is_a_one_line_error(tmp_path: Path, capsys):
     code = main(["run", "--method", "smt_gps", "--seq", "mw-door-open", "--out", str(tmp_path), "--no-record"])

@@ -24,9 +24,10 @@ Iteration (``MDGPS.iteration``):
 
 Options beyond GPS's defaults (each off by default; measured in ``benchmarks/README.md``):
 ``sample_on_policy`` (GPS's on-policy variant: from iteration 1 the samples are the global
-policy's), ``sstep_normalise="every"``, ``sstep_history``, ``sstep_weighting`` and
+policy's), ``sstep_normalise="every"``, ``sstep_history``, ``sstep_weighting``,
 ``policy_selection="validation"`` (end with the iterate that does best on validation
-conditions disjoint from the test sets, instead of the last).
+conditions disjoint from the test sets, instead of the last) and ``cstep_anchor="controller"``
+(trajectory optimisation: the KL bound to the previous controller, no per-iteration S-step).
 
 For SMT-GPS (``clbench.methods.smt_gps``) an instance can continue a given ``GlobalPolicy``
 (warm start from the previous condition) and add EWC terms (``Anchor``: theta*, diagonal
@@ -114,6 +115,12 @@ class MDGPSConfig:
     # iterate with the most successes there (ties: lower mean score, then the later) is kept;
     # the rollouts draw no random numbers, so the iterates are the same either way
     policy_selection: str = "last"
+    # what the C-step's KL bound is measured against: "policy" (MDGPS: the linearised global
+    # policy, with an S-step every iteration) or "controller" (trajectory optimisation, GPS's
+    # ``AlgorithmTrajOpt``: the controller that was just sampled; no per-iteration S-step and
+    # no policy linearisation, so the global policy is fit only by ``fit_successful`` — the
+    # inner loop of SMT-GPS's Algorithm 2 read literally: "iLQR ... to optimize local policies")
+    cstep_anchor: str = "policy"
 
 
 # -- global policy -------------------------------------------------------------------------
@@ -416,6 +423,10 @@ class MDGPS:
         task's ``validation_conditions()``)."""
         if config.policy_selection not in ("last", "validation"):
             raise ValueError(f"policy_selection must be 'last' or 'validation', got {config.policy_selection!r}")
+        if config.cstep_anchor not in ("policy", "controller"):
+            raise ValueError(f"cstep_anchor must be 'policy' or 'controller', got {config.cstep_anchor!r}")
+        if config.cstep_anchor == "controller" and config.sample_on_policy:
+            raise ValueError("cstep_anchor='controller' optimises the local controllers alone; it cannot sample the global policy")
         self.task = task
         self.config = config
         self.conditions = list(conditions) if conditions is not None else task.train_conditions()
@@ -629,12 +640,15 @@ class MDGPS:
         tm["dynamics"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         loss0 = float("nan")
-        if self.itr == 0 and self.initial_sstep:
+        trajopt = cfg.cstep_anchor == "controller"
+        if self.itr == 0 and self.initial_sstep and not trajopt:
             loss0 = self._sstep([st.traj for st in self.states])
         tm["sstep0"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         for st in self.states:
-            st.pol_lin = self._policy_lin(st)
+            # trajectory optimisation: the KL anchor, and the step rule's "policy", is the
+            # controller the samples came from (GPS's AlgorithmTrajOpt step adjustment)
+            st.pol_lin = st.traj if trajopt else self._policy_lin(st)
         tm["policy_lin"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         laplace = self._step_adjust() if self.itr > 0 else {}
@@ -656,11 +670,12 @@ class MDGPS:
             etas.append(st.eta)
         tm["cstep"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        loss = self._sstep([st.traj for st in self.states])
+        loss = float("nan") if trajopt else self._sstep([st.traj for st in self.states])
         tm["sstep"] = time.perf_counter() - t0
         tm["total"] = sum(tm.values())
         iteration, self.itr = self.itr, self.itr + 1  # the policy now has seen self.itr iterations
-        validation = self.consider_policy() if self.validation else None
+        # (trajectory optimisation leaves the policy alone: its only candidate is fit_successful's)
+        validation = self.consider_policy() if self.validation and not trajopt else None
         rec = IterationRecord(
             iteration=iteration, sample_cost=costs, sample_success=succ,
             step_mult=[st.step_mult for st in self.states], eta=etas, kl=kls, kl_target=targets,

@@ -96,6 +96,12 @@ class Method(ABC):
         self.spec = spec
         self.seed = seed
 
+    @classmethod
+    def check_config(cls, config: Any, task: str) -> None:
+        """Raise a ClbenchError for a combination of keys the method cannot run (each key alone
+        is already checked against its metadata); called for every task's config before a run
+        starts, so a bad combination never leaves a half-made run dir."""
+
     @abstractmethod
     def learn(self, ctx: LearnContext) -> None:
         """Learn one task; called once per task, in sequence order."""

@@ -2,17 +2,24 @@
 at a time, with EWC on the global policy (the paper's Algorithm 2 and equation 6).
 
 For every training condition of every task, in turn:
-1. local linear-Gaussian controllers optimised with fitted dynamics until they succeed there:
-   MDGPS iterations (``clbench.control.mdgps``) on that one condition, stopped as soon as
-   ``success_rate`` of an iteration's noisy samples succeed (after ``min_iterations``), at most
-   ``max_iterations``.  The C-step is against the linearised *global* policy, which continues
-   from the previous condition's (warm start), and each iteration's S-step already uses the
-   loss of step 2, so the policy tracks the new condition without dropping the old ones;
+1. local linear-Gaussian controllers optimised with fitted dynamics until they succeed there,
+   stopped as soon as ``success_rate`` of an iteration's noisy samples succeed (after
+   ``min_iterations``), at most ``max_iterations``.  ``local_update`` says how:
+   - ``mdgps`` (the default): MDGPS iterations on that one condition
+     (``clbench.control.mdgps``), the C-step against the linearised global policy, which
+     continues from the previous condition's (warm start), and an S-step with the loss of
+     step 2 at every iteration, so the policy tracks the new condition inside the loop;
+   - ``trajopt`` (Algorithm 2 lines 3-8 read literally, "iLQR ... to optimize local
+     policies"): KL-bounded LQR on the fitted dynamics against the controller just sampled
+     (GPS's trajectory optimisation, ``MDGPSConfig.cstep_anchor="controller"``); the global
+     policy is not touched inside the loop.  Measured on peg4 beside ``mdgps``, over 10
+     seeds neither is better (``benchmarks/README.md``), so the default stays;
 2. "successful samples": ``success_samples`` noisy rollouts of the controller that succeeded
    (``MDGPS.successful_samples``); only the successful ones are kept, and the global policy
-   (26-100-100-7 on peg: the task's observation in, torques out) is fit to them by
-   precision-weighted regression plus sum_i 0.5 lambda_i (theta - theta*_i)^T F_i (theta -
-   theta*_i) over all earlier conditions i (equation 6);
+   (26-100-100-7 on peg: the task's observation in, torques out; it continues from the previous
+   condition's) is fit to them by precision-weighted regression plus
+   sum_i 0.5 lambda_i (theta - theta*_i)^T F_i (theta - theta*_i) over all earlier conditions i
+   (equation 6);
 3. the condition's Fisher F of the Gaussian policy N(pi(o), P^-1) at the new parameters
    theta*, diag E[J^T P J] over the successful samples with the controllers' precisions P, is
    stored with theta* and lambda = ``ewc_weight`` (the value for the task being learned, so
@@ -20,19 +27,22 @@ For every training condition of every task, in turn:
    condition is kept: its samples, controllers and dynamics are dropped.
 
 ``ewc_weight=0`` is the paper's "policy1" ablation: the same, with no penalty.  Default 1:
-with the Fisher equal to the Gauss-Newton Hessian of the precision-weighted loss, lambda = 1
-makes each earlier condition's term the quadratic model of its own S-step loss, weighted as
-much as the current condition's loss — the batch MDGPS objective, up to the diagonal
-approximation (the paper gives no value; its analysis assumes 0 < lambda_i < 1).
+with the Fisher equal to the Gauss-Newton Hessian of the precision-weighted loss (both means
+over the pairs), lambda = 1 makes each earlier condition's term the quadratic model of its own
+S-step loss, weighted as much as the current condition's loss — the batch MDGPS objective, up
+to the diagonal approximation (the paper gives no value; its analysis assumes 0 < lambda_i <
+1, on an unstated Fisher scale).  Larger lambda forgets less on the peg but does not lift the
+final success over 10 seeds (``benchmarks/README.md``).
 
 Our additions, each a key: ``local_init="ilqr"`` starts the local controllers from the
 teacher's iLQR solution instead of GPS's pose-holding ``init_lqr`` (the pendulum default:
 from ``init_lqr`` the KL-bounded steps never find the pumping swing-up); ``dagger_rounds``
 (default 0, the paper) adds global-policy rollouts labelled by the local controllers after the
-final S-step; ``sample_on_policy`` and ``policy_selection="validation"`` (default off) are
-MDGPS's options (``clbench.control.mdgps``), the second choosing per condition on the current
-task's validation conditions only.  Measured numbers and what falls short of the paper: README, "SMT-GPS and the
-MDGPS upper bound", and ``benchmarks/README.md``.
+final S-step; ``sample_on_policy`` and ``policy_selection="validation"`` (default off; with
+``local_update=mdgps`` only) are MDGPS's options (``clbench.control.mdgps``), the second
+choosing per condition on the current task's validation conditions only.  Measured numbers and
+what falls short of the paper: README, "SMT-GPS and the MDGPS upper bound", and
+``benchmarks/README.md``.
 
 The method needs the task's simulator and cost (``needs = {"cost"}``): tasks without a cost
 expansion (Meta-World, robosuite) are refused by the protocol with a one-line error.
@@ -117,9 +127,14 @@ def start_mdgps(task: Any, cfg: GPSMethodConfig, iterations: int, conditions: li
 @dataclass(frozen=True)
 class SMTGPSConfig(GPSMethodConfig):
     ewc_weight: float = field(default=1.0, metadata={"min": 0.0, "help": "lambda of the conditions of this task in later penalties (0 = policy1)"})
-    max_iterations: int = field(default=15, metadata={"min": 1, "help": "cap of MDGPS iterations per condition"})
+    max_iterations: int = field(default=15, metadata={"min": 1, "help": "cap of local-controller iterations per condition"})
     min_iterations: int = field(default=4, metadata={"min": 1, "help": "iterations per condition before the success test"})
     success_rate: float = field(default=0.6, metadata={"gt": 0.0, "max": 1.0, "help": "stop once this fraction of an iteration's samples succeed"})
+    local_update: str = field(default="mdgps", metadata={"choices": ("mdgps", "trajopt"), "help": "per condition: MDGPS iterations (C-step against the global policy, S-step each iteration) or trajectory optimisation of the local controllers alone, the global policy fit once on the successful samples (Algorithm 2 read literally)"})
+
+    def mdgps_config(self, iterations: int) -> MDGPSConfig:
+        anchor = {"mdgps": "policy", "trajopt": "controller"}[self.local_update]
+        return dataclasses.replace(super().mdgps_config(iterations), cstep_anchor=anchor)
 
 
 def check_uniform_dims(spec: SequenceSpec, name: str) -> None:
@@ -156,9 +171,9 @@ def policy_act(policy: GlobalPolicy | None, obs: np.ndarray, spec: SequenceSpec)
     return pad_to(policy.act(np.asarray(obs, dtype=np.float64)[:, : policy.obs_dim]), spec.action_dim)
 
 
-@register_method("smt_gps", description="SMT-GPS: conditions one at a time; MDGPS until success, global policy with per-condition EWC penalties")
+@register_method("smt_gps", description="SMT-GPS: conditions one at a time; local controllers until success, global policy with per-condition EWC penalties")
 class SMTGPS(Method):
-    """Sequential multi-task GPS: per condition MDGPS until success, then an EWC-penalised S-step."""
+    """Sequential multi-task GPS: per condition local controllers until success, then an EWC-penalised S-step."""
 
     Config = SMTGPSConfig
     needs = frozenset({"cost"})
@@ -172,6 +187,12 @@ class SMTGPS(Method):
         check_uniform_dims(spec, self.name)
         self.policy: GlobalPolicy | None = None
         self.anchors: list[Anchor] = []
+
+    @classmethod
+    def check_config(cls, config: SMTGPSConfig, task: str) -> None:
+        if config.local_update == "trajopt" and config.sample_on_policy:
+            raise ClbenchError(f"method smt_gps ({task}): local_update=trajopt optimises the local controllers alone; "
+                               "it cannot sample_on_policy")
 
     def learn(self, ctx: LearnContext) -> None:
         cfg: SMTGPSConfig = ctx.config
