@@ -249,7 +249,7 @@ TARGETS: dict[str, Target] = {
             _smtgps_table3, {"smt_gps": ("0.009096", "0.9667"), "mdgps": ("0.007466", "0.9833")},
             note=("The `mdgps` upper bound runs with clbench's defaults for it, not GPS's: on-policy samples, the "
                   "iterate chosen on the tasks' validation offsets (disjoint from these 120 positions), `kl_step` 0.25 "
-                  "and S-step weight decay 0.1 (`benchmarks/README.md`). GPS's MDGPS: `--set sample_on_policy=false "
+                  "and S-step weight decay 0.05 (`benchmarks/README.md`). GPS's MDGPS: `--set sample_on_policy=false "
                   "--set policy_selection=last --set kl_step=1 --set sstep_weight_decay=0.005`."),
         ),
         Target(

@@ -124,6 +124,11 @@ def test_mdgps_is_a_marked_batch_upper_bound(tmp_path: Path):
     # the upper bound's defaults: on-policy samples, the policy chosen on validation conditions
     curves = (res.path / "curves.csv").read_text()
     assert "mdgps/validation_success" in curves and "mdgps/selected_iterations" in curves
+    # success at the training conditions: one 0/1 value per condition, for controllers and policy
+    rows = [line.split(",") for line in curves.splitlines()[1:]]
+    for key in ("mdgps/local_train_success", "mdgps/policy_train_success"):
+        values = [float(r[3]) for r in rows if r[1] == key]
+        assert len(values) == 2 and set(values) <= {0.0, 1.0}, key
     gps = run("mdgps", SEQ2, seed=0, out=tmp_path / "gps",
               overrides=[*overrides, "sample_on_policy=false", "policy_selection=last"])
     assert "mdgps/validation_success" not in (gps.path / "curves.csv").read_text()

@@ -13,7 +13,7 @@ and ``policy_selection="validation"`` (the run ends with whichever of the 12 ite
 final fit succeeds most, noise-free, on the tasks' validation conditions, which are disjoint
 from every test set; the MDGPS iterates on the peg swing by 0.3-0.5 in grid success from one
 iteration to the next), and a smaller KL step with more S-step weight decay (``kl_step`` 0.25,
-``sstep_weight_decay`` 0.1 against GPS's 1.0 and 0.005: steadier iterates and a smoother
+``sstep_weight_decay`` 0.05 against GPS's 1.0 and 0.005: steadier iterates and a smoother
 interpolation between the training conditions).  Measurements, and how the values were picked
 on validation conditions: ``benchmarks/README.md``.  GPS's MDGPS is ``--set
 sample_on_policy=false --set policy_selection=last --set kl_step=1 --set sstep_weight_decay=0.005``.  Every later ``learn`` call does nothing: the policy
@@ -45,7 +45,7 @@ class MDGPSMethodConfig(GPSMethodConfig):
     # sstep_weight_decay=0.005 gives that one); kl_step and weight decay were chosen by the
     # validation success of the chosen iterates over seeds 0-7, then checked on seeds 8-15
     kl_step: float = field(default=0.25, metadata={"gt": 0.0, "help": "MDGPS KL step (per time step; GPS: 1.0)"})
-    sstep_weight_decay: float = field(default=0.1, metadata={"min": 0.0, "help": "S-step L2 weight decay (GPS: 0.005)"})
+    sstep_weight_decay: float = field(default=0.05, metadata={"min": 0.0, "help": "S-step L2 weight decay (GPS: 0.005)"})
     sample_on_policy: bool = field(default=True, metadata={"help": "from the second iteration on, sample the global policy (GPS's on-policy MDGPS; false: the local controllers)"})
     policy_selection: str = field(default="validation", metadata={"choices": ("last", "validation"), "help": "end with the iterate (or the final successful-sample fit) that succeeds most on the tasks' validation conditions, or with the last global policy (GPS)"})
 
@@ -92,6 +92,13 @@ class MDGPSBatch(Method):
         chosen = alg.use_selected_policy()
         if chosen is not None:
             ctx.log("mdgps/selected_iterations", float(chosen), 0)
+        # success at the training conditions, noise-free (no random numbers drawn): the final
+        # local controllers and the global policy the run ends with, one value per condition
+        local = alg.evaluate_local(1)
+        policy = alg.evaluate_policy(conditions)
+        for i, (s, won) in enumerate(zip(local, policy.outcome.success)):
+            ctx.log("mdgps/local_train_success", float(s.outcome.success[0]), i)
+            ctx.log("mdgps/policy_train_success", float(won), i)
         self.policy = alg.policy
         ctx.progress(cfg.iterations + 1, cfg.iterations + 1)
 
