@@ -51,6 +51,19 @@ def run_one(seed: int, overrides: list[str], polish: int, dagger: int, verbose: 
     t0 = time.perf_counter()
     alg = MDGPS(task, config, seed=seed)
     iterates: list[dict[str, object]] = []
+    train_c, grid_c = task.train_conditions(), task.grid_conditions()
+    quarters = [c for k in range(4) for c in task.quarter_test_conditions(k, 30)]
+
+    def policy_scores(with_quarters: bool = True) -> dict[str, object]:
+        """The global policy, noise-free, on the training positions, the grid and (optionally)
+        peg4's 120: one batched evaluation, which draws no random numbers."""
+        won = alg.evaluate_policy(train_c + grid_c + (quarters if with_quarters else [])).outcome.success
+        train, grid, q = won[:len(train_c)], won[len(train_c):len(train_c) + len(grid_c)], won[len(train_c) + len(grid_c):]
+        out: dict[str, object] = {"train": train.tolist(), "grid": float(np.mean(grid))}
+        if with_quarters:
+            out["peg4"] = float(np.mean(q))
+            out["quarters"] = [round(float(np.mean(q[30 * k:30 * k + 30])), 2) for k in range(4)]
+        return out
 
     def after_iteration(r: object) -> None:
         if verbose:
@@ -58,12 +71,13 @@ def run_one(seed: int, overrides: list[str], polish: int, dagger: int, verbose: 
                   f"cost {[round(c) for c in r.sample_cost]} step_mult {[round(m, 2) for m in r.step_mult]} "
                   f"sstep loss {r.sstep_loss:.3g}", flush=True)
         if trace:  # noise-free rollouts draw no random numbers: the iterates stay the same
+            scores = policy_scores(with_quarters=False)
             iterates.append({
                 "iteration": r.iteration,
                 "validation": None if r.validation is None else r.validation[0],
-                "train": int(np.sum(alg.evaluate_policy(task.train_conditions()).outcome.success)),
+                "train": int(sum(scores["train"])),
                 "local": int(sum(bool(s.outcome.success[0]) for s in alg.evaluate_local(1))),
-                "grid": float(np.mean(alg.evaluate_policy(task.grid_conditions()).outcome.success)),
+                "grid": scores["grid"],
             })
 
     alg.run(callback=after_iteration)
@@ -74,19 +88,6 @@ def run_one(seed: int, overrides: list[str], polish: int, dagger: int, verbose: 
             alg.fit_successful(polish, dagger)
     wall = time.perf_counter() - t0
     local = alg.evaluate_local(1)
-    quarters = [c for k in range(4) for c in task.quarter_test_conditions(k, 30)]
-
-    def policy_scores() -> dict[str, object]:
-        train = alg.evaluate_policy(task.train_conditions())
-        grid = alg.evaluate_policy(task.grid_conditions())
-        q = alg.evaluate_policy(quarters)
-        return {
-            "train": train.outcome.success.tolist(),
-            "grid": float(np.mean(grid.outcome.success)),
-            "peg4": float(np.mean(q.outcome.success)),
-            "quarters": [round(float(np.mean(q.outcome.success[30 * k:30 * k + 30])), 2) for k in range(4)],
-        }
-
     out: dict[str, object] = {"seed": seed, "local": [bool(s.outcome.success[0]) for s in local], "wall": wall,
                               "iterates": iterates}
     out.update(policy_scores())
