@@ -13,7 +13,8 @@ from torch.func import functional_call, jacrev, vmap
 
 from clbench import leaderboard as lb
 from clbench.cli import main
-from clbench.control.mdgps import Anchor, GlobalPolicy, MDGPSConfig
+from clbench.control.laplace import Anchor
+from clbench.control.mdgps import GlobalPolicy, MDGPSConfig
 from clbench.protocol import RunRequest, load_checkpoint, resolve, run
 
 SEQ2 = "pendulum@0,pendulum@1"
@@ -54,7 +55,7 @@ def test_ewc_weight_zero_gives_zero_penalty_and_positive_weight_does_not(smt_run
     assert all(a.weight == 1.0 for a in method.anchors) and all(a.weight == 0.0 for a in ablation.anchors)
     assert method.penalty_value() > 0.0  # the policy moved away from condition 0's parameters
     assert ablation.penalty_value() == 0.0
-    assert all(float(np.sum(f)) > 0 for f in method.anchors[0].fisher)
+    assert all(np.trace(A) > 0 and np.trace(G) > 0 for A, G in method.anchors[0].factors)  # the default Kronecker terms
     # policy1 and SMT-GPS share condition 0 exactly (no penalty exists yet), then differ
     first, first_p1 = _restore("smt_gps", a, TINY, 0), _restore("smt_gps", p1, [*TINY, "ewc_weight=0"], 0)
     obs = np.random.default_rng(0).normal(size=(5, 3))

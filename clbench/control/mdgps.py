@@ -30,9 +30,9 @@ conditions disjoint from the test sets, instead of the last) and ``cstep_anchor=
 (trajectory optimisation: the KL bound to the previous controller, no per-iteration S-step).
 
 For SMT-GPS (``clbench.methods.smt_gps``) an instance can continue a given ``GlobalPolicy``
-(warm start from the previous condition) and add EWC terms (``Anchor``: theta*, diagonal
-Fisher ``GlobalPolicy.fisher``, weight) to every S-step; ``fit_successful`` is the extra
-S-step on the successful rollouts of each condition's best recent controller (optionally with
+(warm start from the previous condition) and add EWC terms (``clbench.control.laplace``:
+theta*, a diagonal or Kronecker-factored Fisher, weight) to every S-step; ``fit_successful``
+is the extra S-step on the successful rollouts of each condition's best recent controller (optionally with
 DAgger rounds of global-policy rollouts).  A C-step whose LQR backward pass fails for every
 eta (a fault left the fitted dynamics unusable) keeps the condition's controller for the next
 iteration instead of aborting the run.
@@ -62,6 +62,7 @@ import torch
 
 from clbench.control.dynamics import DynamicsPriorGMM, LinearDynamics, fit_dynamics, gauss_fit_joint_prior
 from clbench.control.gmm import GMM, single_threaded_blas
+from clbench.control.laplace import EWCTerm, kronecker_factors
 from clbench.control.lingauss import LinGauss, Samples, actuator_joint_map, init_lqr, sample, unit_noise
 from clbench.control.lqr import QuadCost, average_cost, estimate_cost, kl_update, quad_from_expansion
 from clbench.methods.nets import mlp
@@ -124,24 +125,6 @@ class MDGPSConfig:
 
 
 # -- global policy -------------------------------------------------------------------------
-@dataclass
-class Anchor:
-    """One EWC term 0.5 weight sum_i F_i (theta_i - theta*_i)^2 (SMT-GPS eq. 6): the parameters
-    theta* after an earlier condition and their diagonal Fisher F, in ``GlobalPolicy.params()``
-    order."""
-
-    weight: float
-    theta: list[np.ndarray]
-    fisher: list[np.ndarray]
-
-    def value(self, params: list[np.ndarray]) -> float:
-        return 0.5 * self.weight * sum(float(np.sum(f * (p - a) ** 2)) for p, a, f in zip(params, self.theta, self.fisher))
-
-    def add_grad(self, params: list[np.ndarray], grads: list[np.ndarray]) -> None:
-        for p, a, f, g in zip(params, self.theta, self.fisher, grads):
-            g += self.weight * f * (p - a)
-
-
 class GlobalPolicy:
     """pi(u | o) = N(mlp((o - mean) / std), diag(var)); normalisation frozen at the first fit."""
 
@@ -186,14 +169,14 @@ class GlobalPolicy:
         tgt_prc: np.ndarray,
         config: MDGPSConfig,
         rng: np.random.Generator,
-        penalty: list[Anchor] | None = None,
+        penalty: list[EWCTerm] | None = None,
         policy_var: np.ndarray | None = None,
     ) -> dict[str, float]:
         """Precision-weighted regression: obs (M, d), targets (M, nu), precisions (M, nu, nu).
 
         Loss per minibatch: mean_b 0.5 (mu_b - pi(o_b))^T P_b (mu_b - pi(o_b)) + 0.5 wd |theta|^2
-        (all weights and biases), plus for each ``Anchor`` (SMT-GPS's EWC terms of earlier
-        conditions) 0.5 weight sum_i F_i (theta_i - theta*_i)^2.  Adam (beta 0.9 / 0.999, eps 1e-8) exactly as
+        (all weights and biases), plus each EWC term of an earlier condition (SMT-GPS's; its
+        quadratic model ``clbench.control.laplace``).  Adam (beta 0.9 / 0.999, eps 1e-8) exactly as
         ``torch.optim.Adam`` with L2 in the gradient, but stepped by numpy on the network's own
         parameter storage (``Tensor.numpy()`` views): the torch autograd per-step overhead is
         several times the arithmetic of this small network.  Minibatches walk through a
@@ -288,6 +271,13 @@ class GlobalPolicy:
                     if li > 0:
                         g = (g @ Ws[li]) * (hs[li] > 0.0)
         return [f / o_all.shape[0] for f in out]
+
+    def kronecker_fisher(self, obs: np.ndarray, prc: np.ndarray, chunk: int = 500) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The same Fisher as per-layer Kronecker factors (A, G) (``clbench.control.laplace``)."""
+        params = self.params()
+        n_layers = len(params) // 2
+        o_all = self.normalise(np.asarray(obs, dtype=np.float64))
+        return kronecker_factors(params[:n_layers], params[n_layers:], o_all, prc, chunk)
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.net.load_state_dict(state["net"])
@@ -416,7 +406,7 @@ class MDGPS:
 
     def __init__(self, task: MujocoTask, config: MDGPSConfig, seed: int = 0,
                  conditions: list[Condition] | None = None, policy: GlobalPolicy | None = None,
-                 penalty: list[Anchor] | None = None, validation: list[Condition] | None = None) -> None:
+                 penalty: list[EWCTerm] | None = None, validation: list[Condition] | None = None) -> None:
         """``policy``: a global policy to continue from (SMT-GPS warm-starts each condition from
         the previous one's) instead of a fresh one; ``penalty``: EWC terms added to every S-step;
         ``validation``: the conditions ``policy_selection="validation"`` selects on (default: the
@@ -575,7 +565,7 @@ class MDGPS:
             o, mu, prc = self._targets(pairs)
             info = self._fit(o, mu, prc)
         validation = self.consider_policy() if self.validation else None  # one more candidate
-        return {"loss": info["final_loss"], "successful": [w for _, _, w in picked], "obs": o, "prc": prc,
+        return {"loss": info["final_loss"], "successful": [w for _, _, w in picked], "obs": o, "mu": mu, "prc": prc,
                 "validation": validation}
 
     def _policy_lin(self, st: ConditionState) -> LinGauss:

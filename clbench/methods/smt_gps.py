@@ -5,15 +5,14 @@ For every training condition of every task, in turn:
 1. local linear-Gaussian controllers optimised with fitted dynamics until they succeed there,
    stopped as soon as ``success_rate`` of an iteration's noisy samples succeed (after
    ``min_iterations``), at most ``max_iterations``.  ``local_update`` says how:
-   - ``mdgps`` (the default): MDGPS iterations on that one condition
+   - ``trajopt`` (the default; Algorithm 2 lines 3-8 as written, "iLQR ... to optimize local
+     policies"): KL-bounded LQR on the fitted dynamics against the controller just sampled
+     (GPS's trajectory optimisation, ``MDGPSConfig.cstep_anchor="controller"``); the global
+     policy is not touched inside the loop;
+   - ``mdgps`` (the pendulum's default): MDGPS iterations on that one condition
      (``clbench.control.mdgps``), the C-step against the linearised global policy, which
      continues from the previous condition's (warm start), and an S-step with the loss of
      step 2 at every iteration, so the policy tracks the new condition inside the loop;
-   - ``trajopt`` (Algorithm 2 lines 3-8 read literally, "iLQR ... to optimize local
-     policies"): KL-bounded LQR on the fitted dynamics against the controller just sampled
-     (GPS's trajectory optimisation, ``MDGPSConfig.cstep_anchor="controller"``); the global
-     policy is not touched inside the loop.  Measured on peg4 beside ``mdgps``, over 10
-     seeds neither is better (``benchmarks/README.md``), so the default stays;
 2. "successful samples": ``success_samples`` noisy rollouts of the controller that succeeded
    (``MDGPS.successful_samples``); only the successful ones are kept, and the global policy
    (26-100-100-7 on peg: the task's observation in, torques out; it continues from the previous
@@ -21,25 +20,35 @@ For every training condition of every task, in turn:
    sum_i 0.5 lambda_i (theta - theta*_i)^T F_i (theta - theta*_i) over all earlier conditions i
    (equation 6);
 3. the condition's Fisher F of the Gaussian policy N(pi(o), P^-1) at the new parameters
-   theta*, diag E[J^T P J] over the successful samples with the controllers' precisions P, is
+   theta*, E[J^T P J] over the successful samples with the controllers' precisions P, is
    stored with theta* and lambda = ``ewc_weight`` (the value for the task being learned, so
-   ``ewc_weight@peg@1=...`` gives conditions their own weights).  Nothing else of the
-   condition is kept: its samples, controllers and dynamics are dropped.
+   ``ewc_weight@peg@1=...`` gives conditions their own weights).  ``fisher`` says which model
+   of F: its per-layer Kronecker factors (``kronecker``, K-FAC, the default;
+   ``clbench.control.laplace``) or its diagonal (``diagonal``, EWC's, as the paper's Fisher
+   plots are per weight).  Nothing else of the condition is kept: its samples, controllers
+   and dynamics are dropped.
+
+The defaults were chosen on the tasks' validation conditions (peg4: 10 seeds, 12 offsets each;
+pendulum: 5 seeds), among local update x Fisher model (``benchmarks/README.md``, session 6):
+on the peg, trajopt with Kronecker terms 0.267 against 0.058 for MDGPS updates with diagonal
+terms (session 5's defaults); on the pendulum, MDGPS updates with Kronecker terms 0.605
+against 0.450.  A diagonal term is stiff in every parameter and blind to how they move
+together; a joint refit on every condition's kept samples (a memory SMT-GPS may not keep)
+reaches 0.68 on peg4's test positions with trajopt, the diagonal 0.03 and Kronecker 0.37.
 
 ``ewc_weight=0`` is the paper's "policy1" ablation: the same, with no penalty.  Default 1:
 with the Fisher equal to the Gauss-Newton Hessian of the precision-weighted loss (both means
 over the pairs), lambda = 1 makes each earlier condition's term the quadratic model of its own
 S-step loss, weighted as much as the current condition's loss — the batch MDGPS objective, up
-to the diagonal approximation (the paper gives no value; its analysis assumes 0 < lambda_i <
-1, on an unstated Fisher scale).  Larger lambda forgets less on the peg but does not lift the
-final success over 10 seeds (``benchmarks/README.md``).
+to the Fisher model's approximation (the paper gives no value; its analysis assumes 0 < lambda_i <
+1, on an unstated Fisher scale).  Lambda 3 and 10 did no better on validation.
 
 Our additions, each a key: ``local_init="ilqr"`` starts the local controllers from the
 teacher's iLQR solution instead of GPS's pose-holding ``init_lqr`` (the pendulum default:
 from ``init_lqr`` the KL-bounded steps never find the pumping swing-up); ``dagger_rounds``
 (default 0, the paper) adds global-policy rollouts labelled by the local controllers after the
 final S-step; ``sample_on_policy`` and ``policy_selection="validation"`` (default off; with
-``local_update=mdgps`` only) are MDGPS's options (``clbench.control.mdgps``), the second
+``local_update=mdgps``, the first only with it) are MDGPS's options (``clbench.control.mdgps``), the second
 choosing per condition on the current task's validation conditions only.  Measured numbers and
 what falls short of the paper: README, "SMT-GPS and the MDGPS upper bound", and
 ``benchmarks/README.md``.
@@ -60,7 +69,8 @@ import torch
 
 from clbench.control.gmm import single_threaded_blas
 from clbench.control.lingauss import LinGauss
-from clbench.control.mdgps import MDGPS, Anchor, GlobalPolicy, MDGPSConfig
+from clbench.control.laplace import KINDS, Anchor, EWCTerm, KroneckerAnchor, term_from_state
+from clbench.control.mdgps import MDGPS, GlobalPolicy, MDGPSConfig
 from clbench.errors import ClbenchError
 from clbench.methods.base import LearnContext, Method, MethodConfig, SequenceSpec, pad_to
 from clbench.registry import register_method
@@ -130,11 +140,21 @@ class SMTGPSConfig(GPSMethodConfig):
     max_iterations: int = field(default=15, metadata={"min": 1, "help": "cap of local-controller iterations per condition"})
     min_iterations: int = field(default=4, metadata={"min": 1, "help": "iterations per condition before the success test"})
     success_rate: float = field(default=0.6, metadata={"gt": 0.0, "max": 1.0, "help": "stop once this fraction of an iteration's samples succeed"})
-    local_update: str = field(default="mdgps", metadata={"choices": ("mdgps", "trajopt"), "help": "per condition: MDGPS iterations (C-step against the global policy, S-step each iteration) or trajectory optimisation of the local controllers alone, the global policy fit once on the successful samples (Algorithm 2 read literally)"})
+    fisher: str = field(default="kronecker", metadata={"choices": KINDS, "help": "model of each EWC term's Fisher: its per-layer Kronecker factors (K-FAC Laplace) or its diagonal (EWC as in the paper)"})
+    local_update: str = field(default="trajopt", metadata={"choices": ("mdgps", "trajopt"), "help": "per condition: MDGPS iterations (C-step against the global policy, S-step each iteration) or trajectory optimisation of the local controllers alone, the global policy fit once on the successful samples (Algorithm 2 read literally)"})
 
     def mdgps_config(self, iterations: int) -> MDGPSConfig:
         anchor = {"mdgps": "policy", "trajopt": "controller"}[self.local_update]
         return dataclasses.replace(super().mdgps_config(iterations), cstep_anchor=anchor)
+
+
+def ewc_term(policy: GlobalPolicy, cfg: SMTGPSConfig, obs: np.ndarray, prc: np.ndarray) -> EWCTerm:
+    """The EWC term of the condition just learned: the policy's parameters now, the Fisher on
+    the successful samples it was fit to (``cfg.fisher``'s curvature model), ``cfg.ewc_weight``."""
+    theta = [p.copy() for p in policy.params()]
+    if cfg.fisher == "kronecker":
+        return KroneckerAnchor(float(cfg.ewc_weight), theta, policy.kronecker_fisher(obs, prc))
+    return Anchor(float(cfg.ewc_weight), theta, policy.fisher(obs, prc))
 
 
 def check_uniform_dims(spec: SequenceSpec, name: str) -> None:
@@ -180,19 +200,21 @@ class SMTGPS(Method):
     # pendulum: the paper's 10 samples per iteration; iLQR-initialised local controllers, which
     # succeed at once (measured: 6 of 10 samples from the hanging start), so the success test
     # runs from the first iteration (the KL step toward a still-poor global policy undoes them)
-    task_defaults = {"pendulum": {"samples": 10, "local_init": "ilqr", "min_iterations": 1}}
+    # (validation starts, 5 seeds: MDGPS local updates 0.605 against trajopt's 0.300, with
+    # Kronecker terms; benchmarks/README.md)
+    task_defaults = {"pendulum": {"samples": 10, "local_init": "ilqr", "min_iterations": 1, "local_update": "mdgps"}}
 
     def __init__(self, config: SMTGPSConfig, spec: SequenceSpec, seed: int) -> None:
         super().__init__(config, spec, seed)
         check_uniform_dims(spec, self.name)
         self.policy: GlobalPolicy | None = None
-        self.anchors: list[Anchor] = []
+        self.anchors: list[EWCTerm] = []
 
     @classmethod
     def check_config(cls, config: SMTGPSConfig, task: str) -> None:
         if config.local_update == "trajopt" and config.sample_on_policy:
             raise ClbenchError(f"method smt_gps ({task}): local_update=trajopt optimises the local controllers alone; "
-                               "it cannot sample_on_policy")
+                               "it cannot sample_on_policy (add local_update=mdgps)")
 
     def learn(self, ctx: LearnContext) -> None:
         cfg: SMTGPSConfig = ctx.config
@@ -213,18 +235,23 @@ class SMTGPS(Method):
                 if k + 1 >= cfg.min_iterations and rec.sample_success[0] >= cfg.success_rate:
                     break
             with single_threaded_blas():
-                info = alg.fit_successful(cfg.success_samples, cfg.dagger_rounds)
+                info = self.fit_condition(alg, cfg)
                 chosen = alg.use_selected_policy()
                 if chosen is not None:
                     ctx.log("smt/selected_iterations", float(chosen), step + ci)
-                fisher = alg.policy.fisher(info["obs"], info["prc"])
+                anchor = ewc_term(alg.policy, cfg, info["obs"], info["prc"])
             ctx.log("smt/iterations", float(alg.itr), step + ci)
             ctx.log("smt/successful_samples", float(info["successful"][0]), step + ci)
             ctx.log("smt/final_sstep_loss", float(info["loss"]), step + ci)
             self.policy = alg.policy
-            theta = [p.copy() for p in self.policy.params()]
-            self.anchors.append(Anchor(float(cfg.ewc_weight), theta, fisher))
+            self.anchors.append(anchor)
         ctx.progress(total, total)
+
+    def fit_condition(self, alg: MDGPS, cfg: SMTGPSConfig) -> dict[str, Any]:
+        """Algorithm 2 lines 9-11: the EWC-penalised fit on the condition's successful samples;
+        returns ``MDGPS.fit_successful``'s data (the Fisher is taken on it).  A subclass may
+        change how the condition is folded into the policy (``benchmarks/smtgps_consolidation.py``)."""
+        return alg.fit_successful(cfg.success_samples, cfg.dagger_rounds)
 
     def penalty_value(self) -> float:
         """The EWC penalty sum_i 0.5 lambda_i (theta - theta*_i)^T F_i (theta - theta*_i) now."""
@@ -239,11 +266,9 @@ class SMTGPS(Method):
     def state_dict(self) -> dict[str, Any]:
         return {
             "policy": policy_state(self.policy),
-            "anchors": [{"weight": a.weight, "theta": [torch.from_numpy(t) for t in a.theta],
-                         "fisher": [torch.from_numpy(f) for f in a.fisher]} for a in self.anchors],
+            "anchors": [a.state() for a in self.anchors],
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.policy = load_policy(state["policy"], tuple(self.config.policy_hidden))
-        self.anchors = [Anchor(float(a["weight"]), [t.numpy().copy() for t in a["theta"]], [f.numpy().copy() for f in a["fisher"]])
-                        for a in state["anchors"]]
+        self.anchors = [term_from_state(a) for a in state["anchors"]]
