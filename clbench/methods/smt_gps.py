@@ -33,8 +33,9 @@ pendulum: 5 seeds), among local update x Fisher model (``benchmarks/README.md``,
 on the peg, trajopt with Kronecker terms 0.267 against 0.058 for MDGPS updates with diagonal
 terms (session 5's defaults); on the pendulum, MDGPS updates with Kronecker terms 0.605
 against 0.450.  A diagonal term is stiff in every parameter and blind to how they move
-together; a joint refit on every condition's kept samples (a memory SMT-GPS may not keep)
-reaches 0.68 on peg4's test positions with trajopt, the diagonal 0.03 and Kronecker 0.37.
+together.  On peg4's test positions with trajopt, a joint refit on every condition's kept
+samples (a memory SMT-GPS may not keep) reaches 0.48 over 10 seeds, Kronecker terms 0.27; on
+seeds 0-4, 0.68, 0.37 and the diagonal 0.03.
 
 ``ewc_weight=0`` is the paper's "policy1" ablation: the same, with no penalty.  Default 1:
 with the Fisher equal to the Gauss-Newton Hessian of the precision-weighted loss (both means
