@@ -242,6 +242,9 @@ TARGETS: dict[str, Target] = {
             _smtgps_table2,
             {"ddpg": [(-267.7, 0.0257), (-440.1, 0.0251), (-639.4, 0.0246), (-866.2, 0.0243)],
              "smt_gps": [(-244.8, 0.0035), (-401.6, 0.0047), (-579.0, 0.0052), (-777.1, 0.0058)]},
+            note=("`smt_gps` on the pendulum: local controllers started from the teacher's iLQR solution, MDGPS local "
+                  "updates and Kronecker-factored Fisher terms (the last two chosen on validation starts; "
+                  "`benchmarks/README.md`); the paper's diagonal EWC: `--set fisher=diagonal`."),
         ),
         Target(
             "smtgps-table3", "SMT-GPS paper Table III: SMT-GPS and the batch MDGPS upper bound on peg4, 120 test positions",
