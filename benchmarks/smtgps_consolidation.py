@@ -8,8 +8,9 @@ and prints, per seed and as means, the success on the test positions after the l
 each task, and the forgetting.  ``--replay`` runs the diagnostic ``smt_gps_replay`` instead,
 registered by this script only: after each condition's fit it refits the global policy, with
 no EWC term, on the successful samples of *every* condition so far, which it keeps.  That is
-joint training on SMT-GPS's own data: the score any consolidation of that data could reach, so
-it says whether a better Fisher model is worth having.  Seeds run in separate processes
+joint training on SMT-GPS's own data, which an EWC term approximates: a reference point for a
+Fisher model, not a bound (the refit starts from the condition's own fit and has the same Adam
+budget however much data it holds).  Seeds run in separate processes
 (``--workers``), one torch and BLAS thread each.
 """
 
@@ -44,12 +45,13 @@ class SMTGPSReplay(SMTGPS):
         self.memory: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
     def fit_condition(self, alg: MDGPS, cfg: Any) -> dict[str, Any]:
+        alg.penalty = []  # no EWC term in any fit, whatever ewc_weight@task says
         info = super().fit_condition(alg, cfg)
         self.memory.append((info["obs"], info["mu"], info["prc"]))
         o, mu, prc = (np.concatenate([m[i] for m in self.memory]) for i in range(3))
         alg.use_selected_policy()  # policy_selection=validation: refit from the chosen iterate,
         alg.best = None  # and keep the refit (the caller's choice would undo it)
-        alg._fit(o, mu, prc)  # the run sets ewc_weight=0: alg.penalty holds no term
+        alg._fit(o, mu, prc)
         return info
 
     def state_dict(self) -> dict[str, Any]:

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch.func import functional_call, jacrev, vmap
 
-from clbench.control.laplace import Anchor, KroneckerAnchor, term_from_state
+from clbench.control.laplace import Anchor, EigenKroneckerAnchor, KroneckerAnchor, term_from_state
 from clbench.control.mdgps import GlobalPolicy, MDGPSConfig
 from clbench.protocol import RunRequest, load_checkpoint, resolve, run
 
@@ -77,6 +77,47 @@ def test_value_and_gradient_are_the_kronecker_quadratic_form():
     kdiag = [np.outer(np.diag(G), np.diag(A)[:-1]) for A, G in term.factors]
     ratio = sum(float(k.sum()) for k in kdiag) / sum(float(d.sum()) for d in diag[:n])
     assert 0.2 < ratio < 5.0, ratio
+
+
+def test_eigen_kronecker_moments_are_the_exact_block_diagonal_in_kfac_s_basis():
+    """S = diag((U_A (x) U_G)^T F_l (U_A (x) U_G)) with F_l the layer's exact Fisher block from
+    per-sample Jacobians; value and gradient are that rotated diagonal's quadratic form."""
+    rng = np.random.default_rng(3)
+    pol, obs, prc = _fitted(rng, n=30)
+    bases = pol.eigen_kronecker_fisher(obs, prc, chunk=11)
+    params = {k: v.detach() for k, v in pol.net.named_parameters()}
+    x = torch.from_numpy(pol.normalise(obs))
+    J = vmap(jacrev(lambda p, xi: functional_call(pol.net, p, (xi[None],))[0]), in_dims=(None, 0))(params, x)
+    P = torch.from_numpy(prc)
+    Lc = torch.linalg.cholesky(P)
+    for li, (UA, UG, S) in enumerate(bases):
+        w, b = J[f"{2 * li}.weight"], J[f"{2 * li}.bias"]  # (n, nu, out, in), (n, nu, out)
+        full = torch.cat([w, b[..., None]], -1)  # (n, nu, out, in + 1)
+        # per-sample, per-direction gradients of L_c^T f, vec'd column-major
+        g = torch.einsum("nck,nkoi->ncoi", Lc.transpose(1, 2), full).detach().numpy()
+        V = np.swapaxes(g, -1, -2).reshape(g.shape[0] * g.shape[1], -1)  # column-major vec of (out, in+1)
+        F = V.T @ V / len(obs)
+        R = np.kron(UA, UG)
+        np.testing.assert_allclose(S.reshape(-1, order="F"), np.diag(R.T @ F @ R), rtol=1e-7, atol=1e-12)
+    theta = [p.copy() for p in pol.params()]
+    term = EigenKroneckerAnchor(1.5, theta, bases)
+    moved = [t + 0.1 * rng.normal(size=t.shape) for t in theta]
+    n = len(moved) // 2
+    want = 0.0
+    grads = [np.zeros_like(p) for p in moved]
+    term.add_grad(moved, grads)
+    for i, (UA, UG, S) in enumerate(bases):
+        D = np.concatenate([moved[i] - theta[i], (moved[n + i] - theta[n + i])[:, None]], 1)
+        v = D.reshape(-1, order="F")
+        R = np.kron(UA, UG)
+        Fm = R @ np.diag(S.reshape(-1, order="F")) @ R.T
+        want += 0.5 * 1.5 * float(v @ Fm @ v)
+        gw = (1.5 * Fm @ v).reshape(D.shape, order="F")
+        np.testing.assert_allclose(grads[i], gw[:, :-1], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(grads[n + i], gw[:, -1], rtol=1e-9, atol=1e-12)
+    assert abs(term.value(moved) - want) < 1e-10 * max(1.0, abs(want))
+    back = term_from_state(term.state())
+    assert isinstance(back, EigenKroneckerAnchor) and back.value(moved) == term.value(moved)
 
 
 def test_kronecker_term_keeps_the_earlier_fit_closer_than_no_term():

@@ -8,7 +8,11 @@ for this Gaussian is also the Gauss-Newton Hessian of the precision-weighted S-s
 - ``KroneckerAnchor``: per layer, the Kronecker-factored block A (x) G (K-FAC; the structured
   Laplace of Ritter et al., NeurIPS 2018), A = E[h h^T] over the layer's inputs with a 1
   appended for the bias, G = E[sum_c g_c g_c^T] over the back-propagated output directions
-  g_c = d(L_c^T f)/d(layer output), P = L L^T.  The diagonal keeps no coupling between
+  g_c = d(L_c^T f)/d(layer output), P = L L^T.
+- ``EigenKroneckerAnchor``: the same eigenbasis U_G (x) U_A, but with the exact second moments
+  of the per-sample gradients in it, S_ij = E[sum_c (U_G^T g_c)_i^2 (U_A^T h)_j^2], in place of
+  K-FAC's products of eigenvalues (EKFAC, George et al., NeurIPS 2018): the best diagonal
+  model of the block in that basis.  The diagonal keeps no coupling between
   parameters; a policy fit at one condition is a point in a long, thin valley of the loss
   whose directions mix many parameters, which only a model with off-diagonal terms can keep.
 
@@ -26,7 +30,13 @@ from typing import Any
 import numpy as np
 import torch
 
-KINDS = ("diagonal", "kronecker")
+KINDS = ("diagonal", "kronecker", "ekfac")
+
+
+def layer_deltas(params: list[np.ndarray], theta: list[np.ndarray]) -> list[np.ndarray]:
+    """Per layer D = [W - W* | b - b*] (out, in + 1), parameters in ``GlobalPolicy.params()`` order."""
+    n = len(params) // 2
+    return [np.concatenate([params[i] - theta[i], (params[n + i] - theta[n + i])[:, None]], axis=1) for i in range(n)]
 
 
 @dataclass
@@ -58,17 +68,12 @@ class KroneckerAnchor:
     theta: list[np.ndarray]
     factors: list[tuple[np.ndarray, np.ndarray]]  # per layer (A (in + 1)^2, G out^2)
 
-    def _deltas(self, params: list[np.ndarray]) -> list[np.ndarray]:
-        n = len(params) // 2
-        return [np.concatenate([params[i] - self.theta[i], (params[n + i] - self.theta[n + i])[:, None]], axis=1)
-                for i in range(n)]
-
     def value(self, params: list[np.ndarray]) -> float:
-        return 0.5 * self.weight * sum(float(np.sum((G @ D @ A) * D)) for D, (A, G) in zip(self._deltas(params), self.factors))
+        return 0.5 * self.weight * sum(float(np.sum((G @ D @ A) * D)) for D, (A, G) in zip(layer_deltas(params, self.theta), self.factors))
 
     def add_grad(self, params: list[np.ndarray], grads: list[np.ndarray]) -> None:
         n = len(params) // 2
-        for i, (D, (A, G)) in enumerate(zip(self._deltas(params), self.factors)):
+        for i, (D, (A, G)) in enumerate(zip(layer_deltas(params, self.theta), self.factors)):
             step = self.weight * (G @ D @ A)
             grads[i] += step[:, :-1]
             grads[n + i] += step[:, -1]
@@ -78,12 +83,38 @@ class KroneckerAnchor:
                 "kronecker": [[torch.from_numpy(A), torch.from_numpy(G)] for A, G in self.factors]}
 
 
-EWCTerm = Anchor | KroneckerAnchor
+@dataclass
+class EigenKroneckerAnchor:
+    """0.5 weight sum_l sum(S_l * (U_G^T D_l U_A)^2), D_l as in ``KroneckerAnchor``."""
+
+    weight: float
+    theta: list[np.ndarray]
+    bases: list[tuple[np.ndarray, np.ndarray, np.ndarray]]  # per layer (U_A, U_G, S (out, in + 1))
+
+    def value(self, params: list[np.ndarray]) -> float:
+        deltas = layer_deltas(params, self.theta)
+        return 0.5 * self.weight * sum(float(np.sum(S * (UG.T @ D @ UA) ** 2)) for D, (UA, UG, S) in zip(deltas, self.bases))
+
+    def add_grad(self, params: list[np.ndarray], grads: list[np.ndarray]) -> None:
+        n = len(params) // 2
+        for i, (D, (UA, UG, S)) in enumerate(zip(layer_deltas(params, self.theta), self.bases)):
+            step = self.weight * (UG @ (S * (UG.T @ D @ UA)) @ UA.T)
+            grads[i] += step[:, :-1]
+            grads[n + i] += step[:, -1]
+
+    def state(self) -> dict[str, Any]:
+        return {"weight": self.weight, "theta": [torch.from_numpy(t) for t in self.theta],
+                "ekfac": [[torch.from_numpy(a) for a in b] for b in self.bases]}
+
+
+EWCTerm = Anchor | KroneckerAnchor | EigenKroneckerAnchor
 
 
 def term_from_state(state: dict[str, Any]) -> EWCTerm:
     """The inverse of ``.state()`` (checkpoints hold tensors only: ``weights_only`` loads)."""
     theta = [t.numpy().copy() for t in state["theta"]]
+    if "ekfac" in state:
+        return EigenKroneckerAnchor(float(state["weight"]), theta, [tuple(a.numpy().copy() for a in b) for b in state["ekfac"]])  # type: ignore[misc]
     if "kronecker" in state:
         return KroneckerAnchor(float(state["weight"]), theta, [(A.numpy().copy(), G.numpy().copy()) for A, G in state["kronecker"]])
     return Anchor(float(state["weight"]), theta, [f.numpy().copy() for f in state["fisher"]])
@@ -112,3 +143,30 @@ def kronecker_factors(Ws: list[np.ndarray], bs: list[np.ndarray], o: np.ndarray,
                 if li > 0:
                     g = (g @ Ws[li]) * (hs[li] > 0.0)
     return [(a / M, g / M) for a, g in zip(A, G)]
+
+
+def eigen_kronecker_bases(Ws: list[np.ndarray], bs: list[np.ndarray], o: np.ndarray, prc: np.ndarray,
+                          chunk: int = 500) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per layer (U_A, U_G, S): the eigenvectors of K-FAC's factors and the per-sample gradients'
+    second moments in that basis (a second pass over the same inputs)."""
+    factors = kronecker_factors(Ws, bs, o, prc, chunk)
+    U = [(np.linalg.eigh(A)[1], np.linalg.eigh(G)[1]) for A, G in factors]
+    n_layers, M = len(Ws), o.shape[0]
+    S = [np.zeros((W.shape[0], W.shape[1] + 1)) for W in Ws]
+    L = np.linalg.cholesky(np.asarray(prc, dtype=np.float64))
+    for start in range(0, M, chunk):
+        hs = [o[start:start + chunk]]
+        for li in range(n_layers):
+            h = hs[-1] @ Ws[li].T + bs[li]
+            hs.append(np.maximum(h, 0.0) if li < n_layers - 1 else h)
+        r2 = [(np.concatenate([hs[li], np.ones((hs[li].shape[0], 1))], axis=1) @ U[li][0]) ** 2 for li in range(n_layers)]
+        q2 = [np.zeros((hs[0].shape[0], W.shape[0])) for W in Ws]
+        for c in range(Ws[-1].shape[0]):
+            g = L[start:start + chunk, :, c]
+            for li in range(n_layers - 1, -1, -1):
+                q2[li] += (g @ U[li][1]) ** 2
+                if li > 0:
+                    g = (g @ Ws[li]) * (hs[li] > 0.0)
+        for li in range(n_layers):
+            S[li] += q2[li].T @ r2[li]
+    return [(UA, UG, s_ / M) for (UA, UG), s_ in zip(U, S)]

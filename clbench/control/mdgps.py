@@ -62,7 +62,7 @@ import torch
 
 from clbench.control.dynamics import DynamicsPriorGMM, LinearDynamics, fit_dynamics, gauss_fit_joint_prior
 from clbench.control.gmm import GMM, single_threaded_blas
-from clbench.control.laplace import EWCTerm, kronecker_factors
+from clbench.control.laplace import EWCTerm, eigen_kronecker_bases, kronecker_factors
 from clbench.control.lingauss import LinGauss, Samples, actuator_joint_map, init_lqr, sample, unit_noise
 from clbench.control.lqr import QuadCost, average_cost, estimate_cost, kl_update, quad_from_expansion
 from clbench.methods.nets import mlp
@@ -278,6 +278,13 @@ class GlobalPolicy:
         n_layers = len(params) // 2
         o_all = self.normalise(np.asarray(obs, dtype=np.float64))
         return kronecker_factors(params[:n_layers], params[n_layers:], o_all, prc, chunk)
+
+    def eigen_kronecker_fisher(self, obs: np.ndarray, prc: np.ndarray, chunk: int = 500) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The same Fisher in K-FAC's eigenbasis with exact second moments there (EKFAC)."""
+        params = self.params()
+        n_layers = len(params) // 2
+        o_all = self.normalise(np.asarray(obs, dtype=np.float64))
+        return eigen_kronecker_bases(params[:n_layers], params[n_layers:], o_all, prc, chunk)
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.net.load_state_dict(state["net"])

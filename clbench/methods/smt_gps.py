@@ -33,9 +33,9 @@ pendulum: 5 seeds), among local update x Fisher model (``benchmarks/README.md``,
 on the peg, trajopt with Kronecker terms 0.267 against 0.058 for MDGPS updates with diagonal
 terms (session 5's defaults); on the pendulum, MDGPS updates with Kronecker terms 0.605
 against 0.450.  A diagonal term is stiff in every parameter and blind to how they move
-together.  On peg4's test positions with trajopt, a joint refit on every condition's kept
-samples (a memory SMT-GPS may not keep) reaches 0.48 over 10 seeds, Kronecker terms 0.27; on
-seeds 0-4, 0.68, 0.37 and the diagonal 0.03.
+together.  On peg4's test positions with trajopt, Kronecker terms reach 0.27 over 10 seeds
+and a joint refit on every condition's kept samples (a memory SMT-GPS may not keep; a
+reference, not a bound) 0.48; on seeds 0-4, 0.37, 0.68 and the diagonal 0.03.
 
 ``ewc_weight=0`` is the paper's "policy1" ablation: the same, with no penalty.  Default 1:
 with the Fisher equal to the Gauss-Newton Hessian of the precision-weighted loss (both means
@@ -70,7 +70,7 @@ import torch
 
 from clbench.control.gmm import single_threaded_blas
 from clbench.control.lingauss import LinGauss
-from clbench.control.laplace import KINDS, Anchor, EWCTerm, KroneckerAnchor, term_from_state
+from clbench.control.laplace import KINDS, Anchor, EigenKroneckerAnchor, EWCTerm, KroneckerAnchor, term_from_state
 from clbench.control.mdgps import MDGPS, GlobalPolicy, MDGPSConfig
 from clbench.errors import ClbenchError
 from clbench.methods.base import LearnContext, Method, MethodConfig, SequenceSpec, pad_to
@@ -141,7 +141,7 @@ class SMTGPSConfig(GPSMethodConfig):
     max_iterations: int = field(default=15, metadata={"min": 1, "help": "cap of local-controller iterations per condition"})
     min_iterations: int = field(default=4, metadata={"min": 1, "help": "iterations per condition before the success test"})
     success_rate: float = field(default=0.6, metadata={"gt": 0.0, "max": 1.0, "help": "stop once this fraction of an iteration's samples succeed"})
-    fisher: str = field(default="kronecker", metadata={"choices": KINDS, "help": "model of each EWC term's Fisher: its per-layer Kronecker factors (K-FAC Laplace) or its diagonal (EWC as in the paper)"})
+    fisher: str = field(default="kronecker", metadata={"choices": KINDS, "help": "model of each EWC term's Fisher: its per-layer Kronecker factors (K-FAC Laplace), their eigenbasis with exact second moments (EKFAC), or its diagonal (EWC as in the paper)"})
     local_update: str = field(default="trajopt", metadata={"choices": ("mdgps", "trajopt"), "help": "per condition: MDGPS iterations (C-step against the global policy, S-step each iteration) or trajectory optimisation of the local controllers alone, the global policy fit once on the successful samples (Algorithm 2 read literally)"})
 
     def mdgps_config(self, iterations: int) -> MDGPSConfig:
@@ -155,6 +155,8 @@ def ewc_term(policy: GlobalPolicy, cfg: SMTGPSConfig, obs: np.ndarray, prc: np.n
     theta = [p.copy() for p in policy.params()]
     if cfg.fisher == "kronecker":
         return KroneckerAnchor(float(cfg.ewc_weight), theta, policy.kronecker_fisher(obs, prc))
+    if cfg.fisher == "ekfac":
+        return EigenKroneckerAnchor(float(cfg.ewc_weight), theta, policy.eigen_kronecker_fisher(obs, prc))
     return Anchor(float(cfg.ewc_weight), theta, policy.fisher(obs, prc))
 
 
