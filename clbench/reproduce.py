@@ -254,14 +254,14 @@ TARGETS: dict[str, Target] = {
                   "iterate chosen on the tasks' validation offsets (disjoint from these 120 positions), `kl_step` 0.25 "
                   "and S-step weight decay 0.05 (`benchmarks/README.md`). GPS's MDGPS: `--set sample_on_policy=false "
                   "--set policy_selection=last --set kl_step=1 --set sstep_weight_decay=0.005`. `smt_gps` runs Algorithm 2 "
-                  "as written (`local_update=trajopt`) with Kronecker-factored Fisher terms (`fisher=kronecker`), both "
-                  "chosen on the validation offsets; the paper's diagonal EWC: `--set fisher=diagonal`."),
+                  "as written (`local_update=trajopt`) with Kronecker-factored Fisher terms (`fisher=kronecker`) and 8000 "
+                  "Adam steps per fit, all chosen on the validation offsets; the paper's diagonal EWC: `--set fisher=diagonal`."),
         ),
         Target(
             "smtgps-fig4", "SMT-GPS paper Figure 4: SMT-GPS against policy1 (no EWC penalty) on 280 peg positions",
             (RunGroup("smt_gps", "peg4", ("task.n_test=70",)), RunGroup("smt_gps", "peg4", ("task.n_test=70", "ewc_weight=0"), "policy1")),
             _smtgps_table3,
-            note=("`smt_gps` with its defaults (`local_update=trajopt`, `fisher=kronecker`, lambda 1); `policy1` is the "
+            note=("`smt_gps` with its defaults (`local_update=trajopt`, `fisher=kronecker`, lambda 1, 8000 Adam steps per fit); `policy1` is the "
                   "same with `ewc_weight=0`, no penalty."),
         ),
     )

@@ -31,11 +31,11 @@ For every training condition of every task, in turn:
 The defaults were chosen on the tasks' validation conditions (peg4: 10 seeds, 12 offsets each;
 pendulum: 5 seeds), among local update x Fisher model (``benchmarks/README.md``, session 6):
 on the peg, trajopt with Kronecker terms 0.267 against 0.058 for MDGPS updates with diagonal
-terms (session 5's defaults); on the pendulum, MDGPS updates with Kronecker terms 0.605
-against 0.450.  A diagonal term is stiff in every parameter and blind to how they move
-together.  On peg4's test positions with trajopt, Kronecker terms reach 0.27 over 10 seeds
-and a joint refit on every condition's kept samples (a memory SMT-GPS may not keep; a
-reference, not a bound) 0.48; on seeds 0-4, 0.37, 0.68 and the diagonal 0.03.
+terms (session 5's defaults), and 0.417 with 8000 Adam steps per fit instead of 4000 (a peg
+task default); on the pendulum, MDGPS updates with Kronecker terms 0.605 against 0.450.  A diagonal term is stiff in every parameter and blind to how they move
+together.  On peg4's test positions with trajopt and 4000 steps per fit, Kronecker terms
+reach 0.27 over 10 seeds and a joint refit on every condition's kept samples (a memory SMT-GPS
+may not keep; a reference, not a bound) 0.48; on seeds 0-4, 0.37, 0.68 and the diagonal 0.03.
 
 ``ewc_weight=0`` is the paper's "policy1" ablation: the same, with no penalty.  Default 1:
 with the Fisher equal to the Gauss-Newton Hessian of the precision-weighted loss (both means
@@ -204,8 +204,11 @@ class SMTGPS(Method):
     # succeed at once (measured: 6 of 10 samples from the hanging start), so the success test
     # runs from the first iteration (the KL step toward a still-poor global policy undoes them)
     # (validation starts, 5 seeds: MDGPS local updates 0.605 against trajopt's 0.300, with
-    # Kronecker terms; benchmarks/README.md)
-    task_defaults = {"pendulum": {"samples": 10, "local_init": "ilqr", "min_iterations": 1, "local_update": "mdgps"}}
+    # Kronecker terms); peg: 8000 Adam steps per fit (validation offsets, 10 seeds: 0.417,
+    # against 0.267 with 4000 and 0.375 with 16000: the penalised fit needs longer); both in
+    # benchmarks/README.md
+    task_defaults = {"pendulum": {"samples": 10, "local_init": "ilqr", "min_iterations": 1, "local_update": "mdgps"},
+                     "peg": {"sstep_iterations": 8000}}
 
     def __init__(self, config: SMTGPSConfig, spec: SequenceSpec, seed: int) -> None:
         super().__init__(config, spec, seed)
