@@ -36,6 +36,8 @@ task default); on the pendulum, MDGPS updates with Kronecker terms 0.605 against
 together.  On peg4's test positions with trajopt and 4000 steps per fit, Kronecker terms
 reach 0.27 over 10 seeds and a joint refit on every condition's kept samples (a memory SMT-GPS
 may not keep; a reference, not a bound) 0.48; on seeds 0-4, 0.37, 0.68 and the diagonal 0.03.
+With 8000 steps the Kronecker terms reach 0.42 and the joint refit 0.375: what is left is the
+offline fit itself, which batch MDGPS corrects with on-policy iterations.
 
 ``ewc_weight=0`` is the paper's "policy1" ablation: the same, with no penalty.  Default 1:
 with the Fisher equal to the Gauss-Newton Hessian of the precision-weighted loss (both means
