@@ -25,6 +25,7 @@ weights (out, in), then their biases.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -120,28 +121,63 @@ def term_from_state(state: dict[str, Any]) -> EWCTerm:
     return Anchor(float(state["weight"]), theta, [f.numpy().copy() for f in state["fisher"]])
 
 
-def kronecker_factors(Ws: list[np.ndarray], bs: list[np.ndarray], o: np.ndarray, prc: np.ndarray,
-                      chunk: int = 500) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per layer (A, G) of a ReLU MLP with weights ``Ws`` and biases ``bs`` on normalised inputs
-    ``o`` (M, d) and output precisions ``prc`` (M, nu, nu), both means over the M inputs."""
-    n_layers, M = len(Ws), o.shape[0]
-    A = [np.zeros((W.shape[1] + 1, W.shape[1] + 1)) for W in Ws]
-    G = [np.zeros((W.shape[0], W.shape[0])) for W in Ws]
+def layer_signals(Ws: list[np.ndarray], bs: list[np.ndarray], o: np.ndarray, prc: np.ndarray,
+                  chunk: int = 500) -> Iterator[tuple[list[np.ndarray], list[list[np.ndarray]]]]:
+    """What every Fisher model of a ReLU MLP (weights ``Ws``, biases ``bs``) is made of, chunk by
+    chunk of the normalised inputs ``o`` (M, d) with output precisions ``prc`` (M, nu, nu):
+    each layer's inputs h_l (rows), and for each output direction c (P = L L^T) the gradients
+    g_{c,l} = d(L_c^T f)/d(layer l's output) (rows), so a per-sample gradient of layer l is
+    g_{c,l} h_l^T."""
+    n_layers = len(Ws)
     L = np.linalg.cholesky(np.asarray(prc, dtype=np.float64))
-    for start in range(0, M, chunk):
+    for start in range(0, o.shape[0], chunk):
         hs = [o[start:start + chunk]]
         for li in range(n_layers):
             h = hs[-1] @ Ws[li].T + bs[li]
             hs.append(np.maximum(h, 0.0) if li < n_layers - 1 else h)
-        for li in range(n_layers):
-            hb = np.concatenate([hs[li], np.ones((hs[li].shape[0], 1))], axis=1)
-            A[li] += hb.T @ hb
+        gs = []
         for c in range(Ws[-1].shape[0]):
             g = L[start:start + chunk, :, c]
+            per_layer: list[np.ndarray] = [None] * n_layers  # type: ignore[list-item]
             for li in range(n_layers - 1, -1, -1):
-                G[li] += g.T @ g
+                per_layer[li] = g
                 if li > 0:
                     g = (g @ Ws[li]) * (hs[li] > 0.0)
+            gs.append(per_layer)
+        yield hs[:n_layers], gs
+
+
+def _with_bias(h: np.ndarray) -> np.ndarray:
+    return np.concatenate([h, np.ones((h.shape[0], 1))], axis=1)
+
+
+def diagonal_fisher(Ws: list[np.ndarray], bs: list[np.ndarray], o: np.ndarray, prc: np.ndarray,
+                    chunk: int = 500) -> list[np.ndarray]:
+    """diag E[J^T P J] per parameter, in ``GlobalPolicy.params()`` order (weights, then biases)."""
+    n_layers = len(Ws)
+    out = [np.zeros_like(W) for W in Ws] + [np.zeros_like(b) for b in bs]
+    for hs, gs in layer_signals(Ws, bs, o, prc, chunk):
+        for per_layer in gs:
+            for li in range(n_layers - 1, -1, -1):
+                g2 = per_layer[li] * per_layer[li]
+                out[li] += np.einsum("bo,bi->oi", g2, hs[li] * hs[li])
+                out[n_layers + li] += np.sum(g2, axis=0)
+    return [f / o.shape[0] for f in out]
+
+
+def kronecker_factors(Ws: list[np.ndarray], bs: list[np.ndarray], o: np.ndarray, prc: np.ndarray,
+                      chunk: int = 500) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per layer (A, G), both means over the M inputs."""
+    M = o.shape[0]
+    A = [np.zeros((W.shape[1] + 1, W.shape[1] + 1)) for W in Ws]
+    G = [np.zeros((W.shape[0], W.shape[0])) for W in Ws]
+    for hs, gs in layer_signals(Ws, bs, o, prc, chunk):
+        for li, h in enumerate(hs):
+            hb = _with_bias(h)
+            A[li] += hb.T @ hb
+        for per_layer in gs:
+            for li in range(len(Ws) - 1, -1, -1):
+                G[li] += per_layer[li].T @ per_layer[li]
     return [(a / M, g / M) for a, g in zip(A, G)]
 
 
@@ -149,24 +185,10 @@ def eigen_kronecker_bases(Ws: list[np.ndarray], bs: list[np.ndarray], o: np.ndar
                           chunk: int = 500) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Per layer (U_A, U_G, S): the eigenvectors of K-FAC's factors and the per-sample gradients'
     second moments in that basis (a second pass over the same inputs)."""
-    factors = kronecker_factors(Ws, bs, o, prc, chunk)
-    U = [(np.linalg.eigh(A)[1], np.linalg.eigh(G)[1]) for A, G in factors]
-    n_layers, M = len(Ws), o.shape[0]
+    U = [(np.linalg.eigh(A)[1], np.linalg.eigh(G)[1]) for A, G in kronecker_factors(Ws, bs, o, prc, chunk)]
     S = [np.zeros((W.shape[0], W.shape[1] + 1)) for W in Ws]
-    L = np.linalg.cholesky(np.asarray(prc, dtype=np.float64))
-    for start in range(0, M, chunk):
-        hs = [o[start:start + chunk]]
-        for li in range(n_layers):
-            h = hs[-1] @ Ws[li].T + bs[li]
-            hs.append(np.maximum(h, 0.0) if li < n_layers - 1 else h)
-        r2 = [(np.concatenate([hs[li], np.ones((hs[li].shape[0], 1))], axis=1) @ U[li][0]) ** 2 for li in range(n_layers)]
-        q2 = [np.zeros((hs[0].shape[0], W.shape[0])) for W in Ws]
-        for c in range(Ws[-1].shape[0]):
-            g = L[start:start + chunk, :, c]
-            for li in range(n_layers - 1, -1, -1):
-                q2[li] += (g @ U[li][1]) ** 2
-                if li > 0:
-                    g = (g @ Ws[li]) * (hs[li] > 0.0)
-        for li in range(n_layers):
-            S[li] += q2[li].T @ r2[li]
-    return [(UA, UG, s_ / M) for (UA, UG), s_ in zip(U, S)]
+    for hs, gs in layer_signals(Ws, bs, o, prc, chunk):
+        for li, (UA, UG) in enumerate(U):
+            q2 = sum((per_layer[li] @ UG) ** 2 for per_layer in gs)
+            S[li] += q2.T @ ((_with_bias(hs[li]) @ UA) ** 2)
+    return [(UA, UG, s_ / o.shape[0]) for (UA, UG), s_ in zip(U, S)]

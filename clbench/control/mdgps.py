@@ -62,7 +62,7 @@ import torch
 
 from clbench.control.dynamics import DynamicsPriorGMM, LinearDynamics, fit_dynamics, gauss_fit_joint_prior
 from clbench.control.gmm import GMM, single_threaded_blas
-from clbench.control.laplace import EWCTerm, eigen_kronecker_bases, kronecker_factors
+from clbench.control.laplace import EWCTerm, diagonal_fisher, eigen_kronecker_bases, kronecker_factors
 from clbench.control.lingauss import LinGauss, Samples, actuator_joint_map, init_lqr, sample, unit_noise
 from clbench.control.lqr import QuadCost, average_cost, estimate_cost, kl_update, quad_from_expansion
 from clbench.methods.nets import mlp
@@ -252,39 +252,20 @@ class GlobalPolicy:
         precision-weighted S-step loss, so an EWC term 0.5 (theta - theta*)^T F (theta - theta*)
         is that loss's quadratic model on the earlier condition's data.  With P = L L^T,
         J^T P J = sum_c (L_c^T J)^2: one per-sample backward pass per action dimension c."""
-        params = self.params()
-        n_layers = len(params) // 2
-        Ws, bs_ = params[:n_layers], params[n_layers:]
-        out = [np.zeros_like(p) for p in params]
-        L = np.linalg.cholesky(np.asarray(prc, dtype=np.float64))  # (M, nu, nu)
-        o_all = self.normalise(np.asarray(obs, dtype=np.float64))
-        for start in range(0, o_all.shape[0], chunk):
-            hs = [o_all[start:start + chunk]]
-            for li in range(n_layers):
-                h = hs[-1] @ Ws[li].T + bs_[li]
-                hs.append(np.maximum(h, 0.0) if li < n_layers - 1 else h)
-            for c in range(self.act_dim):
-                g = L[start:start + chunk, :, c]  # d(L_c^T f)/d f per sample
-                for li in range(n_layers - 1, -1, -1):
-                    out[li] += np.einsum("bo,bi->oi", g * g, hs[li] * hs[li])
-                    out[n_layers + li] += np.sum(g * g, axis=0)
-                    if li > 0:
-                        g = (g @ Ws[li]) * (hs[li] > 0.0)
-        return [f / o_all.shape[0] for f in out]
+        return diagonal_fisher(*self._layers_and_inputs(obs), prc, chunk)
 
     def kronecker_fisher(self, obs: np.ndarray, prc: np.ndarray, chunk: int = 500) -> list[tuple[np.ndarray, np.ndarray]]:
         """The same Fisher as per-layer Kronecker factors (A, G) (``clbench.control.laplace``)."""
-        params = self.params()
-        n_layers = len(params) // 2
-        o_all = self.normalise(np.asarray(obs, dtype=np.float64))
-        return kronecker_factors(params[:n_layers], params[n_layers:], o_all, prc, chunk)
+        return kronecker_factors(*self._layers_and_inputs(obs), prc, chunk)
 
     def eigen_kronecker_fisher(self, obs: np.ndarray, prc: np.ndarray, chunk: int = 500) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """The same Fisher in K-FAC's eigenbasis with exact second moments there (EKFAC)."""
+        return eigen_kronecker_bases(*self._layers_and_inputs(obs), prc, chunk)
+
+    def _layers_and_inputs(self, obs: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
         params = self.params()
         n_layers = len(params) // 2
-        o_all = self.normalise(np.asarray(obs, dtype=np.float64))
-        return eigen_kronecker_bases(params[:n_layers], params[n_layers:], o_all, prc, chunk)
+        return params[:n_layers], params[n_layers:], self.normalise(np.asarray(obs, dtype=np.float64))
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.net.load_state_dict(state["net"])
