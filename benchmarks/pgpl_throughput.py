@@ -19,14 +19,14 @@ from clbench.methods.pgpl import PGPL, VAE, PGPLConfig
 from clbench.methods.nets import mlp
 from clbench.protocol import teacher_dataset
 from clbench.registry import make_task
+from clbench.seeding import run_streams, task_streams
 
 
 def plain_loop(x: torch.Tensor, y: torch.Tensor, cfg: PGPLConfig, state_dim: int, action_dim: int) -> None:
-    torch.manual_seed(0)
-    vae = VAE(state_dim, cfg.encoder, cfg.latent)
-    head = mlp([cfg.latent, *cfg.head, action_dim])
-    opt = torch.optim.Adam([*vae.parameters(), *head.parameters()], lr=cfg.lr, fused=True)
     gen = torch.Generator().manual_seed(0)
+    vae = VAE(state_dim, cfg.encoder, cfg.latent, gen)
+    head = mlp([cfg.latent, *cfg.head, action_dim], gen)
+    opt = torch.optim.Adam([*vae.parameters(), *head.parameters()], lr=cfg.lr, fused=True)
     n = x.shape[0]
     for _ in range(cfg.epochs):
         order = torch.randperm(n, generator=gen)
@@ -60,9 +60,9 @@ def main() -> None:
     x, y = torch.as_tensor(xs, dtype=torch.float32), torch.as_tensor(ys, dtype=torch.float32)
 
     def ours_once() -> None:
-        torch.manual_seed(0)
-        method = PGPL(cfg, spec, 0)
-        ctx = LearnContext(task=task, task_index=0, config=cfg, seed=0, rng=np.random.default_rng(0), spec=spec,
+        method = PGPL(cfg, spec, run_streams(0))
+        streams = task_streams(0, 0)
+        ctx = LearnContext(task=task, task_index=0, config=cfg, rng=streams.numpy, torch_rng=streams.torch, spec=spec,
                            teacher_data=lambda: data, log=lambda *a: None, progress=lambda *a: None)
         method.learn(ctx)
 

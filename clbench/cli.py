@@ -67,6 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     pub.add_argument("runs", nargs="+", type=Path)
     pub.add_argument("--dir", type=Path, default=Path("runs/leaderboards"),
                      help="leaderboard folder (default runs/leaderboards; leaderboards/ is written by `clbench reproduce`)")
+    pub.add_argument("--replace", action="store_true", help="overwrite a row of the same run id whose results differ")
     show = bsub.add_parser("show", help="mean and CIs across seeds")
     show.add_argument("--seq", default=None, help="only this sequence (comma list or file stem)")
     show.add_argument("--dir", type=Path, default=Path("leaderboards"))
@@ -93,6 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="passed to every run; the report then says it is not the paper's budget")
     rep.add_argument("--runs", type=Path, default=Path("runs"), help="root of the run dirs (default runs/)")
     rep.add_argument("--leaderboards", type=Path, default=Path("leaderboards"))
+    rep.add_argument("--replace", action="store_true", help="overwrite leaderboard rows of the same run ids whose results differ")
     rep.add_argument("--executor", choices=("local", "ray"), default="local")
     rep.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                      help="parallel runs (default: one per core; runs pin torch to 1 thread, so numbers do not depend on it)")
@@ -221,8 +223,8 @@ def _cmd_leaderboard(args: argparse.Namespace) -> int:
             row = lb.row_from_run(run_dir)
             by_board.setdefault(lb.leaderboard_name(row["sequence"].split(",")), []).append(run_dir)
         for name, dirs in by_board.items():
-            added = lb.publish(dirs, args.dir / name)
-            print(f"{args.dir / name}: {added} new row(s), {len(dirs) - added} already present")
+            added = lb.publish(dirs, args.dir / name, replace=args.replace)
+            print(f"{args.dir / name}: {added} new or replaced row(s), {len(dirs) - added} already present")
         return 0
     if args.board_command == "show":
         found = lb.boards(args.dir)
@@ -282,7 +284,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         print(f"{r.request.method} {r.request.seq} seed {r.request.seed}: average success {r.average_success:.3f} [{state}]", flush=True)
 
     report = reproduce(args.target, None if args.seeds is None else sw.parse_seeds(args.seeds), args.runs, args.leaderboards, tuple(args.overrides), methods,
-                       args.executor, args.workers, done)
+                       args.executor, args.workers, done, replace=args.replace)
     print(report.read_text())
     print(f"wrote {report}")
     return 0

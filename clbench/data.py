@@ -51,9 +51,10 @@ class TeacherDataset:
         s, a = self.states, self.actions
         return s.reshape(-1, s.shape[-1]), a.reshape(-1, a.shape[-1])
 
-    def to_bytes(self) -> bytes:
+    def to_bytes(self, compressed: bool = False) -> bytes:
+        """The arrays as an ``.npz`` archive (zip-deflated for the shipped datasets)."""
         buf = io.BytesIO()
-        np.savez(buf, **{k: getattr(self, k) for k in _ARRAYS})
+        (np.savez_compressed if compressed else np.savez)(buf, **{k: getattr(self, k) for k in _ARRAYS})
         return buf.getvalue()
 
     @classmethod

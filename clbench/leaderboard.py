@@ -3,7 +3,9 @@
 A row is computed from a run dir alone (metrics.json, config.json, versions.json,
 timing.json), so anyone can publish their own runs.  ``publish`` holds a file lock while it
 reads, merges (de-duplicated by run id and config hash) and atomically rewrites the CSV, so
-concurrent publishers never lose each other's rows or leave a torn file.  ``aggregate`` gives
+concurrent publishers never lose each other's rows or leave a torn file.  A run whose id is
+present already with other metrics is refused (the same seed and config must give the same
+numbers; ``replace=True`` overwrites the old row).  ``aggregate`` gives
 the mean with a bootstrap CI and rliable's interquartile mean with stratified-bootstrap CIs,
 both with fixed random states so published numbers regenerate exactly.
 """
@@ -123,21 +125,60 @@ def _to_csv(frame: pd.DataFrame) -> bytes:
     return buf.getvalue().encode()
 
 
-def publish(run_dirs: Iterable[Path], path: Path) -> int:
-    """Add the runs' rows to the leaderboard at ``path``; returns how many rows were new."""
+# the columns that are a run's result: equal seed and config must give equal values
+RESULT_COLUMNS = ("average_success", "forgetting", "max_forgetting", "bwt", "forward_transfer", "task_id_accuracy", "final_success")
+
+
+def _result_differences(old: pd.Series, new: dict[str, Any]) -> list[str]:
+    """The result columns in which a stored row and a new row of the same run id differ (the
+    CSV keeps 10 significant digits, so numbers are compared to 1e-9)."""
+    def same(a: Any, b: Any) -> bool:
+        a, b = (None if v is None or (isinstance(v, float) and np.isnan(v)) or v == "" else v for v in (a, b))
+        if a is None or b is None:
+            return a is None and b is None
+        try:
+            return abs(float(a) - float(b)) <= 1e-9
+        except (TypeError, ValueError):
+            return False
+
+    out = []
+    for col in RESULT_COLUMNS:
+        if col == "final_success":
+            a, b = json.loads(str(old[col])), json.loads(new[col])
+            if a.keys() != b.keys() or not all(same(a[k], b[k]) for k in a):
+                out.append(f"{col} {old[col]} vs {new[col]}")
+        elif not same(old[col], new[col]):
+            out.append(f"{col} {old[col]} vs {new[col]}")
+    return out
+
+
+def publish(run_dirs: Iterable[Path], path: Path, replace: bool = False) -> int:
+    """Add the runs' rows to the leaderboard at ``path``; returns how many rows were new or
+    replaced.  A row already present with the same results is skipped; one with other results
+    is an error unless ``replace``."""
     new_rows = [row_from_run(Path(d)) for d in run_dirs]  # validate all before locking
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with FileLock(str(path) + ".lock", timeout=120):
         frame = read(path)
-        seen = set(zip(frame["run_id"].astype(str), frame["config_hash"].astype(str)))
-        added = []
+        index = {(r, h): k for k, (r, h) in enumerate(zip(frame["run_id"].astype(str), frame["config_hash"].astype(str)))}
+        added, dropped = [], []
         for row in new_rows:
             key = (row["run_id"], row["config_hash"])
-            if key not in seen:
-                seen.add(key)
-                added.append(row)
+            if key in index:
+                if index[key] is None:
+                    continue  # the same run twice in one call
+                diff = _result_differences(frame.iloc[index[key]], row)
+                if not diff:
+                    continue
+                if not replace:
+                    raise ClbenchError(f"{path}: run {row['run_id']} is present with other results ({'; '.join(diff)}); "
+                                       "the same seed and config should give the same numbers (--replace overwrites)")
+                dropped.append(index[key])
+            index[key] = None
+            added.append(row)
         if added:
+            frame = frame.drop(frame.index[dropped])
             new = pd.DataFrame(added, columns=list(COLUMNS))
             frame = new if frame.empty else pd.concat([frame, new], ignore_index=True)
             frame = frame.sort_values(["sequence", "method", "config_hash", "seed"], kind="stable")

@@ -3,8 +3,10 @@
 ``resolve`` turns a request into a fully validated run (every name, key and value checked)
 without touching the disk, so bad input never leaves a partial run dir.  ``execute`` then runs
 it: row ``init`` first, then for each task ``learn`` and a full evaluation, with a checkpoint
-after each task.  Randomness is re-seeded at fixed points (run start, each task start) from
-the run seed alone, so a run resumed from a checkpoint ends byte-identical to an unbroken one.
+after each task.  Randomness comes from generators derived from the run seed alone at fixed
+points (run start, each task start; ``seeding``), never from global random state, so a run
+resumed from a checkpoint ends byte-identical to an unbroken one, whatever ran before it in
+the process and whether its teacher data was generated or cached.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import torch
 
 from clbench import config as cfg
 from clbench import data as datamod
-from clbench import metrics, runs
+from clbench import metrics, runs, seeding
 from clbench.atomic import atomic_write_bytes, atomic_write_text
 from clbench.errors import ClbenchError
 from clbench.evaluation import Evaluation, probe, rollout
@@ -165,10 +167,6 @@ def teacher_dataset(task: Task, teacher_config: Any, message: Callable[[str], No
     return dataset
 
 
-def _task_seed(seed: int, index: int) -> int:
-    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
-
-
 @dataclass
 class _Results:
     rows: list[list[float]] = field(default_factory=list)  # R, init row first
@@ -298,8 +296,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
         log_lines.append(f"[{time.strftime('%Y-%m-%d %H:%M:%S')}] {text}")
         reporter.message(text)
 
-    torch.manual_seed(req.seed)
-    method = run.method_cls(run.method_config, run.spec, req.seed)
+    method = run.method_cls(run.method_config, run.spec, seeding.run_streams(req.seed))
     results = _Results()
     start = 0
     resumed_from = None
@@ -323,8 +320,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
         task = run.tasks[i]
         reporter.task_started(i, task.name, len(run.tasks))
         message(f"learning task {i} ({task.name})")
-        torch.manual_seed(_task_seed(req.seed, i))
-        rng = np.random.default_rng([req.seed, i])
+        streams = seeding.task_streams(req.seed, i)
         teacher_config = run.teacher_configs[i]
 
         def log(name: str, value: float, step: int, _task: str = task.name) -> None:
@@ -339,8 +335,8 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
             task=task,
             task_index=i,
             config=run.method_configs[i],
-            seed=req.seed,
-            rng=rng,
+            rng=streams.numpy,
+            torch_rng=streams.torch,
             spec=run.spec,
             teacher_data=lambda _t=task, _c=teacher_config: teacher_dataset(_t, _c, message),
             log=log,

@@ -95,12 +95,13 @@ def _pgpl_table1(target: Target, runs: dict[str, list[Path]], info: dict[str, An
 
     from clbench.evaluation import probe
     from clbench.protocol import RunRequest, load_checkpoint, resolve
+    from clbench.seeding import run_streams
 
     rows = []
     for d in runs["pgpl"]:
         config = json.loads((d / "config.json").read_text())
         resolved = resolve(RunRequest(method="pgpl", seq=",".join(config["sequence"]), seed=config["seed"], out=d.parents[3], overrides=config["overrides"], resume=True))
-        method = resolved.method_cls(resolved.method_config, resolved.spec, config["seed"])
+        method = resolved.method_cls(resolved.method_config, resolved.spec, run_streams(config["seed"]))
         last = len(resolved.tasks) - 1
         method.load_state_dict(load_checkpoint(d / "checkpoints" / f"after-task-{last}.pt")["method"])
         with torch.no_grad():
@@ -277,7 +278,7 @@ def get_target(name: str) -> Target:
 def reproduce(
     name: str, seeds: tuple[int, ...] | None = None, runs_root: Path = Path("runs"), boards: Path = Path("leaderboards"),
     overrides: tuple[str, ...] = (), methods: tuple[str, ...] | None = None, executor: str = "local", workers: int = 1,
-    on_done: Callable[[Any], None] = lambda r: None,
+    on_done: Callable[[Any], None] = lambda r: None, replace: bool = False,
 ) -> Path:
     target = get_target(name)
     seeds = target.seeds if seeds is None else seeds
@@ -294,7 +295,7 @@ def reproduce(
         by_group[g.name] = sorted(Path(r.path) for r in results if r.request in js)
         for path in by_group[g.name] if target.publish else ():
             row = lb.row_from_run(path)
-            lb.publish([path], Path(boards) / lb.leaderboard_name(row["sequence"].split(",")))
+            lb.publish([path], Path(boards) / lb.leaderboard_name(row["sequence"].split(",")), replace=replace)
     seconds = time.perf_counter() - t0
     shown = dataclasses.replace(target, groups=tuple(groups), seeds=seeds)
     body = target.report(shown, by_group, {})

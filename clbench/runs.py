@@ -103,6 +103,9 @@ def versions() -> dict[str, Any]:
         except PackageNotFoundError:
             out[name] = None
     out["git_commit"] = git_commit()
+    from clbench import blas
+
+    out["blas"] = blas.configuration()
     return out
 
 

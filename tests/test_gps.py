@@ -555,7 +555,7 @@ def test_mdgps_on_peg_is_deterministic_in_a_fresh_process():
         "import dataclasses, hashlib, numpy as np, torch\n"
         "from clbench.control.mdgps import MDGPS, MDGPSConfig\n"
         "from clbench.registry import make_task\n"
-        "torch.set_num_threads(1); torch.manual_seed(0)\n"
+        "torch.set_num_threads(1)\n"
         "alg = MDGPS(make_task('peg'), dataclasses.replace(MDGPSConfig(), iterations=2, sstep_iterations=200), seed=0)\n"
         "alg.run()\n"
         "k = np.concatenate([st.traj.K.ravel() for st in alg.states])\n"

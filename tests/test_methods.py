@@ -12,6 +12,7 @@ import torch
 from clbench.methods.fisher import diagonal_fisher
 from clbench.methods.nets import mlp
 from clbench.protocol import RunRequest, execute, resolve, run
+from clbench.seeding import run_streams
 
 from .conftest import SEQ
 
@@ -22,11 +23,11 @@ def _method_after(name: str, tmp_path: Path, extra: list[str] | None = None):
     """Run a method on the 2-task sequence and return (run result, the method restored)."""
     res = run(name, SEQ, seed=0, out=tmp_path, overrides=TINY + (extra or []))
     resolved = resolve(RunRequest(method=name, seq=SEQ, out=tmp_path, overrides=TINY + (extra or []), resume=True))
-    method = resolved.method_cls(resolved.method_config, resolved.spec, 0)
+    method = resolved.method_cls(resolved.method_config, resolved.spec, run_streams(0))
     from clbench.protocol import load_checkpoint
 
     method.load_state_dict(load_checkpoint(res.path / "checkpoints" / "after-task-1.pt")["method"])
-    first = resolved.method_cls(resolved.method_config, resolved.spec, 0)
+    first = resolved.method_cls(resolved.method_config, resolved.spec, run_streams(0))
     first.load_state_dict(load_checkpoint(res.path / "checkpoints" / "after-task-0.pt")["method"])
     return res, first, method
 
@@ -104,9 +105,9 @@ def test_ewc_penalty_is_zero_at_the_anchor_and_pulls_back(tmp_path: Path):
 
 
 def test_expected_fisher_matches_a_per_sample_loop():
-    torch.manual_seed(0)
-    net = mlp([3, 5, 2])
-    x, y = torch.randn(7, 3), torch.randn(7, 2)
+    gen = torch.Generator().manual_seed(0)
+    net = mlp([3, 5, 2], gen)
+    x, y = torch.randn(7, 3, generator=gen), torch.randn(7, 2, generator=gen)
     mask = torch.tensor([1.0, 0.0])
     fast = diagonal_fisher(net, x, y, mask, "expected")
     emp = diagonal_fisher(net, x, y, mask, "empirical")
@@ -129,7 +130,7 @@ def test_imm_mean_and_mode_merges():
     from clbench.methods.imm import IMM, IMMConfig
 
     spec = SequenceSpec(("a", "b"), 3, 1, (3, 3), (1, 1))
-    imm = IMM(IMMConfig(hidden=(2,)), spec, 0)
+    imm = IMM(IMMConfig(hidden=(2,)), spec, run_streams(0))
     p1 = {k: torch.zeros_like(v) for k, v in imm.net.state_dict().items()}
     p2 = {k: torch.ones_like(v) for k, v in imm.net.state_dict().items()}
     imm.task_params = [p1, p2]

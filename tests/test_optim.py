@@ -10,8 +10,7 @@ from clbench.methods.optim import FusedAdam
 
 
 def _train(make_opt, weight_decay: float, steps: int = 60) -> list[torch.Tensor]:
-    torch.manual_seed(3)
-    net = mlp([13, 32, 17, 5])
+    net = mlp([13, 32, 17, 5], torch.Generator().manual_seed(3))
     opt = make_opt(net.parameters(), weight_decay)
     gen = torch.Generator().manual_seed(4)
     for _ in range(steps):
@@ -27,7 +26,7 @@ def _train(make_opt, weight_decay: float, steps: int = 60) -> list[torch.Tensor]
 def test_fused_adam_equals_torch_adam_bit_for_bit(weight_decay: float) -> None:
     ours = _train(lambda ps, wd: FusedAdam(ps, lr=3e-3, weight_decay=wd), weight_decay)
     theirs = _train(lambda ps, wd: torch.optim.Adam(ps, lr=3e-3, weight_decay=wd, fused=True), weight_decay)
-    start = [p.detach() for p in (torch.manual_seed(3), mlp([13, 32, 17, 5]))[1].parameters()]
+    start = [p.detach() for p in mlp([13, 32, 17, 5], torch.Generator().manual_seed(3)).parameters()]
     assert any(not torch.equal(a, b) for a, b in zip(ours, start))  # it did train
     assert all(torch.equal(a, b) for a, b in zip(ours, theirs))
 

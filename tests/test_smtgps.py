@@ -16,6 +16,7 @@ from clbench.cli import main
 from clbench.control.laplace import Anchor
 from clbench.control.mdgps import GlobalPolicy, MDGPSConfig
 from clbench.protocol import RunRequest, load_checkpoint, resolve, run
+from clbench.seeding import run_streams
 
 SEQ2 = "pendulum@0,pendulum@1"
 TINY = ["max_iterations=2", "min_iterations=1", "samples=3", "sstep_iterations=60", "success_samples=3", "protocol.eval_limit=4"]
@@ -24,7 +25,7 @@ FIT = MDGPSConfig(sstep_iterations=300, sstep_batch=20, sstep_lr=3e-3, sstep_wei
 
 def _restore(name: str, res, overrides: list[str], after: int):
     resolved = resolve(RunRequest(method=name, seq=SEQ2, out=res.path.parents[2], overrides=overrides, resume=True))
-    method = resolved.method_cls(resolved.method_config, resolved.spec, 0)
+    method = resolved.method_cls(resolved.method_config, resolved.spec, run_streams(0))
     method.load_state_dict(load_checkpoint(res.path / "checkpoints" / f"after-task-{after}.pt")["method"])
     return method
 

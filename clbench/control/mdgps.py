@@ -66,6 +66,7 @@ from clbench.control.laplace import EWCTerm, diagonal_fisher, eigen_kronecker_ba
 from clbench.control.lingauss import LinGauss, Samples, actuator_joint_map, init_lqr, sample, unit_noise
 from clbench.control.lqr import QuadCost, average_cost, estimate_cost, kl_update, quad_from_expansion
 from clbench.methods.nets import mlp
+from clbench.seeding import torch_generator
 from clbench.tasks.base import Condition, MujocoTask
 
 
@@ -129,8 +130,7 @@ class GlobalPolicy:
     """pi(u | o) = N(mlp((o - mean) / std), diag(var)); normalisation frozen at the first fit."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], seed: int) -> None:
-        torch.manual_seed(seed)
-        self.net = mlp([obs_dim, *hidden, act_dim]).double()
+        self.net = mlp([obs_dim, *hidden, act_dim], torch_generator(seed)).double()
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.scale: np.ndarray | None = None
         self.bias: np.ndarray | None = None

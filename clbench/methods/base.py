@@ -14,7 +14,9 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
+import torch
 
+from clbench.seeding import Streams
 from clbench.tasks.base import Task
 
 
@@ -45,8 +47,8 @@ class LearnContext:
     task: Task
     task_index: int
     config: Any  # the method's config resolved for this task (``key@task=`` applied)
-    seed: int
-    rng: np.random.Generator
+    rng: np.random.Generator  # the task's numpy generator (``seeding.task_streams``)
+    torch_rng: torch.Generator  # the task's torch generator: shuffles, noise, new networks
     spec: SequenceSpec
     teacher_data: Callable[[], Any]  # -> TeacherDataset (unpadded); generated or cached on demand
     log: Callable[[str, float, int], None]  # (name, value, step): losses, curves
@@ -91,10 +93,12 @@ class Method(ABC):
     # e.g. {"door": {"epochs": 150}}; a user's --set still wins.
     task_defaults: ClassVar[dict[str, dict[str, Any]]] = {}
 
-    def __init__(self, config: Any, spec: SequenceSpec, seed: int) -> None:
+    def __init__(self, config: Any, spec: SequenceSpec, streams: Streams) -> None:
+        """``streams`` are the run-start generators (``seeding.run_streams``): what the
+        constructor draws (initial weights) comes from them, and on resume the same streams
+        rebuild the same method before its state is loaded."""
         self.config = config
         self.spec = spec
-        self.seed = seed
 
     @classmethod
     def check_config(cls, config: Any, task: str) -> None:

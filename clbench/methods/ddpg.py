@@ -20,6 +20,7 @@ import torch
 
 from clbench.methods.base import LearnContext, Method, MethodConfig, SequenceSpec, pad_to
 from clbench.registry import register_method
+from clbench.seeding import Streams, global_seed
 
 
 @dataclass(frozen=True)
@@ -72,12 +73,14 @@ class DDPG(Method):
     Config = DDPGConfig
     needs = frozenset({"env"})
 
-    def __init__(self, config: DDPGConfig, spec: SequenceSpec, seed: int) -> None:
-        super().__init__(config, spec, seed)
+    def __init__(self, config: DDPGConfig, spec: SequenceSpec, streams: Streams) -> None:
+        super().__init__(config, spec, streams)
         self.model: Any = None
         self.scales: list[tuple[list[float], list[float]]] = []  # per learned task: control lo, hi
 
-    def _build(self, env: gym.Env, cfg: DDPGConfig, seed: int) -> Any:
+    def _build(self, env: gym.Env, cfg: DDPGConfig) -> Any:
+        """The SB3 agent; call inside ``global_seed``: SB3 draws its initial weights from torch's
+        global generator (and its action noise from numpy's)."""
         from stable_baselines3 import DDPG as SB3DDPG
         from stable_baselines3.common.logger import Logger
         from stable_baselines3.common.noise import NormalActionNoise
@@ -87,7 +90,7 @@ class DDPG(Method):
             "MlpPolicy", env, learning_rate=cfg.lr, buffer_size=cfg.buffer_size, learning_starts=cfg.learning_starts,
             batch_size=cfg.batch_size, tau=cfg.tau, gamma=cfg.gamma, train_freq=cfg.train_freq,
             gradient_steps=cfg.gradient_steps, action_noise=noise, policy_kwargs={"net_arch": list(cfg.net)},
-            seed=seed, device="cpu", verbose=0,
+            device="cpu", verbose=0,
         )
         # SB3's default logger makes an empty SB3-<date> folder in the temp dir on every learn();
         # clbench logs through ctx.log, so the agent gets a logger with no outputs.
@@ -98,13 +101,18 @@ class DDPG(Method):
         cfg: DDPGConfig = ctx.config
         seed = int(ctx.rng.integers(2**31))
         env = _TaskEnv(ctx.task, self.spec.state_dim, self.spec.action_dim, np.random.default_rng(seed))
+        with global_seed(seed):  # SB3 reads torch's and numpy's global generators
+            self._learn(ctx, cfg, env, seed)
+        self.scales.append((env.lo.tolist(), env.hi.tolist()))
+
+    def _learn(self, ctx: LearnContext, cfg: DDPGConfig, env: "_TaskEnv", seed: int) -> None:
         if self.model is None:
-            self.model = self._build(env, cfg, seed)
+            self.model = self._build(env, cfg)
         else:
             self.model.set_env(env)
-            self.model.set_random_seed(seed)
             self.model.learning_starts = cfg.learning_starts
             self.model.replay_buffer.reset()  # no replay of earlier tasks
+        self.model.action_space.seed(seed)  # the random steps before learning starts
         from stable_baselines3.common.callbacks import BaseCallback
 
         outer = ctx
@@ -121,7 +129,6 @@ class DDPG(Method):
                     outer.log("train/episode_return", float(ep[-1]["r"]), self.num_timesteps)
 
         self.model.learn(total_timesteps=cfg.steps, reset_num_timesteps=True, callback=_Progress(), progress_bar=False)
-        self.scales.append((env.lo.tolist(), env.hi.tolist()))
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, task_id: int) -> np.ndarray:
@@ -155,7 +162,8 @@ class DDPG(Method):
 
         task = make_task(self.spec.tasks[0])
         env = _TaskEnv(task, self.spec.state_dim, self.spec.action_dim, np.random.default_rng(0))
-        self.model = self._build(env, self.config, 0)
+        with global_seed(0):  # initial weights, overwritten next
+            self.model = self._build(env, self.config)
         self.model.policy.load_state_dict(state["policy"])
         self.model.actor.optimizer.load_state_dict(state["actor_opt"])
         self.model.critic.optimizer.load_state_dict(state["critic_opt"])

@@ -18,6 +18,7 @@ from clbench.methods.base import LearnContext
 from clbench.methods.fisher import diagonal_fisher
 from clbench.methods.learner import LearnerConfig, TeacherLearner
 from clbench.registry import register_method
+from clbench.seeding import Streams
 
 
 @dataclass(frozen=True)
@@ -34,8 +35,8 @@ class EWC(TeacherLearner):
 
     Config = EWCConfig
 
-    def __init__(self, config: EWCConfig, spec: Any, seed: int) -> None:
-        super().__init__(config, spec, seed)
+    def __init__(self, config: EWCConfig, spec: Any, streams: Streams) -> None:
+        super().__init__(config, spec, streams)
         self.anchors: list[dict[str, torch.Tensor]] = []
         self.fishers: list[dict[str, torch.Tensor]] = []
         self._lambda = config.ewc_lambda

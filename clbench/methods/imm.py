@@ -19,6 +19,7 @@ from clbench.methods.base import LearnContext
 from clbench.methods.fisher import diagonal_fisher
 from clbench.methods.learner import LearnerConfig, TeacherLearner
 from clbench.registry import register_method
+from clbench.seeding import Streams
 
 
 @dataclass(frozen=True)
@@ -36,8 +37,8 @@ class IMM(TeacherLearner):
 
     Config = IMMConfig
 
-    def __init__(self, config: IMMConfig, spec: Any, seed: int) -> None:
-        super().__init__(config, spec, seed)
+    def __init__(self, config: IMMConfig, spec: Any, streams: Streams) -> None:
+        super().__init__(config, spec, streams)
         self.task_params: list[dict[str, torch.Tensor]] = []
         self.fishers: list[dict[str, torch.Tensor]] = []
         self.init_params = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
@@ -48,7 +49,7 @@ class IMM(TeacherLearner):
         self._cfg = ctx.config
         start = self.task_params[-1] if (self.task_params and ctx.config.weight_transfer) else self.init_params
         self.net.load_state_dict(start)
-        self._gen = torch.Generator().manual_seed(int(ctx.rng.integers(2**31)))
+        self._gen = ctx.torch_rng
         if ctx.config.drop_transfer > 0 and self.task_params:
             self._install_drop_transfer(self.task_params[-1], ctx.config.drop_transfer)
 

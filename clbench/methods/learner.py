@@ -25,6 +25,7 @@ from torch import nn
 from clbench.methods.base import LearnContext, Method, MethodConfig, SequenceSpec
 from clbench.methods.nets import mlp
 from clbench.methods.optim import FusedAdam
+from clbench.seeding import Streams
 
 
 @dataclass(frozen=True)
@@ -110,9 +111,9 @@ class TeacherLearner(Method):
     Config = LearnerConfig
     needs = frozenset({"teacher_data"})
 
-    def __init__(self, config: LearnerConfig, spec: SequenceSpec, seed: int) -> None:
-        super().__init__(config, spec, seed)
-        self.net = mlp([spec.state_dim, *config.hidden, spec.action_dim])
+    def __init__(self, config: LearnerConfig, spec: SequenceSpec, streams: Streams) -> None:
+        super().__init__(config, spec, streams)
+        self.net = mlp([spec.state_dim, *config.hidden, spec.action_dim], streams.torch)
         self.x_stats = RunningMoments(spec.state_dim)
         self.y_stats = RunningMoments(spec.action_dim)
         self.tasks_learned = 0
@@ -155,10 +156,9 @@ class TeacherLearner(Method):
         self.start_task(ctx, xt, yt)
         opt = FusedAdam(self.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         n = xt.shape[0]
-        gen = torch.Generator().manual_seed(int(ctx.rng.integers(2**31)))
         steps_per_epoch = (n + cfg.batch_size - 1) // cfg.batch_size
         for epoch in range(cfg.epochs):
-            order = torch.randperm(n, generator=gen)
+            order = torch.randperm(n, generator=ctx.torch_rng)
             total = torch.zeros(())
             for b in range(steps_per_epoch):
                 idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]

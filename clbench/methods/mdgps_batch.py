@@ -35,6 +35,7 @@ from clbench.errors import ClbenchError
 from clbench.methods.base import LearnContext, Method, SequenceSpec
 from clbench.methods.smt_gps import GPSMethodConfig, check_uniform_dims, load_policy, policy_act, policy_state, start_mdgps
 from clbench.registry import register_method
+from clbench.seeding import Streams
 
 
 @dataclass(frozen=True)
@@ -59,8 +60,8 @@ class MDGPSBatch(Method):
     upper_bound = True
     task_defaults = {"pendulum": {"samples": 10, "local_init": "ilqr"}}
 
-    def __init__(self, config: MDGPSMethodConfig, spec: SequenceSpec, seed: int) -> None:
-        super().__init__(config, spec, seed)
+    def __init__(self, config: MDGPSMethodConfig, spec: SequenceSpec, streams: Streams) -> None:
+        super().__init__(config, spec, streams)
         check_uniform_dims(spec, self.name)
         self.policy: GlobalPolicy | None = None
 

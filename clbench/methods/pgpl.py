@@ -32,9 +32,10 @@ from torch import nn
 
 from clbench.methods.base import LearnContext, Method, MethodConfig, SequenceSpec
 from clbench.methods.learner import RunningMoments
-from clbench.methods.nets import mlp
+from clbench.methods.nets import linear, mlp
 from clbench.methods.optim import FusedAdam
 from clbench.registry import register_method
+from clbench.seeding import Streams, torch_generator
 
 
 @dataclass(frozen=True)
@@ -61,13 +62,13 @@ class PGPLConfig(MethodConfig):
 
 
 class VAE(nn.Module):
-    def __init__(self, state_dim: int, hidden: tuple[int, ...], latent: int) -> None:
+    def __init__(self, state_dim: int, hidden: tuple[int, ...], latent: int, generator: torch.Generator) -> None:
         super().__init__()
-        self.trunk = mlp([state_dim, *hidden])
+        self.trunk = mlp([state_dim, *hidden], generator)
         self.trunk.append(nn.ReLU())
-        self.mu = nn.Linear(hidden[-1], latent)
-        self.log_std = nn.Linear(hidden[-1], latent)
-        self.decoder = mlp([latent, *reversed(hidden), state_dim])
+        self.mu = linear(hidden[-1], latent, generator)
+        self.log_std = linear(hidden[-1], latent, generator)
+        self.decoder = mlp([latent, *reversed(hidden), state_dim], generator)
 
     def encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.trunk(x)
@@ -87,9 +88,9 @@ class PGPL(Method):
     needs = frozenset({"teacher_data"})
     task_defaults = {"door": {"epochs": 150}}
 
-    def __init__(self, config: PGPLConfig, spec: SequenceSpec, seed: int) -> None:
-        super().__init__(config, spec, seed)
-        self.vae = VAE(spec.state_dim, config.encoder, config.latent)
+    def __init__(self, config: PGPLConfig, spec: SequenceSpec, streams: Streams) -> None:
+        super().__init__(config, spec, streams)
+        self.vae = VAE(spec.state_dim, config.encoder, config.latent, streams.torch)
         self.heads = nn.ModuleList()
         self.x_stats = RunningMoments(spec.state_dim)
         self.y_stats = nn.ModuleList()
@@ -115,7 +116,7 @@ class PGPL(Method):
         mask[: actions.shape[-1]] = 1.0
         n_actions = mask.sum()  # the task's real action dims, once (not per minibatch)
 
-        head = mlp([cfg.latent, *cfg.head, self.spec.action_dim])
+        head = mlp([cfg.latent, *cfg.head, self.spec.action_dim], ctx.torch_rng)
         self.heads.append(head)
         train_vae = first or not cfg.freeze_vae
         for p in self.vae.parameters():
@@ -125,7 +126,7 @@ class PGPL(Method):
         if not train_vae:  # a frozen encoder gives the same mean and std every epoch
             with torch.no_grad():
                 frozen_mu, frozen_log_std = self.vae.encode(x)
-        gen = torch.Generator().manual_seed(int(ctx.rng.integers(2**31)))
+        gen = ctx.torch_rng
         n = x.shape[0]
         steps = (n + cfg.batch_size - 1) // cfg.batch_size
         for epoch in range(cfg.epochs):
@@ -212,7 +213,7 @@ class PGPL(Method):
         self.heads = nn.ModuleList()
         self.y_stats = nn.ModuleList()
         for h, s in zip(state["heads"], state["y_stats"]):
-            head = mlp([cfg.latent, *cfg.head, self.spec.action_dim])
+            head = mlp([cfg.latent, *cfg.head, self.spec.action_dim], torch_generator(0))  # weights loaded next
             head.load_state_dict(h)
             self.heads.append(head)
             stats = RunningMoments(self.spec.action_dim)

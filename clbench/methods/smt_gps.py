@@ -77,6 +77,7 @@ from clbench.control.mdgps import MDGPS, GlobalPolicy, MDGPSConfig
 from clbench.errors import ClbenchError
 from clbench.methods.base import LearnContext, Method, MethodConfig, SequenceSpec, pad_to
 from clbench.registry import register_method
+from clbench.seeding import Streams
 
 
 @dataclass(frozen=True)
@@ -212,8 +213,8 @@ class SMTGPS(Method):
     task_defaults = {"pendulum": {"samples": 10, "local_init": "ilqr", "min_iterations": 1, "local_update": "mdgps"},
                      "peg": {"sstep_iterations": 8000}}
 
-    def __init__(self, config: SMTGPSConfig, spec: SequenceSpec, seed: int) -> None:
-        super().__init__(config, spec, seed)
+    def __init__(self, config: SMTGPSConfig, spec: SequenceSpec, streams: Streams) -> None:
+        super().__init__(config, spec, streams)
         check_uniform_dims(spec, self.name)
         self.policy: GlobalPolicy | None = None
         self.anchors: list[EWCTerm] = []

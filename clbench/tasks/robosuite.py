@@ -26,9 +26,9 @@ turned before the door moves.
 
 Variations.  robosuite's placement samplers and the robot's initialisation noise draw from
 the *global* ``np.random``; the cube's size is drawn when the model is built.  So every env is
-built under ``np.random.seed(0)`` (same model for all conditions) and every reset of condition
-v runs under ``np.random.seed(s)``, s = SeedSequence([crc32(env), v]); the global state is
-restored afterwards, so nothing else sees it.  Condition = variation seed v; parameters are
+built under ``seeding.global_seed(0)`` (same model for all conditions) and every reset of
+condition v under ``global_seed(s)``, s = SeedSequence([crc32(env), v]); the global states are
+restored afterwards, so nothing else sees them.  Condition = variation seed v; parameters are
 ``variation`` and the initial object pose it produces (Lift ``cube_x, cube_y, cube_yaw``;
 Door ``door_x, door_y, door_yaw``).  Training variations 0..39, validation 10000.. (4), test
 20000.. (10): disjoint, deterministic; a reused env reproduces a fresh one exactly (tested).
@@ -65,10 +65,9 @@ variation even without noise.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import zlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -78,6 +77,7 @@ import numpy as np
 from clbench.data import TeacherDataset
 from clbench.errors import ClbenchError, MissingExtraError
 from clbench.registry import register_sequence, register_task
+from clbench.seeding import global_seed
 from clbench.tasks.base import Condition, TaskConfig
 from clbench.tasks.gym_batch import EpisodeRecord, GymBatch, give_back, lease
 from clbench.tasks.variation_task import ScriptedTeacherConfig, SeededVariationTask
@@ -116,17 +116,6 @@ def _require_robosuite(what: str) -> Any:
     return robosuite
 
 
-@contextlib.contextmanager
-def _global_numpy_seed(seed: int) -> Iterator[None]:
-    """Run robosuite's global-``np.random`` draws from ``seed``; restore the global state after."""
-    state = np.random.get_state()
-    np.random.seed(int(seed) % 2**32)
-    try:
-        yield
-    finally:
-        np.random.set_state(state)
-
-
 def _variation_seed(env_name: str, variation: int) -> int:
     seq = np.random.SeedSequence([zlib.crc32(env_name.encode()), int(variation)])
     return int(seq.generate_state(1)[0])
@@ -134,7 +123,7 @@ def _variation_seed(env_name: str, variation: int) -> int:
 
 def _new_raw_env(env_name: str) -> Any:
     robosuite = _require_robosuite(f"robosuite env {env_name}")
-    with _global_numpy_seed(_BUILD_SEED):
+    with global_seed(_BUILD_SEED):
         return robosuite.make(
             env_name,
             robots="Panda",
@@ -219,7 +208,7 @@ class RobosuiteEnv(gym.Env):
         super().reset(seed=seed)
         self._t = 0
         self._success_any = False
-        with _global_numpy_seed(_variation_seed(self.env_name, self.variation)):
+        with global_seed(_variation_seed(self.env_name, self.variation)):
             obs = self.raw.reset()
         return _flatten(obs), {"success": False, "success_any": False}
 
@@ -435,7 +424,7 @@ class RobosuiteTask(SeededVariationTask):
         if key not in _POSES:
             (raw,) = _lease(self.env_name, 1)
             try:
-                with _global_numpy_seed(_variation_seed(self.env_name, variation)):
+                with global_seed(_variation_seed(self.env_name, variation)):
                     raw.reset()
                 _POSES[key] = _object_pose(raw, self.env_name)
             finally:

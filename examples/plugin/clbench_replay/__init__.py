@@ -15,6 +15,7 @@ import torch
 
 from clbench.methods.base import LearnContext
 from clbench.methods.learner import LearnerConfig, TeacherLearner
+from clbench.seeding import Streams
 
 
 @dataclass(frozen=True)
@@ -27,8 +28,8 @@ class Replay(TeacherLearner):
 
     Config = ReplayConfig
 
-    def __init__(self, config: ReplayConfig, spec: Any, seed: int) -> None:
-        super().__init__(config, spec, seed)
+    def __init__(self, config: ReplayConfig, spec: Any, streams: Streams) -> None:
+        super().__init__(config, spec, streams)
         self.memory_x: list[torch.Tensor] = []
         self.memory_y: list[torch.Tensor] = []
         self.memory_mask: list[torch.Tensor] = []

@@ -1,0 +1,82 @@
+"""The one seed channel: every random number of a run comes from generators derived here.
+
+From the run seed the protocol derives, at two fixed points, one numpy and one torch
+generator: ``run_streams`` at run start (a method's constructor: initial weights) and
+``task_streams`` at the start of each task i (``LearnContext.rng`` / ``torch_rng``).  Each
+point is ``SeedSequence(seed, spawn_key=(point..., stream))`` with point ``(0,)`` for the run
+start and ``(1, i)`` for task i, stream 0 for numpy and 1 for torch, so the streams are
+independent of one another and of anything else a process has done before.
+
+Nothing in clbench reads or reseeds process-global random state (torch's default generator,
+numpy's legacy global, ``random``).  A library that insists on global seeding (SB3's agents,
+robosuite's placement samplers) runs inside ``global_seed``, which saves the three global
+states, seeds them, and restores them on the way out.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    import torch
+
+_NUMPY, _TORCH = 0, 1
+
+
+@dataclass(frozen=True)
+class Streams:
+    """The numpy and torch generators of one point of a run."""
+
+    numpy: np.random.Generator
+    torch: torch.Generator
+
+
+def _streams(seed: int, point: tuple[int, ...]) -> Streams:
+    import torch
+
+    def ss(stream: int) -> np.random.SeedSequence:
+        return np.random.SeedSequence(seed, spawn_key=(*point, stream))
+
+    torch_seed = int(ss(_TORCH).generate_state(1, np.uint64)[0])
+    return Streams(np.random.default_rng(ss(_NUMPY)), torch.Generator().manual_seed(torch_seed))
+
+
+def run_streams(seed: int) -> Streams:
+    """The generators a method is constructed with (run start; the same again on resume)."""
+    return _streams(seed, (0,))
+
+
+def task_streams(seed: int, index: int) -> Streams:
+    """The generators of task ``index`` of a run (its ``LearnContext``)."""
+    return _streams(seed, (1, index))
+
+
+def torch_generator(seed: int) -> torch.Generator:
+    """A fresh local torch generator (never the global one)."""
+    import torch
+
+    return torch.Generator().manual_seed(int(seed))
+
+
+@contextmanager
+def global_seed(seed: int) -> Iterator[None]:
+    """Seed the global random states of ``random``, numpy and torch for a library that reads
+    them, and restore all three afterwards, so nothing leaks into the rest of the process."""
+    import torch
+
+    saved = random.getstate(), np.random.get_state(), torch.random.get_rng_state()
+    try:
+        random.seed(seed)
+        np.random.seed(seed % 2**32)
+        torch.manual_seed(seed)
+        yield
+    finally:
+        random.setstate(saved[0])
+        np.random.set_state(saved[1])
+        torch.random.set_rng_state(saved[2])
