@@ -93,7 +93,9 @@ def main() -> int:
             print(f"skipped {name}: this machine sets {', '.join(sorted(clash))} already (never overridden)")
             continue
         configs.append(name)
-    print(f"cpu: {subprocess.run(['sh', '-c', 'grep -m1 \"model name\" /proc/cpuinfo'], capture_output=True, text=True).stdout.strip()}")
+    from clbench.blas import cpu_model
+
+    print(f"cpu: {cpu_model()}; the first configuration is the reference, its warm run the time base")
     for spec in args.runs:
         method, seq = spec.split(":", 1)
         print(f"\n## {method} --seq {seq} (seed 0)")

@@ -34,7 +34,7 @@ from clbench.evaluation import rollout
 from clbench.methods.base import LearnContext, SequenceSpec
 from clbench.methods.finetune import Finetune
 from clbench.methods.learner import LearnerConfig
-from clbench.protocol import teacher_dataset
+from clbench.teachers import teacher_dataset
 from clbench.registry import make_task
 from clbench.tasks.mujoco_sim import set_physical_state
 from clbench.seeding import run_streams, task_streams

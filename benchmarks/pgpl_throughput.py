@@ -17,7 +17,7 @@ import torch
 from clbench.methods.base import LearnContext, SequenceSpec
 from clbench.methods.pgpl import PGPL, VAE, PGPLConfig
 from clbench.methods.nets import mlp
-from clbench.protocol import teacher_dataset
+from clbench.teachers import teacher_dataset
 from clbench.registry import make_task
 from clbench.seeding import run_streams, task_streams
 

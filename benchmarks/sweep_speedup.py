@@ -14,7 +14,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from clbench.protocol import teacher_dataset
+from clbench.teachers import teacher_dataset
 from clbench.registry import make_task
 from clbench.sweep import SweepSpec, sweep
 

@@ -55,12 +55,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("list", help="list tasks, sequences and methods")
 
-    teacher = sub.add_parser("teacher", help="generate (or load) a task's cached teacher dataset")
+    teacher = sub.add_parser("teacher", help="show a task's teacher dataset (shipped, cached or generated now)")
     teacher.add_argument("--task", required=True)
     teacher.add_argument("--algo", default=None, choices=("ilqr", "mdgps", "pilqr"),
                          help="teacher algorithm (default: the task's own teacher)")
     teacher.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                          help="teacher.KEY=VALUE or task.KEY=VALUE")
+    teacher.add_argument("--regenerate", action="store_true",
+                         help="rebuild the dataset into the user cache (not the shipped one) and compare it with the shipped dataset")
     board = sub.add_parser("leaderboard", help="publish runs to, show or render leaderboards")
     bsub = board.add_subparsers(dest="board_command", required=True, parser_class=_Parser)
     pub = bsub.add_parser("publish", help="add finished runs' rows to their sequence's leaderboard")
@@ -183,7 +185,8 @@ def _cmd_teacher(args: argparse.Namespace) -> int:
     import dataclasses
 
     from clbench import config as cfg
-    from clbench.protocol import teacher_dataset
+    from clbench import data as datamod
+    from clbench import teachers
     from clbench.registry import TASKS, make_task
 
     _one_line_warnings()
@@ -201,15 +204,26 @@ def _cmd_teacher(args: argparse.Namespace) -> int:
             raise ClbenchError(f"the teacher of {args.task!r} has no algorithm choice")
         base = dataclasses.replace(base, algo=args.algo)
     teacher = cfg.apply(base, overrides, "teacher", None, f"teacher of {args.task}")
-    dataset = teacher_dataset(task, teacher)
-    meta = dataset.metadata
-    print(f"{args.task}: {dataset.n_pairs} pairs, key {meta.get('key')}")
-    for k in ("algorithm", "success_rate_per_condition", "nominal_success_per_condition", "teacher_success",
-              "nominal_success", "wall_time_s"):
+    if args.regenerate:
+        key = teachers.key_for(task, teacher)
+        dataset = teachers.generate_gated(task, teacher)
+        datamod.store(key, task.name, dataset)
+        resolved = teachers.Resolved(dataset, "generated", key)
+    else:
+        resolved = teachers.resolve(task, teacher)
+    meta = resolved.dataset.metadata
+    print(f"{args.task}: {resolved.dataset.n_pairs} pairs, {resolved.source} dataset, key {resolved.key}, sha256 {meta.get('sha256')}")
+    print("  noisy success per condition: " + " ".join(f"{v:.2f}" for v in teachers.success_per_condition(resolved.dataset)))
+    for k in ("algorithm", "seed", "nominal_success_per_condition", "teacher_success", "nominal_success", "wall_time_s"):
         if k in meta:
             print(f"  {k}: {meta[k]}")
     if meta.get("global_policy"):
         print(f"  global_policy_test_success: {meta['global_policy']['test_success_rate']}")
+    shipped = teachers.shipped_manifest(task.name)
+    if resolved.source != "shipped" and shipped is not None:
+        same = "same key" if shipped["key"] == resolved.key else "another key (its teacher or task config differs)"
+        print(f"  shipped dataset ({same}): noisy success per condition "
+              + " ".join(f"{v:.2f}" for v in shipped["success_per_condition"]) + f", sha256 {shipped['sha256']}")
     return 0
 
 

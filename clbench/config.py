@@ -32,6 +32,11 @@ class ProtocolConfig:
         default="test",
         metadata={"choices": ("test", "validation"), "help": "evaluate on the test sets, or on the validation conditions (hyper-parameter selection)"},
     )
+    teachers: str = field(
+        default="shipped",
+        metadata={"choices": ("shipped", "regenerated"),
+                  "help": "teacher data: the package's shipped dataset where it matches, or this machine's (cached or generated)"},
+    )
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,7 @@ from clbench import metrics, runs
 from clbench.atomic import atomic_write_bytes
 from clbench.errors import ClbenchError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 # column -> meaning (the README's schema table is generated from this)
 COLUMNS: dict[str, str] = {
     "sequence": "task names joined by commas, in learning order",
@@ -49,11 +49,15 @@ COLUMNS: dict[str, str] = {
     "metaworld": "metaworld version (empty if absent)",
     "robosuite": "robosuite version (empty if absent)",
     "git_commit": "commit of the clbench checkout that made the run",
+    "teachers": "JSON object task -> SHA-256 of the teacher dataset it learned from (n/a: a row older than schema 2)",
     "config_hash": "hash of the resolved configuration (seed excluded)",
     "run_id": "sequence/method/seed<k>-<config_hash>",
     "schema": "leaderboard schema version",
 }
 AGGREGATED = ("average_success", "forgetting", "bwt", "forward_transfer", "task_id_accuracy")
+# the schema version that added each column after version 1: older CSVs show it as n/a
+ADDED_IN: dict[str, int] = {"teachers": 2}
+NOT_AVAILABLE = "n/a"
 
 
 def leaderboard_name(tasks: list[str]) -> str:
@@ -69,6 +73,8 @@ def row_from_run(path: Path) -> dict[str, Any]:
         raise ClbenchError(f"{path} is not finished (no metrics.json); resume it first")
     m = json.loads((path / runs.METRICS).read_text())
     v = json.loads((path / "versions.json").read_text())
+    teachers_path = path / "teachers.json"
+    teachers = json.loads(teachers_path.read_text()) if teachers_path.exists() else {}
     timing_path = path / "timing.json"
     wall = 0.0
     if timing_path.exists():
@@ -95,6 +101,7 @@ def row_from_run(path: Path) -> dict[str, Any]:
         "metaworld": v.get("metaworld"),
         "robosuite": v.get("robosuite"),
         "git_commit": v.get("git_commit"),
+        "teachers": json.dumps({t: r["sha256"] for t, r in teachers.items() if r}, sort_keys=True),
         "config_hash": m["config_hash"],
         "run_id": f"{runs.sequence_slug(tasks)}/{m['method']}/seed{m['seed']}-{m['config_hash']}",
         "schema": SCHEMA_VERSION,
@@ -103,14 +110,20 @@ def row_from_run(path: Path) -> dict[str, Any]:
 
 
 def read(path: Path) -> pd.DataFrame:
-    """A leaderboard CSV, checked against the schema (an empty frame if the file is absent)."""
+    """A leaderboard CSV, checked against the schema (an empty frame if the file is absent).
+    A CSV of an older schema version reads too: the columns added since show as n/a."""
     path = Path(path)
     if not path.exists():
         return pd.DataFrame(columns=list(COLUMNS))
     try:
-        frame = pd.read_csv(path, dtype={"git_commit": str, "config_hash": str, "run_id": str})
+        frame = pd.read_csv(path, dtype={"git_commit": str, "config_hash": str, "run_id": str, "teachers": str})
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise ClbenchError(f"{path} is not a readable leaderboard CSV ({type(exc).__name__})") from None
+    versions = pd.to_numeric(frame["schema"], errors="coerce") if "schema" in frame.columns else None
+    oldest = int(versions.min()) if versions is not None and versions.notna().all() and len(versions) else SCHEMA_VERSION
+    for col, since in ADDED_IN.items():
+        if col not in frame.columns and oldest < since:
+            frame[col] = NOT_AVAILABLE
     missing = [c for c in COLUMNS if c not in frame.columns]
     extra = [c for c in frame.columns if c not in COLUMNS]
     if missing or extra:

@@ -26,7 +26,7 @@ import torch
 
 from clbench import config as cfg
 from clbench import data as datamod
-from clbench import metrics, runs, seeding
+from clbench import metrics, runs, seeding, teachers
 from clbench.atomic import atomic_write_bytes, atomic_write_text
 from clbench.errors import ClbenchError
 from clbench.evaluation import Evaluation, probe, rollout
@@ -35,6 +35,7 @@ from clbench.registry import METHODS, expand_sequence, make_task
 from clbench.tasks.base import Task
 
 CHECKPOINT_FORMAT = 1
+TEACHERS = "teachers.json"  # each task's dataset: SHA-256, source, quality (outside the hashed config)
 
 
 @dataclass
@@ -148,23 +149,13 @@ def resolve(req: RunRequest) -> ResolvedRun:
 
 
 # --------------------------------------------------------------------------------------------
-def teacher_dataset(task: Task, teacher_config: Any, message: Callable[[str], None] = print) -> datamod.TeacherDataset:
-    """The task's teacher dataset, from the cache or generated (and cached) now."""
-    import sys
-
-    version = getattr(sys.modules[type(teacher_config).__module__], "TEACHER_VERSION", None)
-    key = datamod.dataset_key(
-        task.fingerprint(),
-        {"config": cfg.to_jsonable(teacher_config), "class": type(teacher_config).__qualname__, "version": version},
-    )
-
-    def make() -> datamod.TeacherDataset:
-        message(f"generating teacher data for {task.name} (cached afterwards)")
-        # one fixed teacher seed: every run seed of a task learns from the same dataset
-        return task.generate_teacher(teacher_config, seed=int(getattr(teacher_config, "seed", 0)))
-
-    dataset, _ = datamod.get_or_create(key, task.name, make)
-    return dataset
+def resolve_teachers(run: ResolvedRun, message: Callable[[str], None]) -> list[teachers.Resolved | None]:
+    """Every task's teacher dataset (shipped, cached or generated behind the gate), or None
+    where the method needs none; done before anything of the run is written."""
+    if "teacher_data" not in run.method_cls.needs:
+        return [None] * len(run.tasks)
+    return [teachers.resolve(t, c, message, run.protocol.teachers) if c is not None else None
+            for t, c in zip(run.tasks, run.teacher_configs)]
 
 
 @dataclass
@@ -281,8 +272,6 @@ class RunResult:
 def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
     reporter = reporter or Reporter()
     req = run.request
-    if req.force and run.path.exists():
-        runs.clear(run.path)
     if req.resume and runs.is_finished(run.path):
         return _finished_result(run)
 
@@ -296,6 +285,9 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
         log_lines.append(f"[{time.strftime('%Y-%m-%d %H:%M:%S')}] {text}")
         reporter.message(text)
 
+    datasets = resolve_teachers(run, message)  # before anything is written: a failing teacher leaves no run dir
+    if req.force and run.path.exists():
+        runs.clear(run.path)
     method = run.method_cls(run.method_config, run.spec, seeding.run_streams(req.seed))
     results = _Results()
     start = 0
@@ -311,6 +303,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
         run.path.mkdir(parents=True, exist_ok=True)
         runs.write_json(run.path / runs.CONFIG, run.config)
         runs.write_json(run.path / "versions.json", runs.versions())
+        runs.write_json(run.path / TEACHERS, {t.name: (d.record() if d is not None else None) for t, d in zip(run.tasks, datasets)})
         message(f"run {req.method} on {','.join(run.task_names)} seed {req.seed} -> {run.path}")
         t0 = time.perf_counter()
         _evaluate_all(run, method, -1, results)
@@ -321,7 +314,6 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
         reporter.task_started(i, task.name, len(run.tasks))
         message(f"learning task {i} ({task.name})")
         streams = seeding.task_streams(req.seed, i)
-        teacher_config = run.teacher_configs[i]
 
         def log(name: str, value: float, step: int, _task: str = task.name) -> None:
             results.curves.append({"task": _task, "name": name, "step": int(step), "value": float(value)})
@@ -338,7 +330,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
             rng=streams.numpy,
             torch_rng=streams.torch,
             spec=run.spec,
-            teacher_data=lambda _t=task, _c=teacher_config: teacher_dataset(_t, _c, message),
+            teacher_data=lambda _d=datasets[i]: _no_teacher(_d) if _d is None else _d.dataset,
             log=log,
             progress=reporter.progress,
             evaluate=evaluate_now,
@@ -368,6 +360,10 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
     message(f"finished: average success {result.metrics['average_success']:.3f}")
     _write_log(run, log_lines)
     return result
+
+
+def _no_teacher(_: None) -> Any:
+    raise ClbenchError("this method declared no need of teacher data (add 'teacher_data' to its needs)")
 
 
 def _write_log(run: ResolvedRun, lines: list[str]) -> None:

@@ -269,6 +269,17 @@ TARGETS: dict[str, Target] = {
 }
 
 
+def _commits(by_group: dict[str, list[Path]]) -> str:
+    """The commits the runs were made by, per group where they differ (from versions.json)."""
+    made = {}
+    for group, paths in by_group.items():
+        commits = sorted({str(json.loads((p / "versions.json").read_text()).get("git_commit"))[:7] for p in paths})
+        made[group] = ", ".join(commits) or "unknown"
+    if len(set(made.values())) <= 1:
+        return next(iter(made.values()), "unknown")
+    return "; ".join(f"{c} ({g})" for g, c in made.items())
+
+
 def get_target(name: str) -> Target:
     if name not in TARGETS:
         raise ClbenchError(f"unknown reproduction target {name!r}{did_you_mean(name, TARGETS)}; known: {', '.join(TARGETS)}")
@@ -304,7 +315,8 @@ def reproduce(
         header += [target.note, ""]
     if overrides:
         header += [f"**Not the paper's budget**: run with `--set {' --set '.join(overrides)}`.", ""]
-    header += [f"Seeds: {', '.join(map(str, seeds))}. Mean and 90 % bootstrap CI across seeds. Wall time of this call: {seconds:.0f} s (finished runs are reused).", "", ""]
+    header += [f"Seeds: {', '.join(map(str, seeds))}. Mean and 90 % bootstrap CI across seeds. Wall time of this call: {seconds:.0f} s (finished runs are reused).",
+               "", f"Runs made by clbench commit {_commits(by_group)}.", "", ""]
     report = Path(boards) / f"{target.name}.md"
     atomic_write_text(report, "\n".join(header) + body + "\n")
     return report

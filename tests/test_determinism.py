@@ -35,7 +35,7 @@ BUDGETS = {
 }
 # the headline sequence with a teacher budget small enough to generate in seconds
 SMALL_TEACHERS = ["teacher.gps_iterations@peg=1", "teacher.gps_iterations@door=1", "teacher.gps_samples=2",
-                  "teacher.trajectories_per_condition=2", "teacher.gps_sstep_iterations@peg=20"]
+                  "teacher.trajectories_per_condition=2", "teacher.gps_sstep_iterations@peg=20", "teacher.min_success=0"]
 HEADLINE = ["epochs=2", "protocol.eval_limit=4", *SMALL_TEACHERS]
 
 

@@ -517,15 +517,18 @@ def test_cli_teacher_algo(capsys):
     from clbench.cli import main
 
     argv = ["teacher", "--task", "pendulum@0", "--algo", "pilqr", "--set", "teacher.gps_iterations=1",
-            "--set", "teacher.gps_samples=3", "--set", "teacher.trajectories_per_condition=2"]
+            "--set", "teacher.gps_samples=3", "--set", "teacher.trajectories_per_condition=2", "--set", "teacher.min_success=0"]
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert "pendulum@0: 200 pairs" in out and "algorithm: pilqr" in out
     assert "generating teacher data" in out
     assert main(argv) == 0  # now from the cache: same key, nothing generated
     again = capsys.readouterr().out
-    key_line = [ln for ln in out.splitlines() if "pairs, key" in ln]
-    assert "generating" not in again and again.splitlines()[0] == key_line[0]
+    def key_of(text: str) -> list[str]:
+        return [ln.split(", key ")[1] for ln in text.splitlines() if ", key " in ln]
+
+    assert "generated dataset" in out and "cache dataset" in again
+    assert "generating" not in again and key_of(again) == key_of(out)
     with pytest.raises(SystemExit):  # argparse rejects an unknown algorithm
         main(["teacher", "--task", "pendulum@0", "--algo", "bogus"])
     assert main(["teacher", "--task", "pendulum@0", "--algo", "pilqr", "--set", "teacher.gps_policy_hidden=4"]) == 2

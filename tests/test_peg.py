@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import gymnasium
 import mujoco
@@ -12,7 +13,7 @@ from gymnasium.utils.env_checker import check_env
 
 from clbench.registry import SEQUENCES, make_task
 from clbench.tasks.mujoco_sim import MujocoBatch, clip_to_ctrlrange, control_step, set_physical_state
-from clbench.tasks.peg import GYM_ID, TARGET, TRAIN_OFFSETS, X_RANGE, Y_RANGE, PegConfig, PegTask
+from clbench.tasks.peg import GYM_ID, SQUARE_OFFSETS, SQUARE_RANGE, TARGET, TRAIN_OFFSETS, X_RANGE, Y_RANGE, PegConfig, PegTask
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +27,8 @@ def _xy(conds) -> np.ndarray:
 
 def test_dims_and_training_conditions(peg):
     assert (peg.state_dim, peg.action_dim, peg.horizon) == (26, 7, 100)
-    np.testing.assert_allclose(_xy(peg.train_conditions()), TRAIN_OFFSETS)
+    np.testing.assert_allclose(_xy(peg.train_conditions()), SQUARE_OFFSETS)  # GPS's MDGPS example
+    assert SQUARE_OFFSETS == ((-0.08, -0.08), (-0.08, 0.08), (0.08, 0.08), (0.08, -0.08))
     for k in range(4):
         tk = make_task(f"peg@{k}")
         np.testing.assert_allclose(_xy(tk.train_conditions()), [TRAIN_OFFSETS[k]])
@@ -36,17 +38,18 @@ def test_dims_and_training_conditions(peg):
     assert np.all(obs[:, 20:] == 0.0)  # finite-difference velocities are 0 at t = 0
 
 
-def test_grid_spans_the_rectangle(peg):
+def test_grid_spans_the_square_of_the_training_positions(peg):
     xy = _xy(peg.test_conditions())
     assert xy.shape == (81, 2)
     assert len({tuple(p) for p in xy}) == 81
-    assert tuple(xy.min(0)) == (X_RANGE[0], Y_RANGE[0]) and tuple(xy.max(0)) == (X_RANGE[1], Y_RANGE[1])
+    lo, hi = SQUARE_RANGE
+    assert tuple(xy.min(0)) == (lo, lo) and tuple(xy.max(0)) == (hi, hi)
     for col in range(2):
         vals = np.unique(xy[:, col])
         assert len(vals) == 9
         np.testing.assert_allclose(np.diff(vals), np.diff(vals)[0])
     # the 4 training conditions are grid corners
-    for p in TRAIN_OFFSETS:
+    for p in SQUARE_OFFSETS:
         assert np.min(np.max(np.abs(xy - p), axis=1)) < 1e-12
 
 
@@ -80,9 +83,53 @@ def test_validation_conditions_are_off_every_test_set(peg):
     for t in tests:
         gap = np.min(np.max(np.abs(val[:, None, :] - t[None, :, :]), axis=2))
         assert gap >= 0.005
-    assert np.all((val[:, 0] >= X_RANGE[0]) & (val[:, 0] <= X_RANGE[1]))
-    assert np.all((val[:, 1] >= Y_RANGE[0]) & (val[:, 1] <= Y_RANGE[1]))
-    assert len(make_task("peg@2").validation_conditions()) == 3
+    lo, hi = SQUARE_RANGE
+    assert np.all((val >= lo) & (val <= hi))  # inside peg's square
+    for k in range(4):
+        vk = _xy(make_task(f"peg@{k}").validation_conditions())
+        assert len(vk) == 3
+        (x0, x1), (y0, y1) = PegTask.quarter(k)
+        assert np.all((vk[:, 0] >= x0) & (vk[:, 0] <= x1) & (vk[:, 1] >= y0) & (vk[:, 1] <= y1))
+
+
+# the SMT-GPS tasks' conditions, as the smt_gps and mdgps defaults were chosen on them: a hash of
+# (train, validation, test) offsets rounded to 1e-12, and one validation offset each
+PEG_K_CONDITIONS = {
+    0: ("00992b12d1de47f6", (-0.045748452532, -0.09495564221)),
+    1: ("adea078de2ff5e56", (-0.093490646752, -0.008607071942)),
+    2: ("be0b46e1cd3b2791", (0.019196305596, -0.002759121924)),
+    3: ("a03be1dd1b9f4dc7", (0.117232982971, -0.034950892687)),
+}
+
+
+@pytest.mark.parametrize("k", range(4))
+def test_peg_k_conditions_are_pinned(k: int):
+    import hashlib
+    import json
+
+    task = make_task(f"peg@{k}")
+    sets = {s: [[round(c.params["x"], 12), round(c.params["y"], 12)] for c in getattr(task, f"{s}_conditions")()]
+            for s in ("train", "validation", "test")}
+    digest, first_validation = PEG_K_CONDITIONS[k]
+    assert tuple(sets["validation"][0]) == first_validation
+    assert hashlib.sha256(json.dumps(sets).encode()).hexdigest()[:16] == digest
+
+
+def test_moving_a_condition_changes_the_dataset_key_and_the_config_hash(monkeypatch, tmp_path: Path):
+    from clbench import teachers
+    from clbench.protocol import RunRequest, resolve
+    from clbench.tasks import peg as pegmod
+
+    def identity():
+        task = make_task("peg")
+        request = RunRequest(method="finetune", seq="peg", out=tmp_path)
+        return teachers.key_for(task, task.teacher_config()), resolve(request).config_hash
+
+    before = identity()
+    moved = (pegmod.SQUARE_OFFSETS[0], pegmod.SQUARE_OFFSETS[1], (0.081, 0.08), pegmod.SQUARE_OFFSETS[3])
+    monkeypatch.setattr(pegmod, "SQUARE_OFFSETS", moved)
+    after = identity()
+    assert after[0] != before[0] and after[1] != before[1]
 
 
 @pytest.mark.filterwarnings("ignore:.*Box.*:UserWarning")
@@ -255,7 +302,7 @@ def test_model_variants_shift_the_base_only(peg):
     a, b = peg.train_conditions()[0], peg.train_conditions()[2]
     ma, mb = peg.model_for(a), peg.model_for(b)
     body = mujoco.mj_name2id(ma, mujoco.mjtObj.mjOBJ_BODY, "r_shoulder_pan_link")
-    np.testing.assert_allclose(mb.body_pos[body] - ma.body_pos[body], [0.24, 0.20, 0.0])
+    np.testing.assert_allclose(mb.body_pos[body] - ma.body_pos[body], [0.16, 0.16, 0.0])  # opposite corners
     np.testing.assert_allclose(np.delete(mb.body_pos, body, 0), np.delete(ma.body_pos, body, 0))
     assert ma.opt.timestep == 0.01 and tuple(ma.opt.gravity) == (0, 0, 0)
     assert ma.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER

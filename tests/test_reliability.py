@@ -13,11 +13,11 @@ from clbench import data
 from clbench.cli import main
 from clbench.control.teacher import TeacherConfig
 from clbench.evaluation import rollout
-from clbench.protocol import teacher_dataset
+from clbench.teachers import teacher_dataset
 from clbench.registry import make_task
 from clbench.tasks.pendulum import PendulumConfig
 
-SMALL_TEACHER = TeacherConfig(trajectories_per_condition=2, ilqr_iterations=15, ilqr_random_restarts=0)
+SMALL_TEACHER = TeacherConfig(trajectories_per_condition=2, ilqr_iterations=15, ilqr_random_restarts=0, min_success=0.0)
 
 
 def _cache_files(root: Path, task: str) -> tuple[Path, Path]:
@@ -47,13 +47,14 @@ def test_damaged_teacher_cache_is_regenerated_with_a_warning(damage: str, tmp_pa
     # and the next load is a clean hit
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        teacher_dataset(task, SMALL_TEACHER, message=lambda _: pytest.fail("regenerated a valid cache"))
+        teacher_dataset(task, SMALL_TEACHER, message=lambda m: "generating" in m and pytest.fail("regenerated a valid cache"))
     assert not caught
 
 
 def test_cli_warns_in_one_line_and_exits_0_on_a_damaged_cache(tmp_path: Path, monkeypatch, capsys):
     monkeypatch.setenv("CLBENCH_CACHE", str(tmp_path))
-    args = ["teacher", "--task", "pendulum@1", "--set", "teacher.trajectories_per_condition=2", "--set", "teacher.ilqr_iterations=10"]
+    args = ["teacher", "--task", "pendulum@1", "--set", "teacher.trajectories_per_condition=2", "--set", "teacher.ilqr_iterations=10",
+            "--set", "teacher.min_success=0"]
     assert main(args) == 0
     arrays, _ = _cache_files(tmp_path, "pendulum@1")
     arrays.write_bytes(b"garbage")

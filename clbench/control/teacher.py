@@ -55,12 +55,15 @@ controllers p(u|x) = N(K_t x + k_t, S_t), sampled as the algorithm samples (unit
 by the algorithm's ``noise_smoothing``, times chol(S_t), times ``gps_sample_noise``), through
 ``task.batch``.  The label of each visited observation is the noise-free feedback action
 clip(K_t x_t + k_t); failed trajectories are kept and flagged.  ``noise_std``,
-``noise_smoothing`` and the ``ilqr_*`` fields are not used.  With ``gps_dataset_controllers
-= "best"`` the dataset comes, per condition, from the candidate with the lowest mean sample
-cost among the final controller (sampled once more, ``samples`` rollouts) and the last three
-controllers the algorithm sampled (a final C-step is never tested by the algorithm itself, and
-near contact one can be worse than its predecessor); a candidate whose samples faulted is
-never chosen.  Teacher success = success of the noisy dataset rollouts; nominal success =
+``noise_smoothing`` and the ``ilqr_*`` fields are not used.  Which controller makes the data
+(``gps_dataset_controllers``): by default ("success"), per condition, the candidate with the
+most noisy successes among every controller the algorithm sampled (one per iteration) and the
+final controller (sampled once more, ``samples`` rollouts; a final C-step is never tested by
+the algorithm itself), ties broken by the lower mean sample cost, then the more recent: the
+per-iteration success of a contact-rich condition swings (the peg's went 0 -> 1.0 -> 0 over
+12 iterations), so the last controllers need not be the good ones.  "best" takes the lowest
+mean sample cost among the final and the last three sampled controllers; "final" the final
+controllers.  A candidate whose samples faulted has infinite cost.  Teacher success = success of the noisy dataset rollouts; nominal success =
 that of the noise-free controllers.  MDGPS also reports its global
 policy (the S-step's torch MLP) closed loop on the training conditions and on
 ``task.test_conditions()``.  Metadata: as for iLQR (``iterations``, ``cost_per_iteration`` =
@@ -95,7 +98,7 @@ from clbench.errors import ClbenchError
 from clbench.tasks.base import Condition, MujocoTask
 from clbench.tasks.mujoco_sim import physical_state
 
-TEACHER_VERSION = 4  # bump when generate() changes what it produces
+TEACHER_VERSION = 5  # bump when generate() changes what it produces
 ALGOS = ("ilqr", "mdgps", "pilqr")
 
 
@@ -124,12 +127,16 @@ class TeacherConfig:
         default=1.0, metadata={"min": 0.0, "help": "dataset rollouts: multiplier of the controllers' noise std"}
     )
     gps_dataset_controllers: str = field(
-        default="final",
-        metadata={"choices": ("final", "best"),
-                  "help": "dataset from the final controllers, or per condition the lowest-sample-cost one "
-                          "of the final and the last 3 sampled controllers"},
+        default="success",
+        metadata={"choices": ("success", "final", "best"),
+                  "help": "per condition the controller with the best measured noisy success over all iterations "
+                          "(ties: lower sample cost), the final controllers, or the lowest-sample-cost one of the "
+                          "final and the last 3 sampled controllers"},
     )
     seed: int = field(default=0, metadata={"min": 0, "help": "teacher seed (one dataset per task and config)"})
+    min_success: float | None = field(
+        default=None, metadata={"min": 0.0, "max": 1.0, "help": "quality gate: least noisy success per condition (None = the task's, 0.9)"}
+    )
 
     def ilqr_config(self, **overrides: Any) -> ILQRConfig:
         base = ILQRConfig(
@@ -380,6 +387,12 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
+def most_successful(success: list[float], cost: list[float]) -> int:
+    """Index of the candidate with the highest success; ties: the lower cost, then the lower
+    index (candidates run from the final controller back to the first sampled one)."""
+    return max(range(len(success)), key=lambda k: (success[k], -cost[k], -k))
+
+
 def generate_gps(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherDataset:
     """MDGPS or PILQR on the task's training conditions, then the dataset of the final
     controllers (see "GPS teachers" in the module docstring)."""
@@ -399,9 +412,14 @@ def generate_gps(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherD
     alg_seed = int(alg_ss.generate_state(1)[0])
     alg: Any = (MDGPS if config.algo == "mdgps" else PILQR)(task, alg_config, seed=alg_seed, conditions=conditions)
     iter_records = []
+    # every controller the algorithm sampled, per condition: (noisy success, mean cost, controller)
+    sampled: list[list[tuple[float, float, Any]]] = [[] for _ in conditions]
     for _ in range(alg_config.iterations):
         rec = alg.iteration()
         iter_records.append(_jsonable(dataclasses.asdict(rec)))
+        for ci, st in enumerate(alg.states):
+            cost, traj = st.tested[-1]  # the controller this iteration sampled (cost inf if a rollout faulted)
+            sampled[ci].append((float(rec.sample_success[ci]), float(cost), traj))
     t_train = time.perf_counter() - t_all
     t0 = time.perf_counter()
     n, T, M = config.trajectories_per_condition, task.horizon, len(conditions)
@@ -409,8 +427,24 @@ def generate_gps(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherD
     nu = trajs[0].nu
     chosen_age = [0] * M
     candidate_costs: list[list[float]] = [[] for _ in range(M)]
+    candidate_success: list[list[float]] = [[] for _ in range(M)]
     with single_threaded_blas():
-        if config.gps_dataset_controllers == "best":
+        if config.gps_dataset_controllers == "success":
+            # the final controllers are sampled once more, as the algorithm samples; then per
+            # condition the candidate with the most noisy successes (ties: the lower mean cost)
+            from clbench.control.mdgps import sample_costs
+
+            check = alg.draw(alg_config.samples)
+            for ci, (st, s) in enumerate(zip(alg.states, check)):
+                ok = s.subset(np.flatnonzero(s.ok)) if int(np.sum(s.ok)) >= 1 else s
+                final_cost = np.inf if not bool(np.all(s.ok)) else float(np.mean(sample_costs(task, st.condition, ok)[1].sum(axis=1)))
+                cands = [(float(np.mean(s.outcome.success)), final_cost, st.traj)] + list(reversed(sampled[ci]))
+                candidate_costs[ci] = [c for _, c, _ in cands]
+                candidate_success[ci] = [w for w, _, _ in cands]
+                best = most_successful(candidate_success[ci], candidate_costs[ci])
+                chosen_age[ci] = best
+                trajs[ci] = cands[best][2]
+        elif config.gps_dataset_controllers == "best":
             # one more round of samples of the final controllers, then per condition the
             # candidate (final, or one of the last sampled ones) with the lowest mean sample cost
             from clbench.control.mdgps import sample_costs
@@ -460,8 +494,9 @@ def generate_gps(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherD
                 "noisy_scores": [float(v) for v in data.outcome.score[sl]],
                 "noisy_failures": list(data.outcome.failure[sl]),
                 "final_noise_std_mean": float(np.mean(np.sqrt(np.diagonal(trajs[ci].cov, axis1=1, axis2=2)))),
-                "dataset_controller_age": int(chosen_age[ci]),  # 0 = the final controller
+                "dataset_controller_age": int(chosen_age[ci]),  # 0 = the final controller, k = k iterations back
                 "dataset_candidate_costs": candidate_costs[ci],
+                "dataset_candidate_success": candidate_success[ci],
             }
         )
     phases: dict[str, float] = {}

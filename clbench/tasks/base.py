@@ -9,6 +9,8 @@ lockstep, so one policy forward serves the whole grid at each control step.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -170,10 +172,25 @@ class Task(ABC):
         """Make the teacher dataset (a ``clbench.data.TeacherDataset``); cached by the caller."""
         raise NotImplementedError(f"task {self.name} has no teacher")
 
+    def teacher_gate(self) -> tuple[float, str]:
+        """The quality a generated dataset must reach, (threshold, per): ``per`` is
+        ``"condition"`` (the noisy success of the dataset's rollouts at every training
+        condition) or ``"mean"`` (over the whole dataset).  The paper tasks' teachers are
+        optimised per condition, so each condition must reach 0.9."""
+        return 0.9, "condition"
+
     # -- identity --------------------------------------------------------------------------
     def fingerprint(self) -> dict[str, Any]:
         """Everything that defines the task's data: cache keys and run configs hash this."""
-        return {"name": self.name, "family": self.family, "config": dataclasses.asdict(self.config)}
+        return {"name": self.name, "family": self.family, "config": dataclasses.asdict(self.config),
+                "conditions": self.conditions_fingerprint()}
+
+    def conditions_fingerprint(self) -> str:
+        """A hash of the training, validation and test conditions: moving a condition changes
+        the teacher cache key, the config hash and so the run ids."""
+        sets = {name: [c.params for c in getattr(self, f"{name}_conditions")()] for name in ("train", "validation", "test")}
+        text = json.dumps(sets, sort_keys=True, default=float, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 class MujocoTask(Task):

@@ -377,7 +377,8 @@ class DoorTask(MujocoTask):
         Measured at teacher seed 0: 100 % noisy success at the 4 conditions (final angles
         -0.87 to -0.92); at the paper's 20 iterations one condition stopped at -0.78 with its
         cost still falling.  At seed 1 two conditions stop short (-0.77, -0.73): the solution
-        depends on the seed, and the dataset's metadata records the success per condition.
+        depends on the seed, so the quality gate (``clbench.teachers``) moves on to the next
+        teacher seed when a condition stays below 0.9.
         """
         from clbench.control.teacher import TeacherConfig
 

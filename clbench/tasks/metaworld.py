@@ -318,6 +318,11 @@ class MetaWorldTask(SeededVariationTask):
     Config: ClassVar[type[TaskConfig]] = MetaWorldConfig
     raw_lease = staticmethod(_lease)
     raw_give_back = staticmethod(_give_back)
+    # the quality gate of a generated dataset: mean noisy success of the expert's rollouts,
+    # below the noise-free test success of the weaker experts (module doc) by a margin
+    teacher_floors: ClassVar[dict[str, float]] = {
+        "push-back-v3": 0.5, "stick-pull-v3": 0.7, "door-open-v3": 0.75, "peg-unplug-side-v3": 0.75,
+    }
 
     def __init__(self, name: str, config: MetaWorldConfig | None = None, *, env_name: str) -> None:
         super().__init__(name, config)

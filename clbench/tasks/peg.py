@@ -12,15 +12,20 @@ as qpos; after ``mj_step`` MuJoCo's own ``site_xpos`` is one substep old.
 Conditions move the arm base (``body_pos`` of ``r_shoulder_pan_link`` += (x, y, 0)); the target
 is fixed in the world: peg tip at the hole bottom (0, 0.3, -0.5), peg top 0.3 above it.
 
-- ``peg``: the 4 SMT-GPS base offsets; test set = the 9 x 9 grid spanning their rectangle
-  x in [-0.12, 0.12], y in [-0.12, 0.08] (x outer, y inner, both ascending).
-- ``peg@k``: training condition k only; test set = ``n_test`` (30; 70 for SMT-GPS Figure 4)
+- ``peg`` (the PGPL paper: "81 points uniformly in the square constructed by 4 training
+  positions"): the 4 base offsets of GPS's MDGPS peg example, the square +-0.08 m
+  (``pos_body_offset`` of cbfinn/gps ``experiments/mjc_mdgps_example/hyperparams.py`` at its
+  last change, commit 77da902 of 2017-03-07; earlier versions used +-0.1); test set = the
+  9 x 9 grid spanning that square (x outer, y inner, both ascending).
+- ``peg@k`` (SMT-GPS): training condition k of the SMT-GPS offsets, whose rectangle is
+  x in [-0.12, 0.12], y in [-0.12, 0.08]; test set = ``n_test`` (30; 70 for SMT-GPS Figure 4)
   offsets drawn uniformly with a fixed seed from the quarter of the rectangle between
   condition k and the rectangle's centre.  The draws are prefix-stable: the 30-point set is
   the first 30 of the 70-point set.
 - ``peg4``: the sequence peg@0..peg@3 (120 test positions; 280 with n_test = 70).
-- Validation conditions (hyper-parameter sweeps): 3 random offsets per quarter (fixed seed),
-  at least 5 mm (max-norm) from every grid point and every peg@k test point.
+- Validation conditions (hyper-parameter sweeps): 3 random offsets per quarter of the task's
+  region (fixed seed), at least 5 mm (max-norm) from every point of the region's grid and of
+  every peg@k test set (``peg@k`` keeps the draws its SMT-GPS defaults were chosen on).
 
 Success: final peg-tip distance to the target < ``success_threshold`` (0.06); score = that
 distance; extra ``in_hole`` = the final tip is below the wall tops and inside the opening.
@@ -81,10 +86,13 @@ TARGET_TIP = np.array([0.0, 0.3, -0.5])
 TARGET = np.concatenate([TARGET_TIP, TARGET_TIP + [0.0, 0.0, 0.3]])  # tip, top
 PR2_GAINS = np.array([3.09, 1.08, 0.393, 0.674, 0.111, 0.152, 0.098])
 FK_WP = np.array([2.0, 2.0, 1.0, 2.0, 2.0, 1.0])
-#: SMT-GPS training offsets of the arm base (x, y).
+#: SMT-GPS training offsets of the arm base (x, y): ``peg@0..3``, and their rectangle.
 TRAIN_OFFSETS = ((-0.12, -0.12), (-0.12, 0.08), (0.12, 0.08), (0.12, -0.12))
 X_RANGE = (-0.12, 0.12)
 Y_RANGE = (-0.12, 0.08)
+#: GPS's MDGPS peg example (cbfinn/gps at 77da902): ``peg``'s offsets, and their square.
+SQUARE_OFFSETS = ((-0.08, -0.08), (-0.08, 0.08), (0.08, 0.08), (0.08, -0.08))
+SQUARE_RANGE = (-0.08, 0.08)
 WALL_TOP = -0.4
 HOLE_HALF = 0.033  # the opening is x in +-0.033, y in 0.3 +-0.033
 GYM_ID = "clbench/PegInsertion-v0"
@@ -161,6 +169,14 @@ def _cond(x: float, y: float) -> Condition:
     return Condition({"x": float(x), "y": float(y)})
 
 
+def _quarter(offsets: tuple[tuple[float, float], ...], x_range: tuple[float, float], y_range: tuple[float, float],
+             k: int) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The quarter of a region between its offset k and its centre."""
+    cx, cy = 0.5 * (x_range[0] + x_range[1]), 0.5 * (y_range[0] + y_range[1])
+    x, y = offsets[k]
+    return (min(x, cx), max(x, cx)), (min(y, cy), max(y, cy))
+
+
 def _smooth(s: float) -> float:
     s = min(max(s, 0.0), 1.0)
     return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))  # minimum-jerk profile
@@ -230,22 +246,34 @@ class PegTask(MujocoTask):
         return float(base_model().opt.timestep) * self.frame_skip
 
     # -- conditions ------------------------------------------------------------------------
+    @property
+    def region(self) -> tuple[tuple[tuple[float, float], ...], tuple[float, float], tuple[float, float]]:
+        """(the 4 offsets, x range, y range) of the task's region: ``peg``'s square or the
+        SMT-GPS rectangle of ``peg@k``."""
+        if self.condition_index is None:
+            return SQUARE_OFFSETS, SQUARE_RANGE, SQUARE_RANGE
+        return TRAIN_OFFSETS, X_RANGE, Y_RANGE
+
     def train_conditions(self) -> list[Condition]:
-        offsets = TRAIN_OFFSETS if self.condition_index is None else [TRAIN_OFFSETS[self.condition_index]]
+        offsets = self.region[0] if self.condition_index is None else [TRAIN_OFFSETS[self.condition_index]]
         return [_cond(x, y) for x, y in offsets]
 
     def grid_conditions(self) -> list[Condition]:
+        """The grid_n x grid_n grid spanning the task's region."""
+        _, x_range, y_range = self.region
         n = self.config.grid_n
-        xs = np.linspace(*X_RANGE, n)
-        ys = np.linspace(*Y_RANGE, n)
+        xs = np.linspace(*x_range, n)
+        ys = np.linspace(*y_range, n)
         return [_cond(round(float(x), 12), round(float(y), 12)) for x in xs for y in ys]
+
+    def quarter_of(self, k: int) -> tuple[tuple[float, float], tuple[float, float]]:
+        """(x range, y range) of the quarter of the task's region around its offset k."""
+        return _quarter(*self.region, k)
 
     @staticmethod
     def quarter(k: int) -> tuple[tuple[float, float], tuple[float, float]]:
-        """(x range, y range) of the quarter of the rectangle around training condition k."""
-        cx, cy = 0.5 * (X_RANGE[0] + X_RANGE[1]), 0.5 * (Y_RANGE[0] + Y_RANGE[1])
-        x, y = TRAIN_OFFSETS[k]
-        return (min(x, cx), max(x, cx)), (min(y, cy), max(y, cy))
+        """(x range, y range) of the quarter of the SMT-GPS rectangle around ``peg@k``."""
+        return _quarter(TRAIN_OFFSETS, X_RANGE, Y_RANGE, k)
 
     def quarter_test_conditions(self, k: int, n: int | None = None) -> list[Condition]:
         n = self.config.n_test if n is None else n
@@ -260,6 +288,8 @@ class PegTask(MujocoTask):
 
     def validation_conditions(self) -> list[Condition]:
         ks = range(len(TRAIN_OFFSETS)) if self.condition_index is None else [self.condition_index]
+        # peg@k's draws avoid the rectangle's grid, as they did when the SMT-GPS defaults were
+        # chosen on them (one of peg@2's lies within 5 mm of a point of peg's square grid)
         avoid = [(c.params["x"], c.params["y"]) for c in self.grid_conditions()]
         for k in range(len(TRAIN_OFFSETS)):
             n = max(self.config.n_test, 70)
@@ -267,7 +297,7 @@ class PegTask(MujocoTask):
         avoid_arr = np.array(avoid)
         out = []
         for k in ks:
-            (x0, x1), (y0, y1) = self.quarter(k)
+            (x0, x1), (y0, y1) = self.quarter_of(k)
             rng = np.random.default_rng(_VAL_SEED + k)
             picked = 0
             while picked < 3:
@@ -327,17 +357,15 @@ class PegTask(MujocoTask):
 
     # -- teacher hooks (clbench.control.teacher looks these up) -------------------------------
     def teacher_config(self) -> Any:
-        """MDGPS (the PGPL paper's peg teacher), dataset from each condition's best controller.
+        """MDGPS (the PGPL paper's peg teacher); per condition the dataset comes from the
+        controller with the best measured noisy success over all iterations (the GPS default).
 
-        Measured: the iLQR teacher's data (100 % noisy success at the 4 conditions) gave PGPL
-        clones that succeeded on 0 of 81 grid points; MDGPS data (95 % teacher success, seed 0)
-        gave 23.5 %.  ``gps_dataset_controllers="best"`` picks, per condition, the controller
-        with the lowest training sample cost (never the success test): the last C-step is not
-        tested by the algorithm itself and sometimes blows up through contact.
+        The iLQR teacher's data (100 % noisy success) gave clones that succeeded nowhere on the
+        grid: its deterministic open-loop plans leave no data off the nominal path.
         """
         from clbench.control.teacher import TeacherConfig
 
-        return TeacherConfig(algo="mdgps", gps_dataset_controllers="best")
+        return TeacherConfig(algo="mdgps")
 
     def teacher_noise_scale(self, condition: Condition | None = None) -> np.ndarray:
         """Per-joint noise std for noise_std = 1: the PR2 gains (the wrist roll gets 1/31 of the
@@ -544,7 +572,7 @@ class PegTask(MujocoTask):
 
 
 # -- registration ---------------------------------------------------------------------------
-register_task("peg", PegTask, description="peg insertion, 4 SMT-GPS base offsets, 9x9 test grid")
+register_task("peg", PegTask, description="peg insertion, 4 base offsets on GPS's +-0.08 m square, 9x9 test grid")
 for _k in range(len(TRAIN_OFFSETS)):
     register_task(
         f"peg@{_k}",

@@ -46,6 +46,9 @@ class ScriptedTeacherConfig:
     noise_std: float = field(default=0.1, metadata={"min": 0.0, "max": 2.0, "help": "std of the noise on the applied action (range [-1, 1])"})
     evaluate_test: bool = field(default=True, metadata={"help": "also measure the noise-free teacher on the test set"})
     seed: int = field(default=0, metadata={"min": 0, "help": "noise seed"})
+    min_success: float | None = field(
+        default=None, metadata={"min": 0.0, "max": 1.0, "help": "quality gate: least mean noisy success (None = the task's)"}
+    )
 
 
 class SeededVariationTask(Task):
@@ -54,6 +57,13 @@ class SeededVariationTask(Task):
     provides: ClassVar[frozenset[str]] = frozenset({"env", "teacher_data"})  # a scripted teacher
     teacher_batch: ClassVar[int] = 40  # at most this many envs alive at once while making a dataset
     env_name: str
+    # the noisy scripted expert's least acceptable mean success, per env (default for others):
+    # one rollout per training variation makes a per-condition gate meaningless
+    teacher_floors: ClassVar[dict[str, float]] = {}
+    teacher_floor: ClassVar[float] = 0.8
+
+    def teacher_gate(self) -> tuple[float, str]:
+        return self.teacher_floors.get(self.env_name, self.teacher_floor), "mean"
 
     def __init__(self, name: str, config: TaskConfig | None = None) -> None:
         super().__init__(name, config)
@@ -92,6 +102,12 @@ class SeededVariationTask(Task):
 
     def train_conditions(self) -> list[Condition]:
         return self._variations("train")
+
+    def conditions_fingerprint(self) -> str:
+        """The variation seeds (their placements follow from them and the env's version, which
+        the fingerprint holds too), without building an env."""
+        cfg: Any = self.config
+        return f"train {TRAIN_BASE}+{cfg.n_train} validation {VALIDATION_BASE}+{cfg.n_validation} test {TEST_BASE}+{cfg.n_test}"
 
     def test_conditions(self) -> list[Condition]:
         return self._variations("test")
