@@ -6,7 +6,9 @@ that choose kernels before numpy and torch load them:
 - numpy's OpenBLAS: ``OPENBLAS_CORETYPE`` (e.g. Haswell = AVX2, SandyBridge = AVX, Prescott = SSE3);
 - torch's MKL: ``MKL_CBWR`` (MKL's conditional numerical reproducibility: one code path
   whatever the CPU, e.g. AVX2 or COMPATIBLE);
-- torch's own vectorised kernels: ``ATEN_CPU_CAPABILITY`` (default = no AVX, avx2, avx512).
+- torch's own vectorised kernels: ``ATEN_CPU_CAPABILITY`` (default = no AVX, avx2, avx512);
+- numpy's own SIMD loops (ufuncs such as exp, log, sqrt): ``NPY_DISABLE_CPU_FEATURES``
+  (``X86_V4`` = no AVX-512 dispatch, ``X86_V3 X86_V4`` = none above SSE4.2).
 
 All configurations share one warm teacher cache, so the runs learn from the same bytes (made
 under the first configuration), then ``cmp`` their ``metrics.json``, ``matrix.csv`` and
@@ -40,8 +42,10 @@ CONFIGS: dict[str, dict[str, str]] = {
     "mkl-compatible": {"MKL_CBWR": "COMPATIBLE"},
     "mkl-avx2": {"MKL_CBWR": "AVX2"},
     "aten-default": {"ATEN_CPU_CAPABILITY": "default"},
+    "numpy-x86v2": {"NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4"},
     # one pinning every x86-64 CPU with AVX2 can run, AVX-512 machines included
-    "pinned-avx2": {"OPENBLAS_CORETYPE": "Haswell", "MKL_CBWR": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"},
+    "pinned-avx2": {"OPENBLAS_CORETYPE": "Haswell", "MKL_CBWR": "AVX2", "ATEN_CPU_CAPABILITY": "avx2",
+                    "NPY_DISABLE_CPU_FEATURES": "X86_V4"},
 }
 OUTPUTS = ("metrics.json", "matrix.csv", "grids.csv")
 
@@ -59,9 +63,9 @@ def _run(method: str, seq: str, out: Path, env: dict[str, str], extra: list[str]
 
 
 def _kernel(env: dict[str, str]) -> str:
-    code = ("import json, numpy, torch, threadpoolctl; "
-            "print(json.dumps([[i['internal_api'], i.get('architecture')] for i in threadpoolctl.threadpool_info()] "
-            "+ [['aten', torch.backends.cpu.get_cpu_capability()]]))")
+    code = ("import json; from clbench import blas; c = blas.configuration(); "
+            "print(json.dumps([[i['internal_api'], i.get('architecture')] for i in c['threadpools']] "
+            "+ [['aten', c['torch']['cpu_capability']], ['numpy-simd', c['numpy_simd']]]))")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
     return " ".join(f"{a}={b}" for a, b in json.loads(out) if b)
 

@@ -4,7 +4,8 @@ Per-seed numbers of the GPS runs move between CPU types with identical packages:
 OpenBLAS picks its kernel per CPU (``OPENBLAS_CORETYPE`` forces one), torch's MKL picks its
 code path per CPU (``MKL_CBWR`` pins one: MKL's conditional numerical reproducibility) and
 torch's own vectorised kernels follow the CPU's instruction set (``ATEN_CPU_CAPABILITY``
-caps it).  This module only reports what is in use; it changes nothing.
+caps it), and numpy's own SIMD loops dispatch on the CPU too (``NPY_DISABLE_CPU_FEATURES``
+disables a level).  This module only reports what is in use; it changes nothing.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from typing import Any
 # environment variables that choose kernels or threads, recorded when set
 KERNEL_VARIABLES = (
     "OPENBLAS_CORETYPE", "OPENBLAS_NUM_THREADS", "OPENBLAS_L2_SIZE", "MKL_CBWR", "MKL_ENABLE_INSTRUCTIONS",
-    "MKL_NUM_THREADS", "ATEN_CPU_CAPABILITY", "OMP_NUM_THREADS",
+    "MKL_NUM_THREADS", "ATEN_CPU_CAPABILITY", "NPY_DISABLE_CPU_FEATURES", "OMP_NUM_THREADS",
 )
 
 
@@ -30,6 +31,16 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+def numpy_simd() -> str:
+    """The highest SIMD level numpy dispatches to here (e.g. X86_V3 = AVX2), or "unknown"."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+    except ImportError:
+        return "unknown"
+    enabled = [name for name in __cpu_dispatch__ if __cpu_features__.get(name)]
+    return enabled[-1] if enabled else "baseline"
 
 
 def configuration() -> dict[str, Any]:
@@ -47,6 +58,7 @@ def configuration() -> dict[str, Any]:
         "cpu": cpu_model(),
         "machine": platform.machine(),
         "threadpools": libraries,
+        "numpy_simd": numpy_simd(),
         "torch": {
             "blas": "mkl" if torch.backends.mkl.is_available() else "other",
             "cpu_capability": torch.backends.cpu.get_cpu_capability(),

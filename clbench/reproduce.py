@@ -107,7 +107,7 @@ def _pgpl_table1(target: Target, runs: dict[str, list[Path]], info: dict[str, An
         with torch.no_grad():
             for j, task in enumerate(resolved.tasks):
                 p = probe(task, resolved.protocol.probe_rollouts, resolved.protocol.probe_steps, resolved.spec.state_dim)
-                loss = method.probe_loss(p)
+                loss = method.probe_loss(p, j)  # under the evaluated task's own input statistics
                 rows.append({"seed": config["seed"], "task": task.name, "probe_loss": loss,
                              **{f"stored_{t.name}": method.rec_losses[i] for i, t in enumerate(resolved.tasks)},
                              "inferred": resolved.task_names[method.infer_task(p, list(range(len(resolved.tasks))))]})

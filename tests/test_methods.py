@@ -72,9 +72,12 @@ def test_pgpl_freezes_the_vae_and_keeps_earlier_heads(tmp_path: Path):
     assert len(second.heads) == 2 and len(second.rec_losses) == 2
     # the paper's equation 9: the candidate whose stored loss is closest to the probe's
     second.rec_losses = [1.0, 5.0]
-    second.probe_loss = lambda probe: 4.0  # type: ignore[method-assign]
+    second.probe_loss = lambda probe, candidate: 4.0  # type: ignore[method-assign]
     assert second.infer_task(np.zeros((5, 11, 3)), [0, 1]) == 1
     assert second.infer_task(np.zeros((5, 11, 3)), [0]) == 0
+    # each candidate is scored under its own input statistics
+    second.probe_loss = lambda probe, candidate: [1.2, 9.0][candidate]  # type: ignore[method-assign]
+    assert second.infer_task(np.zeros((5, 11, 3)), [0, 1]) == 0
     tid = json.loads((res.path / "metrics.json").read_text())["task_id_accuracy"]
     assert tid is not None and 0.0 <= tid <= 1.0
 
@@ -192,3 +195,45 @@ def test_pgpl_figure7_series_changes_no_result(tmp_path: Path):
     assert a["R"] == b["R"] and a["task_id_accuracy"] == b["task_id_accuracy"]
     assert (plain.path / "grids.csv").read_bytes() == (curves.path / "grids.csv").read_bytes()
     assert "eval/success/" in (curves.path / "curves.csv").read_text()
+
+
+def _pgpl_after(tmp_path: Path, name: str, overrides: list[str]):
+    from clbench.protocol import load_checkpoint
+
+    res = run("pgpl", SEQ, seed=0, out=tmp_path / name, overrides=[*TINY, *overrides])
+    resolved = resolve(RunRequest(method="pgpl", seq=SEQ, out=tmp_path / name, overrides=[*TINY, *overrides], resume=True))
+    method = resolved.method_cls(resolved.method_config, resolved.spec, run_streams(0))
+    method.load_state_dict(load_checkpoint(res.path / "checkpoints" / "after-task-1.pt")["method"])
+    return method
+
+
+def test_pgpl_decoder_only_reconstruction_leaves_the_encoder_to_the_policy(tmp_path: Path):
+    """rec_gradient=decoder: the encoder follows the policy and KL terms alone, so its weights do
+    not depend on the reconstruction weight; with the paper's VAE gradient they do."""
+    def encoder(m):
+        return {k: v for k, v in m.vae.state_dict().items() if not k.startswith("decoder")}
+
+    a = _pgpl_after(tmp_path, "a", ["rec_gradient=decoder", "rec_weight=0.7"])
+    b = _pgpl_after(tmp_path, "b", ["rec_gradient=decoder", "rec_weight=5"])
+    c = _pgpl_after(tmp_path, "c", ["rec_gradient=vae", "rec_weight=5"])
+    assert all(torch.equal(v, encoder(b)[k]) for k, v in encoder(a).items())
+    assert not torch.equal(a.vae.decoder[0].weight, b.vae.decoder[0].weight)
+    assert not all(torch.equal(v, encoder(c)[k]) for k, v in encoder(b).items())
+
+
+def test_pgpl_per_task_input_statistics_and_raw_units(tmp_path: Path):
+    first = _pgpl_after(tmp_path, "first", [])
+    per_task = _pgpl_after(tmp_path, "per", ["input_stats=per_task"])
+    m0, s0 = first.x_stats[0].mean_std()
+    assert all(torch.equal(t, u) for t, u in zip(first.x_stats[1].mean_std(), (m0, s0)))  # the first task's, frozen
+    assert not torch.equal(per_task.x_stats[1].mean_std()[0], per_task.x_stats[0].mean_std()[0])  # each task's own
+    raw = _pgpl_after(tmp_path, "raw", ["loss_units=raw"])
+    assert not torch.equal(raw.heads[0][0].weight, first.heads[0][0].weight)  # another loss, another fit
+    import pandas as pd
+
+    def first_loss(name: str) -> float:
+        curves = pd.read_csv(next((tmp_path / name).rglob("curves.csv")))
+        return float(curves[curves["name"] == "train/policy_loss"]["value"].iloc[0])
+
+    # raw units weight each torque dim's error by its variance: the pendulum's torques have std > 1
+    assert first_loss("raw") > first_loss("first")

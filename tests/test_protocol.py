@@ -20,7 +20,8 @@ from clbench.protocol import RunRequest, execute, load_checkpoint, resolve, run
 
 from .conftest import SEQ, SMALL
 
-RUN_FILES = ["config.json", "versions.json", "metrics.json", "matrix.csv", "grids.csv", "taskid.csv", "log.txt", "curves.csv", "timing.json"]
+RUN_FILES = ["config.json", "versions.json", "teachers.json", "metrics.json", "matrix.csv", "grids.csv", "taskid.csv", "log.txt",
+             "curves.csv", "timing.json"]
 
 
 def test_run_dir_is_complete(finished_run):

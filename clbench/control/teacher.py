@@ -52,7 +52,8 @@ once with its own configuration (``MDGPSConfig`` / ``PILQRConfig``); the ``gps_*
 ``TeacherConfig`` override its defaults where they are not None.  After the last iteration the
 dataset is ``trajectories_per_condition`` rollouts per condition of the *final* local
 controllers p(u|x) = N(K_t x + k_t, S_t), sampled as the algorithm samples (unit noise smoothed
-by the algorithm's ``noise_smoothing``, times chol(S_t), times ``gps_sample_noise``), through
+by the algorithm's ``noise_smoothing`` or ``gps_dataset_noise_smoothing``, times chol(S_t), times
+``gps_sample_noise``), through
 ``task.batch``.  The label of each visited observation is the noise-free feedback action
 clip(K_t x_t + k_t); failed trajectories are kept and flagged.  ``noise_std``,
 ``noise_smoothing`` and the ``ilqr_*`` fields are not used.  Which controller makes the data
@@ -125,6 +126,9 @@ class TeacherConfig:
     gps_sstep_iterations: int | None = field(default=None, metadata={"min": 1, "help": "MDGPS Adam steps per S-step"})
     gps_sample_noise: float = field(
         default=1.0, metadata={"min": 0.0, "help": "dataset rollouts: multiplier of the controllers' noise std"}
+    )
+    gps_dataset_noise_smoothing: float | None = field(
+        default=None, metadata={"min": 0.0, "help": "dataset rollouts: noise filter sigma in steps (None = the algorithm's)"}
     )
     gps_dataset_controllers: str = field(
         default="success",
@@ -459,7 +463,8 @@ def generate_gps(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherD
                 best = int(np.argmin([c for c, _ in cands]))
                 chosen_age[ci] = best
                 trajs[ci] = cands[best][1]
-        eps = unit_noise(np.random.default_rng(data_ss), n * M, T, nu, alg_config.noise_smoothing)
+        smoothing = alg_config.noise_smoothing if config.gps_dataset_noise_smoothing is None else config.gps_dataset_noise_smoothing
+        eps = unit_noise(np.random.default_rng(data_ss), n * M, T, nu, smoothing)
         eps = eps * config.gps_sample_noise
         rows = [c for c in conditions for _ in range(n)]
         pols = [tr for tr in trajs for _ in range(n)]

@@ -57,7 +57,26 @@ class PGPLConfig(MethodConfig):
         metadata={"help": "what the heads are trained on: sampled primitives mu + std * eps (the paper's eq. 2) or their mean", "choices": ("sample", "mean")},
     )
     freeze_vae: bool = field(default=True, metadata={"help": "freeze the VAE after the first task (the method's point)"})
-    normalize: bool = field(default=True, metadata={"help": "standardise inputs (first task's stats) and each head's targets"})
+    normalize: bool = field(default=True, metadata={"help": "standardise inputs and each head's targets (the network's units)"})
+    # the readings the paper leaves open (docs/methods.md); each is measured in docs/results
+    loss_units: str = field(
+        default="standardised",
+        metadata={"choices": ("standardised", "raw"),
+                  "help": "units of the reconstruction and policy losses: the standardised ones the network computes in, "
+                          "or raw state / torque units (each dim's error weighted by its variance)"},
+    )
+    rec_gradient: str = field(
+        default="vae",
+        metadata={"choices": ("vae", "decoder"),
+                  "help": "where the reconstruction gradient flows: encoder and decoder (a VAE), or the decoder only "
+                          "(the primitives are shaped by the policy and KL terms; reconstruction kept for task identity)"},
+    )
+    input_stats: str = field(
+        default="first",
+        metadata={"choices": ("first", "per_task"),
+                  "help": "input statistics of the frozen encoder: the first task's for every task, or each task's own "
+                          "(task inference scores each candidate under its own statistics)"},
+    )
     curve_every: int = field(default=0, metadata={"min": 0, "help": "every N epochs, evaluate the current and earlier tasks (the paper's Figure 7; 0 = off)"})
 
 
@@ -92,29 +111,44 @@ class PGPL(Method):
         super().__init__(config, spec, streams)
         self.vae = VAE(spec.state_dim, config.encoder, config.latent, streams.torch)
         self.heads = nn.ModuleList()
-        self.x_stats = RunningMoments(spec.state_dim)
+        self.x_stats = nn.ModuleList()  # per learned task: the input statistics its head acts under
         self.y_stats = nn.ModuleList()
         self.rec_losses: list[float] = []  # mean training reconstruction loss per learned task
         self.primitive_means: list[list[float]] = []  # mean primitive per task (Figures 5-6)
 
-    def _x(self, states: np.ndarray) -> torch.Tensor:
-        return self.x_stats.standardise(states)
+    def _x(self, states: np.ndarray, task: int) -> torch.Tensor:
+        return self.x_stats[task].standardise(states)
+
+    def _input_stats(self, cfg: PGPLConfig, states: np.ndarray) -> RunningMoments:
+        """The new task's input statistics: its own (first task, or ``input_stats=per_task``),
+        else a copy of the first task's."""
+        stats = RunningMoments(self.spec.state_dim)
+        if not self.x_stats or cfg.input_stats == "per_task":
+            if cfg.normalize:
+                stats.update(states)
+        else:
+            stats.load_state_dict(self.x_stats[0].state_dict())
+        return stats
 
     def learn(self, ctx: LearnContext) -> None:
         cfg: PGPLConfig = ctx.config
         states, actions = ctx.teacher_data().pairs()
         first = len(self.heads) == 0
-        if first and cfg.normalize:
-            self.x_stats.update(ctx.pad_states(states))
+        self.x_stats.append(self._input_stats(cfg, ctx.pad_states(states)))
         y_stats = RunningMoments(self.spec.action_dim)
         if cfg.normalize:
             y_stats.update(ctx.pad_actions(actions))
         self.y_stats.append(y_stats)
-        x = self._x(ctx.pad_states(states))
+        k = len(self.heads)
+        x = self._x(ctx.pad_states(states), k)
         y = y_stats.standardise(ctx.pad_actions(actions))
         mask = torch.zeros(self.spec.action_dim)
         mask[: actions.shape[-1]] = 1.0
         n_actions = mask.sum()  # the task's real action dims, once (not per minibatch)
+        # loss_units=raw: each dim's squared error in its physical units, (std * error)^2
+        raw = cfg.loss_units == "raw"
+        policy_w = mask * (y_stats.mean_std()[1] ** 2 if raw else 1.0)
+        rec_w = self.x_stats[k].mean_std()[1] ** 2 if raw else None
 
         head = mlp([cfg.latent, *cfg.head, self.spec.action_dim], ctx.torch_rng)
         self.heads.append(head)
@@ -145,9 +179,11 @@ class PGPL(Method):
                     mu, log_std = shuffled_mu[batch], shuffled_log_std[batch]
                 z = mu + torch.exp(log_std) * torch.randn(mu.shape, generator=gen)
                 head_in = z if cfg.head_input == "sample" else mu
-                policy = (((head(head_in) - shuffled_y[batch]) ** 2) * mask).sum(-1).mean() / n_actions
+                policy = (((head(head_in) - shuffled_y[batch]) ** 2) * policy_w).sum(-1).mean() / n_actions
                 if train_vae:
-                    rec = ((self.vae.decoder(z) - xb) ** 2).sum(-1).mean()
+                    # rec_gradient=decoder: the reconstruction trains the decoder alone
+                    err = (self.vae.decoder(z.detach() if cfg.rec_gradient == "decoder" else z) - xb) ** 2
+                    rec = (err * rec_w if raw else err).sum(-1).mean()
                     if cfg.rec_reduction == "mean":
                         rec = rec / xb.shape[-1]
                     kl = 0.5 * (mu**2 + torch.exp(2 * log_std) - 1 - 2 * log_std).sum(-1).mean()
@@ -161,8 +197,8 @@ class PGPL(Method):
                 opt.step()
             if train_vae:  # the paper's Figures 5-6: each state primitive's mean over training
                 with torch.no_grad():
-                    for k, value in enumerate(self.vae.encode(x)[0].mean(0).tolist()):
-                        ctx.log(f"primitives/mean_{k}", value, epoch)
+                    for j, value in enumerate(self.vae.encode(x)[0].mean(0).tolist()):
+                        ctx.log(f"primitives/mean_{j}", value, epoch)
             names = ("policy_loss", "reconstruction_loss", "kl") if train_vae else ("policy_loss",)
             for name, value in zip(names, (sums / steps).tolist()):
                 ctx.log(f"train/{name}", float(value), epoch)
@@ -181,18 +217,20 @@ class PGPL(Method):
         if not self.heads:  # before any task: the untrained first head's architecture, zero output
             return np.zeros((obs.shape[0], self.spec.action_dim))
         k = min(max(task_id, 0), len(self.heads) - 1)
-        mu, _ = self.vae.encode(self._x(obs))
+        mu, _ = self.vae.encode(self._x(obs, k))
         return self.y_stats[k].unstandardise(self.heads[k](mu))
 
     @torch.no_grad()
-    def probe_loss(self, probe: np.ndarray) -> float:
-        return float(self.vae.reconstruction_loss(self._x(probe.reshape(-1, probe.shape[-1]))).mean())
+    def probe_loss(self, probe: np.ndarray, candidate: int) -> float:
+        """Mean reconstruction loss of a probe's states under candidate task's input statistics."""
+        return float(self.vae.reconstruction_loss(self._x(probe.reshape(-1, probe.shape[-1]), candidate)).mean())
 
     def infer_task(self, probe: np.ndarray, candidates: list[int]) -> int | None:
+        """Equation 9: the candidate whose stored training reconstruction loss is closest to the
+        probe's (each candidate's probe loss under its own input statistics)."""
         if not self.rec_losses:
             return None
-        loss = self.probe_loss(probe)
-        return min(candidates, key=lambda i: (loss - self.rec_losses[i]) ** 2)
+        return min(candidates, key=lambda i: (self.probe_loss(probe, i) - self.rec_losses[i]) ** 2)
 
     def recording_extras(self) -> list[tuple[str, Any]]:
         return [("pgpl/primitive_means", np.asarray(self.primitive_means)), ("pgpl/reconstruction_losses", np.asarray(self.rec_losses))]
@@ -201,7 +239,7 @@ class PGPL(Method):
         return {
             "vae": self.vae.state_dict(),
             "heads": [h.state_dict() for h in self.heads],
-            "x_stats": self.x_stats.state_dict(),
+            "x_stats": [st.state_dict() for st in self.x_stats],
             "y_stats": [s.state_dict() for s in self.y_stats],
             "rec_losses": list(self.rec_losses),
             "primitive_means": [list(m) for m in self.primitive_means],
@@ -219,6 +257,10 @@ class PGPL(Method):
             stats = RunningMoments(self.spec.action_dim)
             stats.load_state_dict(s)
             self.y_stats.append(stats)
-        self.x_stats.load_state_dict(state["x_stats"])
+        self.x_stats = nn.ModuleList()
+        for st in state["x_stats"]:
+            stats = RunningMoments(self.spec.state_dim)
+            stats.load_state_dict(st)
+            self.x_stats.append(stats)
         self.rec_losses = [float(v) for v in state["rec_losses"]]
         self.primitive_means = [list(map(float, m)) for m in state["primitive_means"]]

@@ -372,7 +372,11 @@ class DoorTask(MujocoTask):
         return self.model_for(condition, contacts=False)
 
     def teacher_config(self) -> Any:
-        """PILQR (the PGPL paper's door teacher), 30 iterations.
+        """PILQR (the PGPL paper's door teacher), 30 iterations; the dataset rollouts sample the
+        controllers at 3 x their noise std (chosen on the validation offsets with finetune over 5
+        seeds among 0.5 / 1 / 2 / 3 and smoothed noise, ``docs/results/2026-12-17-teacher-data.md``:
+        validation success 0.35 / 0.75 / 0.95 / 1.00; the teacher still succeeds at every
+        condition).
 
         Measured at teacher seed 0: 100 % noisy success at the 4 conditions (final angles
         -0.87 to -0.92); at the paper's 20 iterations one condition stopped at -0.78 with its
@@ -382,7 +386,7 @@ class DoorTask(MujocoTask):
         """
         from clbench.control.teacher import TeacherConfig
 
-        return TeacherConfig(algo="pilqr", gps_iterations=30)
+        return TeacherConfig(algo="pilqr", gps_iterations=30, gps_sample_noise=3.0)
 
     def teacher_noise_scale(self, condition: Condition | None = None) -> np.ndarray:
         """Noise std per motor (N m) at noise level 1: 5 x the PR2 gains, shoulder pan first."""

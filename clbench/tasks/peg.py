@@ -360,12 +360,17 @@ class PegTask(MujocoTask):
         """MDGPS (the PGPL paper's peg teacher); per condition the dataset comes from the
         controller with the best measured noisy success over all iterations (the GPS default).
 
-        The iLQR teacher's data (100 % noisy success) gave clones that succeeded nowhere on the
-        grid: its deterministic open-loop plans leave no data off the nominal path.
+        ``peg``'s dataset rollouts sample the controllers at half their noise std: chosen on the
+        validation offsets with finetune over 5 seeds among noise 0.25 / 0.5 / 0.75 / 1.0,
+        smoother noise and longer teachers (``docs/results/2026-12-17-teacher-data.md``); the
+        contact-rich insertion (5 mm clearance) turns more noise into failed, off-path
+        demonstrations.  ``peg@k`` keep the algorithm's own noise.  The iLQR teacher's data
+        (100 % noisy success) gave clones that succeeded nowhere: its deterministic plans leave
+        no data off the nominal path.
         """
         from clbench.control.teacher import TeacherConfig
 
-        return TeacherConfig(algo="mdgps")
+        return TeacherConfig(algo="mdgps", gps_sample_noise=0.5 if self.condition_index is None else 1.0)
 
     def teacher_noise_scale(self, condition: Condition | None = None) -> np.ndarray:
         """Per-joint noise std for noise_std = 1: the PR2 gains (the wrist roll gets 1/31 of the
