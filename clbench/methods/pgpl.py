@@ -16,9 +16,16 @@ reduction).  Measured (seed 0): on ``peg`` alone the mean gives the better peg c
 later task can use, which is the method's premise.  The stored per-task losses for task
 identity are sums, like the probe's, whatever the training reduction.
 
-Inputs are standardised with the first task's statistics, frozen with the VAE; each head has
-its own target scale.  Primitives are sampled (mu + std * eps) in training and taken at the
-mean for acting and for the reconstruction losses.
+Readings the paper leaves open, chosen on the validation offsets of ``peg,door`` (5 seeds,
+``docs/results/2026-12-17-pgpl-readings.md``): the reconstruction trains the decoder only
+(``rec_gradient=decoder``), so the primitives are shaped by the policy (and KL) terms and the
+decoder still learns the reconstruction that task identity needs; the heads take the mean
+primitives (``head_input=mean``); each task's inputs are standardised with its own statistics
+(``input_stats=per_task``), and task inference scores each candidate's reconstruction loss
+under that candidate's statistics.  ``rec_gradient=vae head_input=sample input_stats=first``
+is the literal VAE reading.  Losses are in the standardised units the network computes in
+(``loss_units=raw`` weights each dim's error by its variance).  Each head has its own target
+scale.
 """
 
 from __future__ import annotations
@@ -53,7 +60,7 @@ class PGPLConfig(MethodConfig):
     batch_size: int = field(default=25, metadata={"min": 1})
     epochs: int = field(default=100, metadata={"min": 1, "help": "epochs (paper: 100 peg, 150 door)"})
     head_input: str = field(
-        default="sample",
+        default="mean",
         metadata={"help": "what the heads are trained on: sampled primitives mu + std * eps (the paper's eq. 2) or their mean", "choices": ("sample", "mean")},
     )
     freeze_vae: bool = field(default=True, metadata={"help": "freeze the VAE after the first task (the method's point)"})
@@ -66,13 +73,13 @@ class PGPLConfig(MethodConfig):
                           "or raw state / torque units (each dim's error weighted by its variance)"},
     )
     rec_gradient: str = field(
-        default="vae",
+        default="decoder",
         metadata={"choices": ("vae", "decoder"),
                   "help": "where the reconstruction gradient flows: encoder and decoder (a VAE), or the decoder only "
                           "(the primitives are shaped by the policy and KL terms; reconstruction kept for task identity)"},
     )
     input_stats: str = field(
-        default="first",
+        default="per_task",
         metadata={"choices": ("first", "per_task"),
                   "help": "input statistics of the frozen encoder: the first task's for every task, or each task's own "
                           "(task inference scores each candidate under its own statistics)"},
