@@ -175,7 +175,10 @@ def test_running_moments_floor_keeps_near_constant_dims_sane():
 def test_pgpl_reconstruction_reduction_scales_only_the_training_term(tmp_path: Path):
     from clbench.methods.pgpl import PGPLConfig
 
-    assert PGPLConfig().rec_reduction == "sum" and PGPLConfig().head_input == "sample"  # eq. 4, eq. 2
+    defaults = PGPLConfig()
+    assert defaults.rec_reduction == "sum"  # eq. 4's Gaussian negative log-likelihood
+    # the readings chosen on validation offsets (docs/results/2026-12-17-pgpl-readings.md)
+    assert (defaults.rec_gradient, defaults.head_input, defaults.input_stats, defaults.loss_units) == ("decoder", "mean", "per_task", "standardised")
     import pandas as pd
 
     losses = {}
@@ -222,12 +225,12 @@ def test_pgpl_decoder_only_reconstruction_leaves_the_encoder_to_the_policy(tmp_p
 
 
 def test_pgpl_per_task_input_statistics_and_raw_units(tmp_path: Path):
-    first = _pgpl_after(tmp_path, "first", [])
+    first = _pgpl_after(tmp_path, "first", ["input_stats=first"])
     per_task = _pgpl_after(tmp_path, "per", ["input_stats=per_task"])
     m0, s0 = first.x_stats[0].mean_std()
     assert all(torch.equal(t, u) for t, u in zip(first.x_stats[1].mean_std(), (m0, s0)))  # the first task's, frozen
     assert not torch.equal(per_task.x_stats[1].mean_std()[0], per_task.x_stats[0].mean_std()[0])  # each task's own
-    raw = _pgpl_after(tmp_path, "raw", ["loss_units=raw"])
+    raw = _pgpl_after(tmp_path, "raw", ["input_stats=first", "loss_units=raw"])
     assert not torch.equal(raw.heads[0][0].weight, first.heads[0][0].weight)  # another loss, another fit
     import pandas as pd
 
