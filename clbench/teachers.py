@@ -152,10 +152,9 @@ def generate_gated(task: Task, teacher_config: Any, message: Callable[[str], Non
 def resolve(task: Task, teacher_config: Any, message: Callable[[str], None] = print, source: str = "shipped") -> Resolved:
     """The dataset a run of ``task`` learns from (see the module docstring)."""
     key = key_for(task, teacher_config)
-    if source == "shipped":
-        manifest = shipped_manifest(task.name)
-        if manifest is not None and manifest["key"] == key:
-            return Resolved(load_shipped(task, manifest), "shipped", key)
+    manifest = shipped_manifest(task.name)
+    if source == "shipped" and manifest is not None and manifest["key"] == key:
+        return Resolved(load_shipped(task, manifest), "shipped", key)
     dataset, hit = datamod.get_or_create(key, task.name, lambda: generate_gated(task, teacher_config, message))
     if hit:
         try:
@@ -165,7 +164,7 @@ def resolve(task: Task, teacher_config: Any, message: Callable[[str], None] = pr
             dataset = generate_gated(task, teacher_config, message)
             datamod.store(key, task.name, dataset)
             hit = False
-    if shipped_manifest(task.name) is not None:
+    if manifest is not None:
         why = "protocol.teachers=regenerated" if source != "shipped" else "its teacher or task config differs from the shipped dataset's"
         message(f"{task.name}: teacher data from this machine ({'cache' if hit else 'generated'}), not the shipped dataset: {why}")
     return Resolved(dataset, "cache" if hit else "generated", key)
