@@ -15,9 +15,18 @@ import torch
 from torch import nn
 
 
+class _Linear(nn.Linear):
+    """An ``nn.Linear`` whose constructor draws nothing: ``linear`` initialises it.  (torch's
+    ``skip_init`` would do the same through the meta device, which imports torch's symbolic
+    shape machinery: 1.2 s of start-up, measured.)"""
+
+    def reset_parameters(self) -> None:
+        pass
+
+
 def linear(n_in: int, n_out: int, generator: torch.Generator) -> nn.Linear:
     """``nn.Linear(n_in, n_out)`` initialised from ``generator`` (no global random state read)."""
-    layer = nn.utils.skip_init(nn.Linear, n_in, n_out)
+    layer = _Linear(n_in, n_out)
     with torch.no_grad():
         nn.init.kaiming_uniform_(layer.weight, a=math.sqrt(5), generator=generator)
         bound = 1.0 / math.sqrt(n_in) if n_in > 0 else 0.0
