@@ -73,7 +73,7 @@ def row_from_run(path: Path) -> dict[str, Any]:
         raise ClbenchError(f"{path} is not finished (no metrics.json); resume it first")
     m = json.loads((path / runs.METRICS).read_text())
     v = json.loads((path / "versions.json").read_text())
-    teachers_path = path / "teachers.json"
+    teachers_path = path / runs.TEACHERS
     teachers = json.loads(teachers_path.read_text()) if teachers_path.exists() else {}
     timing_path = path / "timing.json"
     wall = 0.0

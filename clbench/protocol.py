@@ -35,7 +35,6 @@ from clbench.registry import METHODS, expand_sequence, make_task
 from clbench.tasks.base import Task
 
 CHECKPOINT_FORMAT = 1
-TEACHERS = "teachers.json"  # each task's dataset: SHA-256, source, quality (outside the hashed config)
 
 
 @dataclass
@@ -303,7 +302,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
         run.path.mkdir(parents=True, exist_ok=True)
         runs.write_json(run.path / runs.CONFIG, run.config)
         runs.write_json(run.path / "versions.json", runs.versions())
-        runs.write_json(run.path / TEACHERS, {t.name: (d.record() if d is not None else None) for t, d in zip(run.tasks, datasets)})
+        runs.write_json(run.path / runs.TEACHERS, {t.name: (d.record() if d is not None else None) for t, d in zip(run.tasks, datasets)})
         message(f"run {req.method} on {','.join(run.task_names)} seed {req.seed} -> {run.path}")
         t0 = time.perf_counter()
         _evaluate_all(run, method, -1, results)
@@ -330,7 +329,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
             rng=streams.numpy,
             torch_rng=streams.torch,
             spec=run.spec,
-            teacher_data=lambda _d=datasets[i]: _no_teacher(_d) if _d is None else _d.dataset,
+            teacher_data=lambda _d=datasets[i]: _d.dataset if _d is not None else _no_teacher(),
             log=log,
             progress=reporter.progress,
             evaluate=evaluate_now,
@@ -362,7 +361,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
     return result
 
 
-def _no_teacher(_: None) -> Any:
+def _no_teacher() -> Any:
     raise ClbenchError("this method declared no need of teacher data (add 'teacher_data' to its needs)")
 
 

@@ -21,6 +21,7 @@ from clbench.errors import ClbenchError
 
 CONFIG = "config.json"
 METRICS = "metrics.json"
+TEACHERS = "teachers.json"  # each task's dataset: SHA-256, source, quality (outside the hashed config)
 CHECKPOINTS = "checkpoints"
 
 _VERSIONED = ("clbench", "mujoco", "torch", "numpy", "gymnasium", "pandas", "metaworld", "robosuite", "rerun-sdk", "stable-baselines3")

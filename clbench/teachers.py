@@ -35,7 +35,6 @@ from clbench.tasks.base import Task
 
 SHIPPED = Path(__file__).resolve().parent / "datasets"
 MAX_ATTEMPTS = 3  # teacher seeds tried before the gate gives up
-SOURCES = ("shipped", "regenerated")
 
 
 @dataclass(frozen=True)
