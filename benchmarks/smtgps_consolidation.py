@@ -87,13 +87,14 @@ def main() -> int:
     ap.add_argument("--seeds", default="0:5", help="a:b (half-open) or a comma list")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seq", default="peg4", help="the task sequence (default peg4)")
+    ap.add_argument("--method", default="smt_gps", help="smt_gps (default) or mdgps, the batch bound")
     ap.add_argument("--replay", action="store_true", help="the joint-refit diagnostic (ewc_weight=0)")
     ap.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE")
     ap.add_argument("--out", default=None, help="runs root (default: a fresh temporary dir)")
     args = ap.parse_args()
     a, _, b = args.seeds.partition(":")
     seeds = list(range(int(a), int(b))) if b else [int(s) for s in args.seeds.split(",")]
-    method = "smt_gps_replay" if args.replay else "smt_gps"
+    method = "smt_gps_replay" if args.replay else args.method
     overrides = [*args.overrides, "ewc_weight=0"] if args.replay else list(args.overrides)
     out = args.out or tempfile.mkdtemp(prefix="smt-consolidation-")
     t0 = time.perf_counter()

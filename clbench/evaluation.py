@@ -46,7 +46,7 @@ def rollout(
     if on_step is not None:
         on_step(sim, 0)
     for t in range(task.horizon):
-        action = np.asarray(method.act(pad_to(obs, state_dim), task_id), dtype=np.float64)
+        action = np.asarray(method.act_at(pad_to(obs, state_dim), task_id, t), dtype=np.float64)
         if action.ndim != 2 or action.shape[0] != sim.n or action.shape[1] < task.action_dim:
             raise RuntimeError(
                 f"{type(method).__name__}.act returned shape {action.shape}, expected ({sim.n}, >= {task.action_dim})"

@@ -68,18 +68,24 @@ def _toy_policy(seed: int = 0) -> GlobalPolicy:
     return GlobalPolicy(2, 2, (16,), seed)
 
 
-def test_fisher_is_the_expected_gaussian_fisher():
-    """diag E[J^T P J], checked against torch.func per-sample Jacobians."""
+@pytest.mark.parametrize("output", ["raw", "declared"])
+def test_fisher_is_the_expected_gaussian_fisher(output):
+    """diag E[J^T P J] of the policy's torques, checked against torch.func per-sample Jacobians
+    (with a declared output map the torques are c + s * mlp)."""
     rng = np.random.default_rng(1)
     pol = _toy_policy()
+    scale = np.ones(2) if output == "raw" else np.array([3.0, 0.2])
+    if output == "declared":
+        pol.declare_action_scale(np.array([1.0, -2.0]), scale)
     obs = rng.normal(size=(40, 2))
     A = rng.normal(size=(40, 2, 2))
     prc = A @ np.swapaxes(A, 1, 2) + 0.5 * np.eye(2)
-    pol.fit(obs, rng.normal(size=(40, 2)), prc, MDGPSConfig(sstep_iterations=5), rng)
+    pol.fit(obs, rng.normal(size=(40, 2)), prc, MDGPSConfig(sstep_iterations=5, sstep_output=output), rng)
     got = pol.fisher(obs, prc, chunk=16)
     params = {k: v.detach() for k, v in pol.net.named_parameters()}
     x = torch.from_numpy(pol.normalise(obs))
-    J = vmap(jacrev(lambda p, xi: functional_call(pol.net, p, (xi[None],))[0]), in_dims=(None, 0))(params, x)
+    s = torch.from_numpy(scale)
+    J = vmap(jacrev(lambda p, xi: s * functional_call(pol.net, p, (xi[None],))[0]), in_dims=(None, 0))(params, x)
     P = torch.from_numpy(prc)
     for name, g in zip([f"{i}.weight" for i in (0, 2)] + [f"{i}.bias" for i in (0, 2)], got):
         j = J[name].reshape(40, 2, -1)
@@ -184,3 +190,78 @@ def test_smt_gps_resumed_after_task_0_equals_the_unbroken_run(smt_runs, tmp_path
     assert resumed.resumed_from == 0
     for f in ("metrics.json", "grids.csv"):
         assert (resumed.path / f).read_bytes() == (whole.path / f).read_bytes(), f
+
+
+def test_a_timed_policy_reads_the_step_and_tells_apart_what_the_state_cannot():
+    """policy_time: one observation, two time steps, two targets — only the timed policy fits both."""
+    obs = np.zeros((2, 4, 2))  # two rollouts standing still: the state never changes
+    tgt = np.concatenate([np.zeros((2, 2, 2)), np.ones((2, 2, 2))], axis=1).reshape(-1, 2)  # hold, then push
+    prc = np.broadcast_to(np.eye(2), (8, 2, 2)).copy()
+    errs = {}
+    for horizon in (0, 4):
+        pol = GlobalPolicy(2, 2, (16,), 0, horizon)
+        z = pol.inputs_seq(obs)
+        assert z.shape == (8, 2 + (horizon > 0))
+        pol.fit(z, tgt, prc, MDGPSConfig(sstep_iterations=1500, sstep_batch=8, sstep_lr=3e-3, sstep_weight_decay=0.0), np.random.default_rng(0))
+        errs[horizon] = float(np.abs(pol.mean(z) - tgt).max())
+        if horizon:
+            assert np.array_equal(pol.act(obs[0, :1], 3), pol.mean(z[3:4]))
+            with pytest.raises(ValueError, match="time step"):
+                pol.act(obs[0, :1])
+    assert errs[4] < 0.1 < 0.4 < errs[0]
+
+
+def test_the_output_map_leaves_the_torque_loss_unchanged():
+    """sstep_output: the network fits standardised targets, the loss is still the torques' one."""
+    rng = np.random.default_rng(0)
+    z, mu = rng.normal(size=(50, 2)), rng.normal(size=(50, 2)) * [5.0, 0.1] + [2.0, 0.0]
+    prc = np.broadcast_to(np.diag([0.04, 100.0]), (50, 2, 2)).copy()
+    cfg = MDGPSConfig(sstep_iterations=400, sstep_weight_decay=0.0, sstep_output="first")
+    pol = GlobalPolicy(2, 2, (16,), 0)
+    info = pol.fit(z, mu, prc, cfg, np.random.default_rng(1))
+    assert np.allclose(pol.out_centre, mu.mean(axis=0)) and np.allclose(pol.out_scale, mu.std(axis=0))
+    d = pol.mean(z) - mu
+    loss = 0.5 * np.mean(np.einsum("ni,nij,nj->n", d, prc, d))
+    assert abs(loss - info["final_loss"]) < 0.5 * loss  # the fit reports the torque loss (minibatch means)
+    assert np.allclose(pol.copy().mean(z), pol.mean(z)) and np.allclose(pol.var, [25.0, 0.01])
+
+
+def test_a_declared_input_scale_is_fixed_before_any_data_and_kept():
+    pol = GlobalPolicy(2, 1, (8,), 0, horizon=10)
+    pol.declare_scale(np.array([1.0, -1.0]), np.array([0.5, 2.0]))
+    before = pol.scale.copy(), pol.bias.copy()
+    assert np.allclose(pol.normalise(np.array([[1.0, -1.0, 0.5]])), 0.0)
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(30, 3)) * 7.0
+    pol.fit(z, rng.normal(size=(30, 1)), np.ones((30, 1, 1)), MDGPSConfig(sstep_iterations=20, sstep_normalise="declared"), rng)
+    assert np.array_equal(pol.scale, before[0]) and np.array_equal(pol.bias, before[1])
+    with pytest.raises(ValueError, match="declared"):
+        GlobalPolicy(2, 1, (8,), 0).fit(z[:, :2], z[:, :1], np.ones((30, 1, 1)), MDGPSConfig(sstep_normalise="declared"), rng)
+
+
+def test_a_timed_policy_survives_the_checkpoint_and_the_evaluation_passes_the_step(tmp_path: Path):
+    from clbench.methods.smt_gps import load_policy, policy_state
+
+    pol = GlobalPolicy(3, 1, (8,), 0, horizon=50)
+    pol.declare_scale(np.zeros(3), np.ones(3))
+    pol.declare_action_scale(np.array([0.5]), np.array([4.0]))
+    back = load_policy(policy_state(pol), (8,))
+    obs = np.random.default_rng(0).normal(size=(4, 3))
+    assert back is not None and back.horizon == 50
+    assert np.array_equal(back.act(obs, 7), pol.act(obs, 7)) and not np.array_equal(pol.act(obs, 7), pol.act(obs, 40))
+    res = run("smt_gps", "pendulum@0", seed=0, out=tmp_path, overrides=[*TINY, "policy_time=true", "max_iterations=1"])
+    method = _restore_one(res, [*TINY, "policy_time=true", "max_iterations=1"])
+    assert method.policy.horizon > 0
+    from clbench.evaluation import rollout
+    from clbench.registry import make_task
+
+    task = make_task("pendulum@0")
+    ev = rollout(method, task, 0, task.test_conditions()[:2], method.spec.state_dim)
+    assert len(ev.outcome.success) == 2
+
+
+def _restore_one(res, overrides: list[str]):
+    resolved = resolve(RunRequest(method="smt_gps", seq="pendulum@0", out=res.path.parents[2], overrides=overrides, resume=True))
+    method = resolved.method_cls(resolved.method_config, resolved.spec, run_streams(0))
+    method.load_state_dict(load_checkpoint(res.path / "checkpoints" / "after-task-0.pt")["method"])
+    return method

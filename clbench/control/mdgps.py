@@ -92,6 +92,10 @@ class MDGPSConfig:
     # global policy and S-step
     policy_hidden: tuple[int, ...] = (100, 100)
     policy_obs: str = "obs"  # "obs" (the task's observation) or "state" (qpos, qvel)
+    # the global policy also reads its phase t / T: the peg's GPS cost follows a timed path
+    # that holds 0.2 m above the hole until 45 % of the horizon, so at that point the state
+    # alone cannot say whether to hold or to descend (``GlobalPolicy``)
+    policy_time: bool = False
     sstep_iterations: int = 4000
     sstep_batch: int = 25
     sstep_lr: float = 1e-3
@@ -109,8 +113,13 @@ class MDGPSConfig:
     # observation normalisation of the global policy: "first" = computed at the first S-step and
     # frozen (GPS; needed when the policy continues across conditions, as in SMT-GPS), "every" =
     # recomputed from each S-step's data (batch MDGPS: the first S-step sees only the initial
-    # controllers' near-still states, whose tiny joint spreads later blow the inputs up ~10x)
+    # controllers' near-still states, whose tiny joint spreads later blow the inputs up ~10x),
+    # "declared" = the task's ``observation_scale()``, fixed before any data
     sstep_normalise: str = "first"
+    # the network's output: "raw" torques (GPS), or standardised targets mapped back by a fixed
+    # affine map, from the first S-step's targets ("first", then frozen) or the task's
+    # ``action_scale()`` ("declared"); the loss and the Fisher stay those of the raw torques
+    sstep_output: str = "raw"
     # which global policy the run ends with: "last" (GPS: the last S-step's) or "validation":
     # after every iteration the noise-free policy is rolled out on the validation conditions
     # (``MDGPS(validation=...)``, by default the task's, disjoint from every test set) and the
@@ -127,35 +136,98 @@ class MDGPSConfig:
 
 # -- global policy -------------------------------------------------------------------------
 class GlobalPolicy:
-    """pi(u | o) = N(mlp((o - mean) / std), diag(var)); normalisation frozen at the first fit."""
+    """pi(u | o, t) = N(mlp((z - mean) / std), diag(var)), z = o, or (o, t / horizon) when the
+    policy reads its phase (``horizon`` > 0); normalisation frozen at the first fit.
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], seed: int) -> None:
-        self.net = mlp([obs_dim, *hidden, act_dim], torch_generator(seed)).double()
+    ``fit``, the Fishers and ``mean`` take the network's inputs z (``inputs``, ``inputs_seq``);
+    ``act`` takes observations and the time step.  With an output scale (``sstep_output``) the
+    mean is centre + scale * mlp(.), fit as the same precision-weighted loss on the torques."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], seed: int, horizon: int = 0) -> None:
+        self.horizon = int(horizon)
+        self.net = mlp([obs_dim + (1 if self.horizon else 0), *hidden, act_dim], torch_generator(seed)).double()
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.scale: np.ndarray | None = None
         self.bias: np.ndarray | None = None
         self.var = np.ones(act_dim)
+        self.out_centre: np.ndarray | None = None
+        self.out_scale: np.ndarray | None = None
 
     def copy(self) -> GlobalPolicy:
         """An independent copy (same weights, normalisation and variance)."""
         new = GlobalPolicy.__new__(GlobalPolicy)
         new.net = copy.deepcopy(self.net)
-        new.obs_dim, new.act_dim = self.obs_dim, self.act_dim
+        new.obs_dim, new.act_dim, new.horizon = self.obs_dim, self.act_dim, self.horizon
         new.scale = None if self.scale is None else self.scale.copy()
         new.bias = None if self.bias is None else self.bias.copy()
         new.var = self.var.copy()
+        new.out_centre = None if self.out_centre is None else self.out_centre.copy()
+        new.out_scale = None if self.out_scale is None else self.out_scale.copy()
         return new
+
+    def declare_scale(self, centre: np.ndarray, scale: np.ndarray) -> None:
+        """Fix the input normalisation before any data: z -> (z - centre) / scale, with the time
+        input (uniform on [0, 1)) centred on 0.5 in units of its std 0.29."""
+        centre, scale = np.asarray(centre, dtype=np.float64), np.asarray(scale, dtype=np.float64)
+        if self.horizon:
+            centre, scale = np.append(centre, 0.5), np.append(scale, 12 ** -0.5)
+        if centre.shape != (self.in_dim,) or scale.shape != (self.in_dim,) or np.any(scale <= 0):
+            raise ValueError(f"a declared scale needs {self.obs_dim} positive entries, got {scale.shape}")
+        self.scale = 1.0 / scale
+        self.bias = -centre / scale
 
     def normalise(self, obs: np.ndarray) -> np.ndarray:
         assert self.scale is not None and self.bias is not None
         return obs * self.scale + self.bias
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        """Mean actions (n, act_dim) for observations (n, obs_dim)."""
+    @property
+    def in_dim(self) -> int:
+        return self.obs_dim + (1 if self.horizon else 0)
+
+    def inputs(self, obs: np.ndarray, t: int | None) -> np.ndarray:
+        """Network inputs (n, in_dim) for observations (n, obs_dim) at time step t."""
+        obs = np.asarray(obs, dtype=np.float64)
+        if not self.horizon:
+            return obs
+        if t is None:
+            raise ValueError("this global policy reads the time step: act(obs, t)")
+        return np.hstack([obs, np.full((obs.shape[0], 1), t / self.horizon)])
+
+    def inputs_seq(self, obs: np.ndarray) -> np.ndarray:
+        """Network inputs (N * T, in_dim) for whole rollouts' observations (N, T, obs_dim)."""
+        N, T, d = obs.shape
+        flat = np.asarray(obs, dtype=np.float64).reshape(N * T, d)
+        if not self.horizon:
+            return flat
+        return np.hstack([flat, np.tile(np.arange(T) / self.horizon, N)[:, None]])
+
+    def mean(self, z: np.ndarray) -> np.ndarray:
+        """Mean actions (n, act_dim) for network inputs (n, in_dim)."""
         if self.scale is None:
-            return np.zeros((obs.shape[0], self.act_dim))
+            return np.zeros((z.shape[0], self.act_dim))
         with torch.no_grad():
-            return self.net(torch.from_numpy(self.normalise(np.asarray(obs, dtype=np.float64)))).numpy()
+            out = self.net(torch.from_numpy(self.normalise(np.asarray(z, dtype=np.float64)))).numpy()
+        if self.out_scale is None:
+            return out
+        return out * self.out_scale + self.out_centre
+
+    def declare_action_scale(self, centre: np.ndarray, scale: np.ndarray) -> None:
+        """Fix the output map before any data: actions = centre + scale * mlp(.)."""
+        centre, scale = np.asarray(centre, dtype=np.float64), np.asarray(scale, dtype=np.float64)
+        if centre.shape != (self.act_dim,) or scale.shape != (self.act_dim,) or np.any(scale <= 0):
+            raise ValueError(f"a declared action scale needs {self.act_dim} positive entries, got {scale.shape}")
+        self.out_centre, self.out_scale = centre, scale
+
+    def _output_precision(self, prc: np.ndarray) -> np.ndarray:
+        """Precisions of the network's own outputs: S P S for actions = c + S f."""
+        if self.out_scale is None:
+            return prc
+        s = self.out_scale
+        return np.asarray(prc, dtype=np.float64) * s[None, :, None] * s[None, None, :]
+
+    def act(self, obs: np.ndarray, t: int | None = None) -> np.ndarray:
+        """Mean actions (n, act_dim) for observations (n, obs_dim) at time step t."""
+        return self.mean(self.inputs(obs, t))
 
     def params(self) -> list[np.ndarray]:
         """Numpy views of the network's storage: the layers' weights (out, in), then their biases."""
@@ -183,14 +255,26 @@ class GlobalPolicy:
         permutation of the data, redrawn every epoch.
         """
         M = obs.shape[0]
-        if config.sstep_normalise not in ("first", "every"):
-            raise ValueError(f"sstep_normalise must be 'first' or 'every', got {config.sstep_normalise!r}")
+        if config.sstep_normalise not in ("first", "every", "declared"):
+            raise ValueError(f"sstep_normalise must be 'first', 'every' or 'declared', got {config.sstep_normalise!r}")
+        if config.sstep_normalise == "declared" and self.scale is None:
+            raise ValueError("sstep_normalise='declared': set the policy's scale first (GlobalPolicy.declare_scale)")
         if self.scale is None or config.sstep_normalise == "every":  # GPS: once, at the first S-step
             self.scale = 1.0 / np.maximum(np.std(obs, axis=0), 1e-3)
             self.bias = -np.mean(obs, axis=0) * self.scale
+        if config.sstep_output not in ("raw", "first", "declared"):
+            raise ValueError(f"sstep_output must be 'raw', 'first' or 'declared', got {config.sstep_output!r}")
+        if config.sstep_output == "declared" and self.out_scale is None:
+            raise ValueError("sstep_output='declared': set the policy's action scale first (GlobalPolicy.declare_action_scale)")
+        if config.sstep_output == "first" and self.out_scale is None:
+            self.out_centre = np.mean(tgt_mu, axis=0)
+            self.out_scale = np.maximum(np.std(tgt_mu, axis=0), 1e-2)
         o = np.ascontiguousarray(self.normalise(obs))
-        mu = np.ascontiguousarray(tgt_mu, dtype=np.float64)
-        prc = np.ascontiguousarray(tgt_prc, dtype=np.float64)
+        if self.out_scale is None:
+            mu = np.ascontiguousarray(tgt_mu, dtype=np.float64)
+        else:
+            mu = np.ascontiguousarray((np.asarray(tgt_mu, dtype=np.float64) - self.out_centre) / self.out_scale)
+        prc = np.ascontiguousarray(self._output_precision(tgt_prc))
         params = self.params()
         n_layers = len(params) // 2
         Ws, bs_ = params[:n_layers], params[n_layers:]  # views of the storage
@@ -243,7 +327,7 @@ class GlobalPolicy:
                 a2 *= b2
                 a2 += (1.0 - b2) * gr * gr
                 p -= c1 * a1 / (np.sqrt(a2 * c2) + eps)
-        self.var = 1.0 / np.diag(np.mean(prc, axis=0)) if policy_var is None else np.asarray(policy_var, dtype=np.float64)
+        self.var = 1.0 / np.diag(np.mean(tgt_prc, axis=0)) if policy_var is None else np.asarray(policy_var, dtype=np.float64)
         return {"final_loss": float(np.mean(losses)) if losses else float("nan")}
 
     def fisher(self, obs: np.ndarray, prc: np.ndarray, chunk: int = 500) -> list[np.ndarray]:
@@ -252,15 +336,15 @@ class GlobalPolicy:
         precision-weighted S-step loss, so an EWC term 0.5 (theta - theta*)^T F (theta - theta*)
         is that loss's quadratic model on the earlier condition's data.  With P = L L^T,
         J^T P J = sum_c (L_c^T J)^2: one per-sample backward pass per action dimension c."""
-        return diagonal_fisher(*self._layers_and_inputs(obs), prc, chunk)
+        return diagonal_fisher(*self._layers_and_inputs(obs), self._output_precision(prc), chunk)
 
     def kronecker_fisher(self, obs: np.ndarray, prc: np.ndarray, chunk: int = 500) -> list[tuple[np.ndarray, np.ndarray]]:
         """The same Fisher as per-layer Kronecker factors (A, G) (``clbench.control.laplace``)."""
-        return kronecker_factors(*self._layers_and_inputs(obs), prc, chunk)
+        return kronecker_factors(*self._layers_and_inputs(obs), self._output_precision(prc), chunk)
 
     def eigen_kronecker_fisher(self, obs: np.ndarray, prc: np.ndarray, chunk: int = 500) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """The same Fisher in K-FAC's eigenbasis with exact second moments there (EKFAC)."""
-        return eigen_kronecker_bases(*self._layers_and_inputs(obs), prc, chunk)
+        return eigen_kronecker_bases(*self._layers_and_inputs(obs), self._output_precision(prc), chunk)
 
     def _layers_and_inputs(self, obs: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
         params = self.params()
@@ -272,6 +356,10 @@ class GlobalPolicy:
         self.scale = None if state["scale"] is None else np.asarray(state["scale"], dtype=np.float64)
         self.bias = None if state["bias"] is None else np.asarray(state["bias"], dtype=np.float64)
         self.var = np.asarray(state["var"], dtype=np.float64)
+        self.out_centre = None if state.get("out_centre") is None else np.asarray(state["out_centre"], dtype=np.float64)
+        self.out_scale = None if state.get("out_scale") is None else np.asarray(state["out_scale"], dtype=np.float64)
+        if int(state.get("horizon", 0)) != self.horizon:
+            raise ValueError(f"checkpoint policy reads horizon {state.get('horizon', 0)}, this one {self.horizon}")
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -279,6 +367,9 @@ class GlobalPolicy:
             "scale": None if self.scale is None else self.scale.copy(),
             "bias": None if self.bias is None else self.bias.copy(),
             "var": self.var.copy(),
+            "horizon": self.horizon,
+            "out_centre": None if self.out_centre is None else self.out_centre.copy(),
+            "out_scale": None if self.out_scale is None else self.out_scale.copy(),
         }
 
 
@@ -425,8 +516,18 @@ class MDGPS:
         obs_dim = task.state_dim if config.policy_obs == "obs" else self.states[0].traj.nx
         if policy is None:
             policy = GlobalPolicy(obs_dim, self.states[0].traj.nu, tuple(config.policy_hidden),
-                                  int(policy_ss.generate_state(1)[0] % (2**31)))
+                                  int(policy_ss.generate_state(1)[0] % (2**31)), task.horizon if config.policy_time else 0)
         self.initial_sstep = policy is None  # a continued policy is not refit to the initial controllers
+        if policy.scale is None and config.sstep_normalise == "declared":
+            declared = task.observation_scale() if config.policy_obs == "obs" else None
+            if declared is None:
+                raise ValueError(f"sstep_normalise='declared': task {task.name!r} declares no observation_scale()")
+            policy.declare_scale(*declared)
+        if policy.out_scale is None and config.sstep_output == "declared":
+            declared = task.action_scale()
+            if declared is None:
+                raise ValueError(f"sstep_output='declared': task {task.name!r} declares no action_scale()")
+            policy.declare_action_scale(*declared)
         self.policy = policy
         self.penalty = list(penalty or [])
         self.validation: list[Condition] = []
@@ -468,8 +569,8 @@ class MDGPS:
             X = s.X[:, :traj.T]
             mus.append(np.einsum("tux,ntx->ntu", traj.K, X) + traj.k[None])
             prcs.append(np.broadcast_to(traj.precision[None], (s.N, *traj.precision.shape)))
-            obs.append(policy_obs(s, self.config.policy_obs))
-        o = np.concatenate(obs).reshape(-1, obs[0].shape[-1])
+            obs.append(self.policy.inputs_seq(policy_obs(s, self.config.policy_obs)))
+        o = np.concatenate(obs)
         mu = np.concatenate(mus).reshape(-1, mus[0].shape[-1])
         prc = np.concatenate(prcs).reshape(-1, *prcs[0].shape[-2:])
         return o, mu, prc
@@ -561,7 +662,7 @@ class MDGPS:
         assert s is not None
         T = st.traj.T
         o = policy_obs(s, self.config.policy_obs)
-        pol_mu = self.policy.act(o.reshape(-1, o.shape[-1])).reshape(s.N, T, -1)
+        pol_mu = self.policy.mean(self.policy.inputs_seq(o)).reshape(s.N, T, -1)
         return linearize_policy(s.X[:, :T], pol_mu, self.policy.var, st.pol_gmm, self.config)
 
     def _step_adjust(self) -> dict[str, float]:
@@ -691,7 +792,7 @@ class MDGPS:
     # -- evaluation --------------------------------------------------------------------------
     def policy_fn(self) -> Callable[[int, np.ndarray, np.ndarray], np.ndarray]:
         mode = self.config.policy_obs
-        return lambda t, x, o: self.policy.act(o if mode == "obs" else x)
+        return lambda t, x, o: self.policy.act(o if mode == "obs" else x, t)
 
     def evaluate_policy(self, conditions: list[Condition]) -> Samples:
         """The global policy's mean action closed loop (no noise) on these conditions."""

@@ -114,6 +114,11 @@ class Method(ABC):
     def act(self, obs: np.ndarray, task_id: int) -> np.ndarray:
         """Actions (n, spec.action_dim) for padded observations (n, spec.state_dim)."""
 
+    def act_at(self, obs: np.ndarray, task_id: int, t: int) -> np.ndarray:
+        """The evaluation's call at control step t of the episode (0-based); ``act`` unless the
+        method's policy reads the time (the GPS methods' ``policy_time``)."""
+        return self.act(obs, task_id)
+
     def infer_task(self, probe: np.ndarray, candidates: list[int]) -> int | None:
         """Task id from a probe (rollouts, steps, state_dim), or None if the method can't tell."""
         return None

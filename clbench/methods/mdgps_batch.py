@@ -58,7 +58,10 @@ class MDGPSBatch(Method):
     Config = MDGPSMethodConfig
     needs = frozenset({"cost"})
     upper_bound = True
-    task_defaults = {"pendulum": {"samples": 10, "local_init": "ilqr"}}
+    # peg: the fit recipe smt_gps uses there (a timed policy, declared input and torque scales;
+    # validation offsets, 10 seeds: 0.892 -> 1.000; docs/results/2026-12-17-smtgps-fit.md)
+    task_defaults = {"pendulum": {"samples": 10, "local_init": "ilqr"},
+                     "peg": {"policy_time": True, "sstep_inputs": "declared", "sstep_output": "declared"}}
 
     def __init__(self, config: MDGPSMethodConfig, spec: SequenceSpec, streams: Streams) -> None:
         super().__init__(config, spec, streams)
@@ -104,7 +107,10 @@ class MDGPSBatch(Method):
         ctx.progress(cfg.iterations + 1, cfg.iterations + 1)
 
     def act(self, obs: np.ndarray, task_id: int) -> np.ndarray:
-        return policy_act(self.policy, obs, self.spec)
+        return policy_act(self.policy, obs, self.spec, None)
+
+    def act_at(self, obs: np.ndarray, task_id: int, t: int) -> np.ndarray:
+        return policy_act(self.policy, obs, self.spec, t)
 
     def state_dict(self) -> dict[str, Any]:
         return {"policy": policy_state(self.policy)}

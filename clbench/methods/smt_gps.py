@@ -28,16 +28,20 @@ For every training condition of every task, in turn:
    plots are per weight).  Nothing else of the condition is kept: its samples, controllers
    and dynamics are dropped.
 
-The defaults were chosen on the tasks' validation conditions (peg4: 10 seeds, 12 offsets each;
-pendulum: 5 seeds), among local update x Fisher model (``benchmarks/README.md``, session 6):
-on the peg, trajopt with Kronecker terms 0.267 against 0.058 for MDGPS updates with diagonal
-terms (session 5's defaults), and 0.417 with 8000 Adam steps per fit instead of 4000 (a peg
-task default); on the pendulum, MDGPS updates with Kronecker terms 0.605 against 0.450.  A diagonal term is stiff in every parameter and blind to how they move
-together.  On peg4's test positions with trajopt and 4000 steps per fit, Kronecker terms
-reach 0.27 over 10 seeds and a joint refit on every condition's kept samples (a memory SMT-GPS
-may not keep; a reference, not a bound) 0.48; on seeds 0-4, 0.37, 0.68 and the diagonal 0.03.
-With 8000 steps the Kronecker terms reach 0.42 and the joint refit 0.375: what is left is the
-offline fit itself, which batch MDGPS corrects with on-policy iterations.
+The global policy's fit (``GlobalPolicy.fit``, shared with ``mdgps``) has its recipe as keys:
+``policy_time`` (the policy also reads t / T), ``sstep_inputs`` (first S-step's statistics or
+the task's declared observation scale), ``sstep_output`` (raw torques, or standardised by the
+first fit's targets or by the task's declared torque scale), ``sstep_weighting`` and
+``sstep_weight_decay``.  On the peg they default to a timed policy with declared input and
+output scales and no weight decay: the peg's GPS cost holds the peg 0.2 m above the hole
+until 45 % of the horizon, and a policy of the observation alone stalls there (measured: its
+failures end 0.20 m from the target); with the time, the declared scales (which every
+condition shares, so no condition's statistics shape another's inputs) and no decay,
+validation success over 10 seeds went 0.300 -> 0.825 -> 0.967
+(``docs/results/2026-12-17-smtgps-fit.md``).  The other defaults were chosen on validation
+earlier: trajopt with Kronecker terms over MDGPS updates with diagonal ones, 8000 Adam steps per
+fit on the peg; on the pendulum, MDGPS updates with Kronecker terms 0.605 against 0.450.  A
+diagonal term is stiff in every parameter and blind to how they move together.
 
 ``ewc_weight=0`` is the paper's "policy1" ablation: the same, with no penalty.  Default 1:
 with the Fisher equal to the Gauss-Newton Hessian of the precision-weighted loss (both means
@@ -89,8 +93,12 @@ class GPSMethodConfig(MethodConfig):
     kl_step: float = field(default=1.0, metadata={"gt": 0.0, "help": "MDGPS KL step (per time step)"})
     init_var: float = field(default=1.0, metadata={"gt": 0.0, "help": "variance of the initial controllers"})
     policy_hidden: tuple[int, ...] = field(default=(100, 100), metadata={"help": "global policy hidden sizes (paper: 100-100)"})
+    policy_time: bool = field(default=False, metadata={"help": "the global policy also reads t / T (the peg's GPS cost follows a timed path; paper: observation only)"})
     sstep_iterations: int = field(default=4000, metadata={"min": 1, "help": "Adam steps per S-step"})
     sstep_weight_decay: float = field(default=0.005, metadata={"min": 0.0, "help": "S-step L2 weight decay (GPS default)"})
+    sstep_inputs: str = field(default="first", metadata={"choices": ("first", "declared"), "help": "global-policy input scale: the first S-step's data statistics, frozen (GPS), or the task's declared observation scale, fixed before any condition"})
+    sstep_weighting: str = field(default="precision", metadata={"choices": ("precision", "uniform", "standardised"), "help": "S-step loss weights: the controllers' precisions (GPS), their mean, or 1 / the targets' variance (cloning's MSE on standardised targets)"})
+    sstep_output: str = field(default="raw", metadata={"choices": ("raw", "first", "declared"), "help": "global-policy output: raw torques (GPS), or standardised by the first S-step's targets (frozen) or by the task's declared action scale"})
     sstep_history: int = field(default=1, metadata={"min": 1, "help": "S-steps use the samples of the last k iterations"})
     dagger_rounds: int = field(default=0, metadata={"min": 0, "help": "after the successful-sample S-step: rounds of global-policy rollouts labelled by the local controllers (0 = the paper)"})
     sample_on_policy: bool = field(default=False, metadata={"help": "from the second MDGPS iteration on, sample the global policy instead of the local controllers (GPS's on-policy variant)"})
@@ -100,8 +108,9 @@ class GPSMethodConfig(MethodConfig):
     def mdgps_config(self, iterations: int) -> MDGPSConfig:
         return dataclasses.replace(
             MDGPSConfig(), iterations=iterations, samples=self.samples, kl_step=self.kl_step, init_var=self.init_var,
-            policy_hidden=tuple(self.policy_hidden), sstep_iterations=self.sstep_iterations,
+            policy_hidden=tuple(self.policy_hidden), policy_time=self.policy_time, sstep_iterations=self.sstep_iterations,
             sstep_weight_decay=self.sstep_weight_decay, sstep_history=self.sstep_history,
+            sstep_normalise=self.sstep_inputs, sstep_weighting=self.sstep_weighting, sstep_output=self.sstep_output,
             sample_on_policy=self.sample_on_policy, policy_selection=self.policy_selection,
         )
 
@@ -178,23 +187,25 @@ def policy_state(policy: GlobalPolicy | None) -> dict[str, Any] | None:
         "net": st["net"], "obs_dim": policy.obs_dim, "act_dim": policy.act_dim,
         "scale": None if st["scale"] is None else torch.from_numpy(st["scale"]),
         "bias": None if st["bias"] is None else torch.from_numpy(st["bias"]),
-        "var": torch.from_numpy(st["var"]),
+        "var": torch.from_numpy(st["var"]), "horizon": policy.horizon,
+        "out_centre": None if st["out_centre"] is None else torch.from_numpy(st["out_centre"]),
+        "out_scale": None if st["out_scale"] is None else torch.from_numpy(st["out_scale"]),
     }
 
 
 def load_policy(state: dict[str, Any] | None, hidden: tuple[int, ...]) -> GlobalPolicy | None:
     if state is None:
         return None
-    policy = GlobalPolicy(int(state["obs_dim"]), int(state["act_dim"]), tuple(hidden), 0)
+    policy = GlobalPolicy(int(state["obs_dim"]), int(state["act_dim"]), tuple(hidden), 0, int(state.get("horizon", 0)))
     policy.load_state_dict({k: (v.numpy() if isinstance(v, torch.Tensor) and k != "net" else v) for k, v in state.items()})
     return policy
 
 
-def policy_act(policy: GlobalPolicy | None, obs: np.ndarray, spec: SequenceSpec) -> np.ndarray:
-    """The global policy's mean action on padded observations, padded to the sequence's dims."""
+def policy_act(policy: GlobalPolicy | None, obs: np.ndarray, spec: SequenceSpec, t: int | None) -> np.ndarray:
+    """The global policy's mean action at step t on padded observations, padded to the sequence's dims."""
     if policy is None:
         return np.zeros((obs.shape[0], spec.action_dim))
-    return pad_to(policy.act(np.asarray(obs, dtype=np.float64)[:, : policy.obs_dim]), spec.action_dim)
+    return pad_to(policy.act(np.asarray(obs, dtype=np.float64)[:, : policy.obs_dim], t), spec.action_dim)
 
 
 @register_method("smt_gps", description="SMT-GPS: conditions one at a time; local controllers until success, global policy with per-condition EWC penalties")
@@ -209,9 +220,10 @@ class SMTGPS(Method):
     # (validation starts, 5 seeds: MDGPS local updates 0.605 against trajopt's 0.300, with
     # Kronecker terms); peg: 8000 Adam steps per fit (validation offsets, 10 seeds: 0.417,
     # against 0.267 with 4000 and 0.375 with 16000: the penalised fit needs longer); both in
-    # benchmarks/README.md
+    # benchmarks/README.md; the peg's fit recipe: docs/results/2026-12-17-smtgps-fit.md
     task_defaults = {"pendulum": {"samples": 10, "local_init": "ilqr", "min_iterations": 1, "local_update": "mdgps"},
-                     "peg": {"sstep_iterations": 8000}}
+                     "peg": {"sstep_iterations": 8000, "policy_time": True, "sstep_inputs": "declared",
+                             "sstep_output": "declared", "sstep_weight_decay": 0.0}}
 
     def __init__(self, config: SMTGPSConfig, spec: SequenceSpec, streams: Streams) -> None:
         super().__init__(config, spec, streams)
@@ -270,7 +282,10 @@ class SMTGPS(Method):
         return float(sum(a.value(params) for a in self.anchors if a.weight > 0))
 
     def act(self, obs: np.ndarray, task_id: int) -> np.ndarray:
-        return policy_act(self.policy, obs, self.spec)
+        return policy_act(self.policy, obs, self.spec, None)
+
+    def act_at(self, obs: np.ndarray, task_id: int, t: int) -> np.ndarray:
+        return policy_act(self.policy, obs, self.spec, t)
 
     def state_dict(self) -> dict[str, Any]:
         return {

@@ -238,6 +238,17 @@ class MujocoTask(Task):
     def judge(self, condition: Condition, obs: np.ndarray) -> tuple[bool, float, dict[str, float]]:
         """Success, score and extras from one episode's observations, shape (T+1, state_dim)."""
 
+    def observation_scale(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """A (centre, scale) per observation dim declared from the task's geometry and units, so
+        a policy that meets the task's conditions one at a time can fix its input scaling before
+        it sees any of them (``GlobalPolicy``'s ``sstep_inputs="declared"``); None if undeclared."""
+        return None
+
+    def action_scale(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """A (centre, scale) per action dim declared from the actuators, so a policy can fit
+        standardised targets without any condition's statistics; None if undeclared."""
+        return None
+
     def step_cost(self, condition: Condition, obs: np.ndarray, action: np.ndarray) -> float:
         """Running cost of the control step that applied ``action`` and led to ``obs``.
 

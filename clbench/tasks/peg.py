@@ -350,6 +350,19 @@ class PegTask(MujocoTask):
 
         return MujocoConditionEnv(self, condition if condition is not None else self.train_conditions()[0])
 
+    def observation_scale(self) -> tuple[np.ndarray, np.ndarray]:
+        """Centred on the start pose at rest with the peg in the hole; joints in units of 0.25 rad
+        and 0.25 rad/s (about how far and fast a joint moves between the start pose and the hole
+        in the 5 s episode), the peg's points in 0.1 m and 0.1 m/s (its offsets' reach)."""
+        centre = np.concatenate([INITIAL_QPOS, np.zeros(7), TARGET, np.zeros(6)])
+        scale = np.concatenate([np.full(14, 0.25), np.full(12, 0.1)])
+        return centre, scale
+
+    def action_scale(self) -> tuple[np.ndarray, np.ndarray]:
+        """Torques centred on 0 in units of the PR2 gains, GPS's per-joint torque scale (its
+        initial controllers' gains and exploration noise)."""
+        return np.zeros(7), PR2_GAINS.copy()
+
     # -- cost --------------------------------------------------------------------------------
     @property
     def torque_weights(self) -> np.ndarray:

@@ -209,6 +209,16 @@ class PendulumTask(MujocoTask):
     def make_env(self, condition: Condition | None = None) -> MujocoConditionEnv:
         return MujocoConditionEnv(self, condition if condition is not None else self.train_conditions()[0])
 
+    def observation_scale(self) -> tuple[np.ndarray, np.ndarray]:
+        """(cos, sin) in their own units; theta_dot in units of 2 sqrt(g / l), the speed at the
+        bottom of a swing that starts at rest upright."""
+        cfg = self.cfg
+        return np.zeros(3), np.array([1.0, 1.0, 2.0 * math.sqrt(max(cfg.gravity, 1e-6) / cfg.length)])
+
+    def action_scale(self) -> tuple[np.ndarray, np.ndarray]:
+        """The torque in units of the motor's limit."""
+        return np.zeros(1), np.array([self.cfg.torque_limit])
+
     # -- cost and success ---------------------------------------------------------------------
     def _state_cost(self, theta: np.ndarray, omega: np.ndarray) -> np.ndarray:
         cfg = self.cfg
