@@ -1,9 +1,9 @@
 """How much of SMT-GPS's gap to the batch upper bound on ``peg4`` is consolidation (issue #6):
 the EWC term's curvature model against a memory that SMT-GPS is not allowed to keep.
 
-    python benchmarks/smtgps_consolidation.py --seeds 0:5 [--workers 2] [--replay] [--set fisher=kronecker ...]
+    python benchmarks/smtgps_consolidation.py --seeds 0:5 [--workers 2] [--method mdgps] [--replay] [--set fisher=kronecker ...]
 
-Runs ``smt_gps`` on ``peg4`` (or ``--seq``) through the protocol (``--set`` as ``clbench run``)
+Runs ``smt_gps`` (or ``--method``, e.g. the ``mdgps`` bound) on ``peg4`` (or ``--seq``) through the protocol (``--set`` as ``clbench run``)
 and prints, per seed and as means, the success on the test positions after the last task, right after
 each task, and the forgetting.  ``--replay`` runs the diagnostic ``smt_gps_replay`` instead,
 registered by this script only: after each condition's fit it refits the global policy, with

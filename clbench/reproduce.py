@@ -256,13 +256,19 @@ TARGETS: dict[str, Target] = {
                   "and S-step weight decay 0.05 (`benchmarks/README.md`). GPS's MDGPS: `--set sample_on_policy=false "
                   "--set policy_selection=last --set kl_step=1 --set sstep_weight_decay=0.005`. `smt_gps` runs Algorithm 2 "
                   "as written (`local_update=trajopt`) with Kronecker-factored Fisher terms (`fisher=kronecker`) and 8000 "
-                  "Adam steps per fit, all chosen on the validation offsets; the paper's diagonal EWC: `--set fisher=diagonal`."),
+                  "Adam steps per fit; the paper's diagonal EWC: `--set fisher=diagonal`. On the peg both fit a global policy "
+                  "that also reads t / T, with the task's declared input and torque scales (and no weight decay for "
+                  "`smt_gps`): the peg's GPS cost holds the peg above the hole for a while, which the observation alone "
+                  "cannot time (`docs/results/2026-12-17-smtgps-fit.md`); the paper's observation-only policy: "
+                  "`--set policy_time=false --set sstep_inputs=first --set sstep_output=raw`. Every default was chosen on "
+                  "the validation offsets."),
         ),
         Target(
             "smtgps-fig4", "SMT-GPS paper Figure 4: SMT-GPS against policy1 (no EWC penalty) on 280 peg positions",
             (RunGroup("smt_gps", "peg4", ("task.n_test=70",)), RunGroup("smt_gps", "peg4", ("task.n_test=70", "ewc_weight=0"), "policy1")),
             _smtgps_table3,
-            note=("`smt_gps` with its defaults (`local_update=trajopt`, `fisher=kronecker`, lambda 1, 8000 Adam steps per fit); `policy1` is the "
+            note=("`smt_gps` with its defaults (`local_update=trajopt`, `fisher=kronecker`, lambda 1, 8000 Adam steps per fit, "
+                  "a global policy that reads t / T with declared input and torque scales); `policy1` is the "
                   "same with `ewc_weight=0`, no penalty."),
         ),
     )
