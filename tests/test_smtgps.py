@@ -175,6 +175,14 @@ def test_smt_gps_on_a_task_without_cost_is_a_one_line_error(tmp_path: Path, caps
     assert len(err.splitlines()) == 1 and "needs cost" in err and "mw-door-open" in err
 
 
+@pytest.mark.parametrize("method,key", [("smt_gps", "sstep_inputs"), ("mdgps", "sstep_output")])
+def test_a_declared_scale_the_task_does_not_declare_is_a_one_line_error(method, key, tmp_path: Path, capsys):
+    code = main(["run", "--method", method, "--seq", "door", "--set", f"{key}=declared", "--out", str(tmp_path), "--no-record"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and f"{key}=declared" in err and "'door'" in err
+    assert not any(tmp_path.iterdir())
+
+
 def test_smt_gps_resumed_after_task_0_equals_the_unbroken_run(smt_runs, tmp_path: Path):
     """The state (policy, anchors with their Fisher) is all a later task needs."""
     import shutil

@@ -15,7 +15,9 @@ from every test set; the MDGPS iterates on the peg swing by 0.3-0.5 in grid succ
 iteration to the next), and a smaller KL step with more S-step weight decay (``kl_step`` 0.25,
 ``sstep_weight_decay`` 0.05 against GPS's 1.0 and 0.005: steadier iterates and a smoother
 interpolation between the training conditions).  Measurements, and how the values were picked
-on validation conditions: ``benchmarks/README.md``.  GPS's MDGPS is ``--set
+on validation conditions: ``benchmarks/README.md``.  On the peg it fits, as ``smt_gps`` does there, a
+global policy that also reads t / T, with the task's declared input and torque scales
+(``docs/results/2026-12-17-smtgps-fit.md``).  GPS's MDGPS is ``--set
 sample_on_policy=false --set policy_selection=last --set kl_step=1 --set sstep_weight_decay=0.005``.  Every later ``learn`` call does nothing: the policy
 already covers those tasks, so the rows after task 2, 3, ... repeat the same policy and its
 "forgetting" is zero by construction.  ``upper_bound = True`` marks it in config.json,
@@ -33,7 +35,7 @@ from clbench.control.gmm import single_threaded_blas
 from clbench.control.mdgps import GlobalPolicy
 from clbench.errors import ClbenchError
 from clbench.methods.base import LearnContext, Method, SequenceSpec
-from clbench.methods.smt_gps import GPSMethodConfig, check_uniform_dims, load_policy, policy_act, policy_state, start_mdgps
+from clbench.methods.smt_gps import GPSMethodConfig, check_declared_scales, check_uniform_dims, load_policy, policy_act, policy_state, start_mdgps
 from clbench.registry import register_method
 from clbench.seeding import Streams
 
@@ -62,6 +64,10 @@ class MDGPSBatch(Method):
     # validation offsets, 10 seeds: 0.892 -> 1.000; docs/results/2026-12-17-smtgps-fit.md)
     task_defaults = {"pendulum": {"samples": 10, "local_init": "ilqr"},
                      "peg": {"policy_time": True, "sstep_inputs": "declared", "sstep_output": "declared"}}
+
+    @classmethod
+    def check_config(cls, config: MDGPSMethodConfig, task: str) -> None:
+        check_declared_scales(config, "mdgps", task)
 
     def __init__(self, config: MDGPSMethodConfig, spec: SequenceSpec, streams: Streams) -> None:
         super().__init__(config, spec, streams)

@@ -172,6 +172,21 @@ def ewc_term(policy: GlobalPolicy, cfg: SMTGPSConfig, obs: np.ndarray, prc: np.n
     return Anchor(float(cfg.ewc_weight), theta, policy.fisher(obs, prc))
 
 
+def check_declared_scales(config: GPSMethodConfig, method: str, task: str) -> None:
+    """``declared`` input or output scales need the task to declare them: a one-line error
+    before the run starts, not a failure inside the first S-step."""
+    from clbench.registry import make_task
+
+    wanted = [(key, hook) for key, hook in (("sstep_inputs", "observation_scale"), ("sstep_output", "action_scale"))
+              if getattr(config, key) == "declared"]
+    if not wanted:
+        return
+    t = make_task(task)
+    for key, hook in wanted:
+        if getattr(t, hook)() is None:
+            raise ClbenchError(f"method {method} ({task}): {key}=declared needs the task's {hook}(), which {task!r} does not declare")
+
+
 def check_uniform_dims(spec: SequenceSpec, name: str) -> None:
     """The GPS methods fit one global policy to the tasks' own observations and torques."""
     if len(set(spec.state_dims)) > 1 or len(set(spec.action_dims)) > 1:
@@ -233,6 +248,7 @@ class SMTGPS(Method):
 
     @classmethod
     def check_config(cls, config: SMTGPSConfig, task: str) -> None:
+        check_declared_scales(config, "smt_gps", task)
         if config.local_update == "trajopt" and config.sample_on_policy:
             raise ClbenchError(f"method smt_gps ({task}): local_update=trajopt optimises the local controllers alone; "
                                "it cannot sample_on_policy (add local_update=mdgps)")
