@@ -45,8 +45,11 @@ def rollout(
     obs = sim.reset()
     if on_step is not None:
         on_step(sim, 0)
+    # a Method's act_at (the step index for policies that read the time); anything else with an
+    # ``act(obs, task_id)``, as the fault tests' stand-ins, through that
+    act_at = getattr(method, "act_at", None) or (lambda o, i, t: method.act(o, i))
     for t in range(task.horizon):
-        action = np.asarray(method.act_at(pad_to(obs, state_dim), task_id, t), dtype=np.float64)
+        action = np.asarray(act_at(pad_to(obs, state_dim), task_id, t), dtype=np.float64)
         if action.ndim != 2 or action.shape[0] != sim.n or action.shape[1] < task.action_dim:
             raise RuntimeError(
                 f"{type(method).__name__}.act returned shape {action.shape}, expected ({sim.n}, >= {task.action_dim})"
