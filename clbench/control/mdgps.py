@@ -135,6 +135,13 @@ class MDGPSConfig:
 
 
 # -- global policy -------------------------------------------------------------------------
+def _checked_scale(centre: np.ndarray, scale: np.ndarray, n: int, what: str) -> tuple[np.ndarray, np.ndarray]:
+    centre, scale = np.asarray(centre, dtype=np.float64), np.asarray(scale, dtype=np.float64)
+    if centre.shape != (n,) or scale.shape != (n,) or np.any(scale <= 0):
+        raise ValueError(f"a declared {what} needs {n} positive entries, got {scale.shape}")
+    return centre, scale
+
+
 class GlobalPolicy:
     """pi(u | o, t) = N(mlp((z - mean) / std), diag(var)), z = o, or (o, t / horizon) when the
     policy reads its phase (``horizon`` > 0); normalisation frozen at the first fit.
@@ -145,8 +152,8 @@ class GlobalPolicy:
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], seed: int, horizon: int = 0) -> None:
         self.horizon = int(horizon)
-        self.net = mlp([obs_dim + (1 if self.horizon else 0), *hidden, act_dim], torch_generator(seed)).double()
         self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.net = mlp([self.in_dim, *hidden, act_dim], torch_generator(seed)).double()
         self.scale: np.ndarray | None = None
         self.bias: np.ndarray | None = None
         self.var = np.ones(act_dim)
@@ -168,11 +175,9 @@ class GlobalPolicy:
     def declare_scale(self, centre: np.ndarray, scale: np.ndarray) -> None:
         """Fix the input normalisation before any data: z -> (z - centre) / scale, with the time
         input (uniform on [0, 1)) centred on 0.5 in units of its std 0.29."""
-        centre, scale = np.asarray(centre, dtype=np.float64), np.asarray(scale, dtype=np.float64)
+        centre, scale = _checked_scale(centre, scale, self.obs_dim, "scale")
         if self.horizon:
             centre, scale = np.append(centre, 0.5), np.append(scale, 12 ** -0.5)
-        if centre.shape != (self.in_dim,) or scale.shape != (self.in_dim,) or np.any(scale <= 0):
-            raise ValueError(f"a declared scale needs {self.obs_dim} positive entries, got {scale.shape}")
         self.scale = 1.0 / scale
         self.bias = -centre / scale
 
@@ -213,10 +218,7 @@ class GlobalPolicy:
 
     def declare_action_scale(self, centre: np.ndarray, scale: np.ndarray) -> None:
         """Fix the output map before any data: actions = centre + scale * mlp(.)."""
-        centre, scale = np.asarray(centre, dtype=np.float64), np.asarray(scale, dtype=np.float64)
-        if centre.shape != (self.act_dim,) or scale.shape != (self.act_dim,) or np.any(scale <= 0):
-            raise ValueError(f"a declared action scale needs {self.act_dim} positive entries, got {scale.shape}")
-        self.out_centre, self.out_scale = centre, scale
+        self.out_centre, self.out_scale = _checked_scale(centre, scale, self.act_dim, "action scale")
 
     def _output_precision(self, prc: np.ndarray) -> np.ndarray:
         """Precisions of the network's own outputs: S P S for actions = c + S f."""
@@ -518,16 +520,15 @@ class MDGPS:
             policy = GlobalPolicy(obs_dim, self.states[0].traj.nu, tuple(config.policy_hidden),
                                   int(policy_ss.generate_state(1)[0] % (2**31)), task.horizon if config.policy_time else 0)
         self.initial_sstep = policy is None  # a continued policy is not refit to the initial controllers
-        if policy.scale is None and config.sstep_normalise == "declared":
-            declared = task.observation_scale() if config.policy_obs == "obs" else None
-            if declared is None:
-                raise ValueError(f"sstep_normalise='declared': task {task.name!r} declares no observation_scale()")
-            policy.declare_scale(*declared)
-        if policy.out_scale is None and config.sstep_output == "declared":
-            declared = task.action_scale()
-            if declared is None:
-                raise ValueError(f"sstep_output='declared': task {task.name!r} declares no action_scale()")
-            policy.declare_action_scale(*declared)
+        for key, unset, hook, declare in (
+            ("sstep_normalise", policy.scale is None, "observation_scale", policy.declare_scale),
+            ("sstep_output", policy.out_scale is None, "action_scale", policy.declare_action_scale),
+        ):
+            if unset and getattr(config, key) == "declared":
+                declared = getattr(task, hook)() if key == "sstep_output" or config.policy_obs == "obs" else None
+                if declared is None:
+                    raise ValueError(f"{key}='declared': task {task.name!r} declares no {hook}()")
+                declare(*declared)
         self.policy = policy
         self.penalty = list(penalty or [])
         self.validation: list[Condition] = []
