@@ -37,6 +37,7 @@ from clbench.methods.learner import LearnerConfig
 from clbench.teachers import teacher_dataset
 from clbench.registry import make_task
 from clbench.tasks.mujoco_sim import set_physical_state
+from clbench.tasks.view import TaskView
 from clbench.seeding import run_streams, task_streams
 
 
@@ -54,11 +55,12 @@ def main() -> None:
     conds = task.test_conditions()
     n, T, fs = len(conds), task.horizon, task.frame_skip
     spec = SequenceSpec((task.name,), args.state_dim, max(7, task.action_dim), (task.state_dim,), (task.action_dim,))
-    method = Finetune(LearnerConfig(epochs=args.epochs), spec, run_streams(0))
+    config = LearnerConfig(epochs=args.epochs)
+    method = Finetune(config, spec, run_streams(0))
     if args.policy == "cloned":  # what an evaluation runs: a clone of the teacher, which reaches and touches
         data = teacher_dataset(task, task.teacher_config())
         streams = task_streams(0, 0)
-        method.learn(LearnContext(task=task, task_index=0, config=method.config, rng=streams.numpy, torch_rng=streams.torch,
+        method.learn(LearnContext(task=TaskView(task), task_index=0, config=config, rng=streams.numpy, torch_rng=streams.torch,
                                   spec=spec, teacher_data=lambda: data, log=lambda *a: None, progress=lambda *a: None))
     else:
         with torch.no_grad():  # small weights: the arm barely moves and touches nothing

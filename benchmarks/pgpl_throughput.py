@@ -20,6 +20,7 @@ from clbench.methods.nets import mlp
 from clbench.teachers import teacher_dataset
 from clbench.registry import make_task
 from clbench.seeding import run_streams, task_streams
+from clbench.tasks.view import TaskView
 
 
 def plain_loop(x: torch.Tensor, y: torch.Tensor, cfg: PGPLConfig, state_dim: int, action_dim: int) -> None:
@@ -62,7 +63,7 @@ def main() -> None:
     def ours_once() -> None:
         method = PGPL(cfg, spec, run_streams(0))
         streams = task_streams(0, 0)
-        ctx = LearnContext(task=task, task_index=0, config=cfg, rng=streams.numpy, torch_rng=streams.torch, spec=spec,
+        ctx = LearnContext(task=TaskView(task), task_index=0, config=cfg, rng=streams.numpy, torch_rng=streams.torch, spec=spec,
                            teacher_data=lambda: data, log=lambda *a: None, progress=lambda *a: None)
         method.learn(ctx)
 

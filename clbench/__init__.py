@@ -1,6 +1,7 @@
 """clbench: a reproducible benchmark harness for continual robot learning.
 
-Public API: the ``Task`` and ``Method`` interfaces, the registration decorators, and ``run``.
+Public API: the ``Task`` and ``Method`` interfaces, the registration decorators, ``run`` and
+``load_method``.
 Imports are lazy so that ``import clbench`` (and ``clbench --help``) does not load torch.
 """
 
@@ -9,7 +10,8 @@ from __future__ import annotations
 from typing import Any
 
 __version__ = "0.1.0"
-__all__ = ["Method", "MethodConfig", "Task", "MujocoTask", "register_method", "register_task", "register_sequence", "run", "ClbenchError"]
+__all__ = ["Method", "MethodConfig", "Task", "MujocoTask", "register_method", "register_task", "register_sequence", "run", "load_method",
+           "ClbenchError"]
 
 
 def __getattr__(name: str) -> Any:
@@ -25,10 +27,10 @@ def __getattr__(name: str) -> Any:
         from clbench import registry
 
         return getattr(registry, name)
-    if name == "run":
-        from clbench.protocol import run
+    if name in ("run", "load_method"):
+        from clbench import protocol
 
-        return run
+        return getattr(protocol, name)
     if name == "ClbenchError":
         from clbench.errors import ClbenchError
 

@@ -32,6 +32,11 @@ class ProtocolConfig:
         default="test",
         metadata={"choices": ("test", "validation"), "help": "evaluate on the test sets, or on the validation conditions (hyper-parameter selection)"},
     )
+    curve_every: int = field(
+        default=0,
+        metadata={"min": 0, "help": "every N progress units of a task's learning (epochs for the teacher-data learners), "
+                                    "record each learned task's success on the evaluation set as curves (0 = off)"},
+    )
     teachers: str = field(
         default="shipped",
         metadata={"choices": ("shipped", "regenerated"),

@@ -33,6 +33,7 @@ from clbench.evaluation import Evaluation, probe, rollout
 from clbench.methods.base import LearnContext, Method, SequenceSpec
 from clbench.registry import METHODS, expand_sequence, make_task
 from clbench.tasks.base import Task
+from clbench.tasks.view import TaskView
 
 CHECKPOINT_FORMAT = 1
 
@@ -56,8 +57,7 @@ class ResolvedRun:
     task_names: list[str]
     tasks: list[Task]
     method_cls: type[Method]
-    method_config: Any
-    method_configs: list[Any]  # per task, with key@task values applied
+    method_configs: list[Any]  # per task, with key@task values applied: the only configs a method gets
     teacher_configs: list[Any]
     protocol: cfg.ProtocolConfig
     spec: SequenceSpec
@@ -78,6 +78,14 @@ class Reporter:
 
 def resolve(req: RunRequest) -> ResolvedRun:
     """Validate a request completely, with no side effects."""
+    run = _resolve_config(req)
+    runs.check_writable(Path(req.out))
+    runs.prepare(run.path, resume=req.resume, force=req.force)
+    return run
+
+
+def _resolve_config(req: RunRequest) -> ResolvedRun:
+    """The run a request describes, every name, key and value checked; touches no file."""
     if isinstance(req.seed, bool) or not isinstance(req.seed, int) or req.seed < 0:
         raise ClbenchError(f"seed must be a non-negative integer, got {req.seed!r}")
     names = expand_sequence(req.seq)
@@ -86,7 +94,6 @@ def resolve(req: RunRequest) -> ResolvedRun:
     cfg.check_scopes(overrides, names)
 
     where = f"method {req.method}"
-    method_config = cfg.apply(method_cls.Config(), overrides, "method", None, where)
     method_configs = []
     for n in names:
         # paper values that differ per task (PGPL: 150 epochs on the door) sit under the user's
@@ -97,6 +104,7 @@ def resolve(req: RunRequest) -> ResolvedRun:
         per_task = cfg.apply(per_task, overrides, "method", None, where)
         method_configs.append(cfg.apply(per_task, overrides, "method", n, where))
         method_cls.check_config(method_configs[-1], n)
+    _check_build_keys(method_cls, req.method, names, method_configs)
 
     tasks: list[Task] = []
     teacher_configs: list[Any] = []
@@ -142,9 +150,17 @@ def resolve(req: RunRequest) -> ResolvedRun:
     config_hash = datamod.canonical_hash(hashed, 10)
     config["config_hash"] = config_hash
     path = runs.run_dir(Path(req.out), runs.sequence_slug(names), req.method, req.seed, config_hash)
-    runs.check_writable(Path(req.out))
-    runs.prepare(path, resume=req.resume, force=req.force)
-    return ResolvedRun(req, names, tasks, method_cls, method_config, method_configs, teacher_configs, protocol, spec, config, config_hash, path)
+    return ResolvedRun(req, names, tasks, method_cls, method_configs, teacher_configs, protocol, spec, config, config_hash, path)
+
+
+def _check_build_keys(method_cls: type[Method], method: str, names: list[str], configs: list[Any]) -> None:
+    """A key the method reads once, at build, must not differ between the run's tasks."""
+    for key in method_cls.build_keys:
+        values = [getattr(c, key) for c in configs]
+        if any(v != values[0] for v in values[1:]):
+            where = ", ".join(f"{n}: {v!r}" for n, v in zip(names, values))
+            raise ClbenchError(f"method {method}: {key} is fixed when the method is built and must be the same for "
+                               f"every task of a run ({where})")
 
 
 # --------------------------------------------------------------------------------------------
@@ -218,7 +234,11 @@ def _grid_records(after_name: str, task_name: str, ev: Evaluation) -> list[dict[
 
 # -- checkpoints --------------------------------------------------------------------------------
 def _checkpoint_path(run: ResolvedRun, index: int) -> Path:
-    return run.path / runs.CHECKPOINTS / f"after-task-{index}.pt"
+    return _checkpoint_path_in(run.path, index)
+
+
+def _checkpoint_path_in(run_dir: Path, index: int) -> Path:
+    return run_dir / runs.CHECKPOINTS / f"after-task-{index}.pt"
 
 
 def save_checkpoint(run: ResolvedRun, index: int, method: Method, results: _Results) -> None:
@@ -287,7 +307,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
     datasets = resolve_teachers(run, message)  # before anything is written: a failing teacher leaves no run dir
     if req.force and run.path.exists():
         runs.clear(run.path)
-    method = run.method_cls(run.method_config, run.spec, seeding.run_streams(req.seed))
+    method = build_method(run)
     results = _Results()
     start = 0
     resumed_from = None
@@ -317,13 +337,9 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
         def log(name: str, value: float, step: int, _task: str = task.name) -> None:
             results.curves.append({"task": _task, "name": name, "step": int(step), "value": float(value)})
 
-        def evaluate_now(task_index: int, head: int, _i: int = i) -> float:
-            """Success on a task's evaluation set with the method as it is now (for curves)."""
-            conds, sim = _eval_batch(run, task_index)
-            return rollout(method, run.tasks[task_index], head, conds, run.spec.state_dim, sim=sim).success_rate
-
+        views = tuple(TaskView(t) for t in run.tasks)
         ctx = LearnContext(
-            task=task,
+            task=views[i],
             task_index=i,
             config=run.method_configs[i],
             rng=streams.numpy,
@@ -331,9 +347,8 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
             spec=run.spec,
             teacher_data=lambda _d=datasets[i]: _d.dataset if _d is not None else _no_teacher(),
             log=log,
-            progress=reporter.progress,
-            evaluate=evaluate_now,
-            tasks=tuple(run.tasks),
+            progress=_progress_with_curves(run, method, i, reporter, log),
+            tasks=views if run.method_cls.upper_bound else (),
         )
         t0 = time.perf_counter()
         method.learn(ctx)
@@ -359,6 +374,70 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
     message(f"finished: average success {result.metrics['average_success']:.3f}")
     _write_log(run, log_lines)
     return result
+
+
+def build_method(run: ResolvedRun) -> Method:
+    """The run's method as built at run start (the first task's config, the run-start streams)."""
+    return run.method_cls(run.method_configs[0], run.spec, seeding.run_streams(run.request.seed))
+
+
+def _progress_with_curves(run: ResolvedRun, method: Method, i: int, reporter: Reporter,
+                          log: Callable[[str, float, int], None]) -> Callable[[int, int], None]:
+    """The progress callback of task i's learning.  With ``protocol.curve_every=N`` it also
+    records a learning-curve point every N units and at the last one: each task learned so far,
+    with its own task id, on the evaluation set (the PGPL paper's Figure 7).  The protocol does
+    the rollouts; the method never sees their results."""
+    every = run.protocol.curve_every
+    recorded: set[int] = set()
+
+    def progress(done: int, total: int) -> None:
+        if every and done > 0 and done not in recorded and (done % every == 0 or done == total):
+            recorded.add(done)
+            for j in range(i + 1):
+                conditions, sim = _eval_batch(run, j)
+                ev = rollout(method, run.tasks[j], j, conditions, run.spec.state_dim, sim=sim)
+                log(f"eval/success/{run.task_names[j]}", ev.success_rate, done)
+        reporter.progress(done, total)
+
+    return progress
+
+
+def resolve_run_dir(run_dir: str | Path) -> ResolvedRun:
+    """The resolved run behind an existing run directory (tasks configured as in the run),
+    checked against its config hash; touches no file."""
+    import json
+
+    run_dir = Path(run_dir)
+    try:
+        config = json.loads((run_dir / runs.CONFIG).read_text())
+    except (OSError, ValueError) as exc:
+        raise ClbenchError(f"{run_dir} is not a readable clbench run ({type(exc).__name__})") from None
+    req = RunRequest(method=config["method"], seq=",".join(config["sequence"]), seed=int(config["seed"]),
+                     out=run_dir, overrides=list(config["overrides"]), task_aware=bool(config["task_aware"]))
+    run = _resolve_config(req)
+    if run.config_hash != config["config_hash"]:
+        raise ClbenchError(f"{run_dir} was made by another version of {config['method']} or its tasks "
+                           f"(config hash {config['config_hash']}, now {run.config_hash})")
+    run.path = run_dir
+    return run
+
+
+def load_method(run_dir: str | Path, after_task: int | None = None) -> Method:
+    """The method of a run as it was after task ``after_task`` (default: the last checkpoint),
+    rebuilt from the run's ``config.json`` and loaded from its checkpoint."""
+    run_dir = Path(run_dir)
+    run = resolve_run_dir(run_dir)
+    if after_task is None:
+        found = [k for k in range(len(run.tasks)) if _checkpoint_path_in(run_dir, k).exists()]
+        if not found:
+            raise ClbenchError(f"{run_dir} has no checkpoint")
+        after_task = found[-1]
+    path = _checkpoint_path_in(run_dir, after_task)
+    if not path.exists():
+        raise ClbenchError(f"{run_dir} has no checkpoint after task {after_task}")
+    method = build_method(run)
+    method.load_state_dict(load_checkpoint(path)["method"])
+    return method
 
 
 def _no_teacher() -> Any:

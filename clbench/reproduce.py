@@ -94,23 +94,20 @@ def _pgpl_table1(target: Target, runs: dict[str, list[Path]], info: dict[str, An
     import torch
 
     from clbench.evaluation import probe
-    from clbench.protocol import RunRequest, load_checkpoint, resolve
-    from clbench.seeding import run_streams
+    from clbench.protocol import load_method, resolve_run_dir
 
     rows = []
     for d in runs["pgpl"]:
-        config = json.loads((d / "config.json").read_text())
-        resolved = resolve(RunRequest(method="pgpl", seq=",".join(config["sequence"]), seed=config["seed"], out=d.parents[3], overrides=config["overrides"], resume=True))
-        method = resolved.method_cls(resolved.method_config, resolved.spec, run_streams(config["seed"]))
-        last = len(resolved.tasks) - 1
-        method.load_state_dict(load_checkpoint(d / "checkpoints" / f"after-task-{last}.pt")["method"])
+        resolved = resolve_run_dir(d)
+        method = load_method(d)
+        tasks, config = resolved.tasks, resolved.config
         with torch.no_grad():
-            for j, task in enumerate(resolved.tasks):
+            for j, task in enumerate(tasks):
                 p = probe(task, resolved.protocol.probe_rollouts, resolved.protocol.probe_steps, resolved.spec.state_dim)
                 loss = method.probe_loss(p, j)  # under the evaluated task's own input statistics
                 rows.append({"seed": config["seed"], "task": task.name, "probe_loss": loss,
-                             **{f"stored_{t.name}": method.rec_losses[i] for i, t in enumerate(resolved.tasks)},
-                             "inferred": resolved.task_names[method.infer_task(p, list(range(len(resolved.tasks))))]})
+                             **{f"stored_{t.name}": method.rec_losses[i] for i, t in enumerate(tasks)},
+                             "inferred": config["sequence"][method.infer_task(p, list(range(len(tasks))))]})
     frame = pd.DataFrame(rows)
     lines = ["| evaluated task | probe reconstruction loss (5 trajectories) | " + " | ".join(f"stored loss of {c[7:]}" for c in frame.columns if c.startswith("stored_")) + " | inferred correctly |",
              "|---|---|" + "---|" * sum(c.startswith("stored_") for c in frame.columns) + "---|"]
@@ -134,7 +131,7 @@ def _pgpl_table1(target: Target, runs: dict[str, list[Path]], info: dict[str, An
 
 # Figure 7's series is recorded in the Table II runs too (evaluation draws no random numbers, so
 # it changes no result), which lets Tables I and II share their PGPL runs.
-PGPL_FIG7 = ("curve_every=10",)
+PGPL_FIG7 = ("protocol.curve_every=10",)
 # The baselines' settings in pgpl-table2: the pgpl-sweep target's selections (see its report).
 PGPL_BASELINES: dict[str, tuple[str, ...]] = {"ewc": ("ewc_lambda=100",), "imm": ("merge=mean", "alpha=0.25")}
 EWC_LAMBDAS = (10.0, 100.0, 1000.0, 10000.0)

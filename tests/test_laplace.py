@@ -12,8 +12,7 @@ from torch.func import functional_call, jacrev, vmap
 
 from clbench.control.laplace import Anchor, EigenKroneckerAnchor, KroneckerAnchor, term_from_state
 from clbench.control.mdgps import GlobalPolicy, MDGPSConfig
-from clbench.protocol import RunRequest, load_checkpoint, resolve, run
-from clbench.seeding import run_streams
+from clbench.protocol import load_method, run
 
 FIT = MDGPSConfig(sstep_iterations=300, sstep_batch=20, sstep_lr=3e-3, sstep_weight_decay=0.0)
 
@@ -148,9 +147,7 @@ def test_smt_gps_with_kronecker_terms_stores_and_restores_them(tmp_path: Path):
     overrides = ["max_iterations=2", "min_iterations=1", "samples=3", "sstep_iterations=60", "success_samples=3",
                  "protocol.eval_limit=4", "fisher=kronecker"]
     res = run("smt_gps", seq, seed=0, out=tmp_path, overrides=overrides)
-    resolved = resolve(RunRequest(method="smt_gps", seq=seq, out=tmp_path, overrides=overrides, resume=True))
-    method = resolved.method_cls(resolved.method_config, resolved.spec, run_streams(0))
-    method.load_state_dict(load_checkpoint(res.path / "checkpoints" / "after-task-1.pt")["method"])
+    method = load_method(res.path, 1)
     assert len(method.anchors) == 2 and all(isinstance(a, KroneckerAnchor) for a in method.anchors)
     assert method.penalty_value() > 0.0
     for a in method.anchors:

@@ -4,14 +4,16 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
+from clbench.methods.ewc import EWCConfig
 from clbench.methods.fisher import diagonal_fisher
 from clbench.methods.nets import mlp
-from clbench.protocol import RunRequest, execute, resolve, run
+from clbench.protocol import RunRequest, execute, load_method, resolve, run
 from clbench.seeding import run_streams
 
 from .conftest import SEQ
@@ -22,14 +24,7 @@ TINY = ["epochs=3", "protocol.eval_limit=4"]
 def _method_after(name: str, tmp_path: Path, extra: list[str] | None = None):
     """Run a method on the 2-task sequence and return (run result, the method restored)."""
     res = run(name, SEQ, seed=0, out=tmp_path, overrides=TINY + (extra or []))
-    resolved = resolve(RunRequest(method=name, seq=SEQ, out=tmp_path, overrides=TINY + (extra or []), resume=True))
-    method = resolved.method_cls(resolved.method_config, resolved.spec, run_streams(0))
-    from clbench.protocol import load_checkpoint
-
-    method.load_state_dict(load_checkpoint(res.path / "checkpoints" / "after-task-1.pt")["method"])
-    first = resolved.method_cls(resolved.method_config, resolved.spec, run_streams(0))
-    first.load_state_dict(load_checkpoint(res.path / "checkpoints" / "after-task-0.pt")["method"])
-    return res, first, method
+    return res, load_method(res.path, 0), load_method(res.path, 1)
 
 
 BUDGETS = {
@@ -96,15 +91,16 @@ def test_pgpl_paper_defaults_and_per_task_epochs(tmp_path: Path):
 def test_ewc_penalty_is_zero_at_the_anchor_and_pulls_back(tmp_path: Path):
     _, _, ewc = _method_after("ewc", tmp_path, ["ewc_lambda=10"])
     assert len(ewc.anchors) == 2 and all(float(f.sum()) > 0 for f in ewc.fishers[0].values())
-    ewc._lambda = 10.0
+    ctx = SimpleNamespace(config=EWCConfig(ewc_lambda=10.0))  # the penalty reads this task's strength
     ewc.anchors = ewc.anchors[:1]
     ewc.fishers = ewc.fishers[:1]
     ewc.net.load_state_dict({k: v for k, v in ewc.anchors[0].items()}, strict=False)
-    assert float(ewc.penalty().detach()) == pytest.approx(0.0, abs=1e-9)
+    assert float(ewc.penalty(ctx, None, None).detach()) == pytest.approx(0.0, abs=1e-9)
     with torch.no_grad():
         for p in ewc.net.parameters():
             p.add_(0.1)
-    assert float(ewc.penalty().detach()) > 0
+    assert float(ewc.penalty(ctx, None, None).detach()) > 0
+    assert ewc.penalty(SimpleNamespace(config=EWCConfig(ewc_lambda=0.0)), None, None) is None
 
 
 def test_expected_fisher_matches_a_per_sample_loop():
@@ -190,10 +186,10 @@ def test_pgpl_reconstruction_reduction_scales_only_the_training_term(tmp_path: P
 
 
 def test_pgpl_figure7_series_changes_no_result(tmp_path: Path):
-    """pgpl-table1 and -table2 share runs recorded with curve_every: evaluating during training
+    """pgpl-table1 and -table2 share runs recorded with protocol.curve_every: evaluating during training
     must leave every number of the run as it is."""
     plain = run("pgpl", SEQ, seed=0, out=tmp_path / "plain", overrides=TINY)
-    curves = run("pgpl", SEQ, seed=0, out=tmp_path / "curves", overrides=[*TINY, "curve_every=1"])
+    curves = run("pgpl", SEQ, seed=0, out=tmp_path / "curves", overrides=[*TINY, "protocol.curve_every=1"])
     a, b = (json.loads((r.path / "metrics.json").read_text()) for r in (plain, curves))
     assert a["R"] == b["R"] and a["task_id_accuracy"] == b["task_id_accuracy"]
     assert (plain.path / "grids.csv").read_bytes() == (curves.path / "grids.csv").read_bytes()
@@ -201,13 +197,8 @@ def test_pgpl_figure7_series_changes_no_result(tmp_path: Path):
 
 
 def _pgpl_after(tmp_path: Path, name: str, overrides: list[str]):
-    from clbench.protocol import load_checkpoint
-
     res = run("pgpl", SEQ, seed=0, out=tmp_path / name, overrides=[*TINY, *overrides])
-    resolved = resolve(RunRequest(method="pgpl", seq=SEQ, out=tmp_path / name, overrides=[*TINY, *overrides], resume=True))
-    method = resolved.method_cls(resolved.method_config, resolved.spec, run_streams(0))
-    method.load_state_dict(load_checkpoint(res.path / "checkpoints" / "after-task-1.pt")["method"])
-    return method
+    return load_method(res.path, 1)
 
 
 def test_pgpl_decoder_only_reconstruction_leaves_the_encoder_to_the_policy(tmp_path: Path):

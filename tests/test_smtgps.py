@@ -15,8 +15,7 @@ from clbench import leaderboard as lb
 from clbench.cli import main
 from clbench.control.laplace import Anchor
 from clbench.control.mdgps import GlobalPolicy, MDGPSConfig
-from clbench.protocol import RunRequest, load_checkpoint, resolve, run
-from clbench.seeding import run_streams
+from clbench.protocol import RunRequest, load_method, resolve, run
 
 SEQ2 = "pendulum@0,pendulum@1"
 TINY = ["max_iterations=2", "min_iterations=1", "samples=3", "sstep_iterations=60", "success_samples=3", "protocol.eval_limit=4"]
@@ -24,10 +23,7 @@ FIT = MDGPSConfig(sstep_iterations=300, sstep_batch=20, sstep_lr=3e-3, sstep_wei
 
 
 def _restore(name: str, res, overrides: list[str], after: int):
-    resolved = resolve(RunRequest(method=name, seq=SEQ2, out=res.path.parents[2], overrides=overrides, resume=True))
-    method = resolved.method_cls(resolved.method_config, resolved.spec, run_streams(0))
-    method.load_state_dict(load_checkpoint(res.path / "checkpoints" / f"after-task-{after}.pt")["method"])
-    return method
+    return load_method(res.path, after)
 
 
 @pytest.fixture(scope="module")
@@ -253,7 +249,7 @@ def test_a_timed_policy_survives_the_checkpoint_and_the_evaluation_passes_the_st
     pol = GlobalPolicy(3, 1, (8,), 0, horizon=50)
     pol.declare_scale(np.zeros(3), np.ones(3))
     pol.declare_action_scale(np.array([0.5]), np.array([4.0]))
-    back = load_policy(policy_state(pol), (8,))
+    back = load_policy(policy_state(pol))
     obs = np.random.default_rng(0).normal(size=(4, 3))
     assert back is not None and back.horizon == 50
     assert np.array_equal(back.act(obs, 7), pol.act(obs, 7)) and not np.array_equal(pol.act(obs, 7), pol.act(obs, 40))
@@ -269,7 +265,4 @@ def test_a_timed_policy_survives_the_checkpoint_and_the_evaluation_passes_the_st
 
 
 def _restore_one(res, overrides: list[str]):
-    resolved = resolve(RunRequest(method="smt_gps", seq="pendulum@0", out=res.path.parents[2], overrides=overrides, resume=True))
-    method = resolved.method_cls(resolved.method_config, resolved.spec, run_streams(0))
-    method.load_state_dict(load_checkpoint(res.path / "checkpoints" / "after-task-0.pt")["method"])
-    return method
+    return load_method(res.path, 0)

@@ -153,6 +153,7 @@ class GlobalPolicy:
     def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], seed: int, horizon: int = 0) -> None:
         self.horizon = int(horizon)
         self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.hidden = tuple(int(h) for h in hidden)
         self.net = mlp([self.in_dim, *hidden, act_dim], torch_generator(seed)).double()
         self.scale: np.ndarray | None = None
         self.bias: np.ndarray | None = None
@@ -164,7 +165,7 @@ class GlobalPolicy:
         """An independent copy (same weights, normalisation and variance)."""
         new = GlobalPolicy.__new__(GlobalPolicy)
         new.net = copy.deepcopy(self.net)
-        new.obs_dim, new.act_dim, new.horizon = self.obs_dim, self.act_dim, self.horizon
+        new.obs_dim, new.act_dim, new.horizon, new.hidden = self.obs_dim, self.act_dim, self.horizon, self.hidden
         new.scale = None if self.scale is None else self.scale.copy()
         new.bias = None if self.bias is None else self.bias.copy()
         new.var = self.var.copy()

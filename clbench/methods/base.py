@@ -3,7 +3,13 @@
 The protocol calls ``learn`` once per task, in order, then ``act`` on batches of (zero-padded)
 observations for every task of the sequence.  A method that needs the task identity at test
 time implements ``infer_task``; the protocol hands it a policy-free probe and records how often
-it is right.  ``state_dict`` must capture everything needed to resume after a task.
+it is right.  ``state_dict`` must capture everything needed to resume after a task, including
+the sizes of whatever ``learn`` built from a task's config (a per-task head), because the
+method is rebuilt from the first task's config before its state is loaded.
+
+A continual method sees one task at a time: ``LearnContext.task`` is a ``TaskView`` of the task
+being learned (no test conditions), and no other task is reachable from the context.  Only
+``upper_bound`` methods get every task's view in ``LearnContext.tasks``.
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ import numpy as np
 import torch
 
 from clbench.seeding import Streams
-from clbench.tasks.base import Task
+from clbench.tasks.view import TaskView
 
 
 @dataclass(frozen=True)
@@ -42,9 +48,9 @@ class SequenceSpec:
 
 @dataclass
 class LearnContext:
-    """What ``Method.learn`` gets for one task."""
+    """What ``Method.learn`` gets for one task: the only config a method reads while learning."""
 
-    task: Task
+    task: TaskView  # the task being learned, without its test conditions
     task_index: int
     config: Any  # the method's config resolved for this task (``key@task=`` applied)
     rng: np.random.Generator  # the task's numpy generator (``seeding.task_streams``)
@@ -52,12 +58,12 @@ class LearnContext:
     spec: SequenceSpec
     teacher_data: Callable[[], Any]  # -> TeacherDataset (unpadded); generated or cached on demand
     log: Callable[[str, float, int], None]  # (name, value, step): losses, curves
-    progress: Callable[[int, int], None]  # (done, total) for the progress bar
-    # (task index in the sequence, head/task id) -> success now; for learning curves only
-    evaluate: Callable[[int, int], float] = lambda task_index, head: float("nan")
-    # every task of the sequence, configured as in this run: for batch reference methods
-    # (``upper_bound``) that learn all tasks' conditions at once; continual methods must not look
-    tasks: tuple[Task, ...] = ()
+    # (done, total) units of the task's learning (epochs, iterations, steps): the progress bar,
+    # and the points where the protocol records learning curves (``protocol.curve_every``)
+    progress: Callable[[int, int], None]
+    # every task of the sequence, configured as in this run, for batch reference methods
+    # (``upper_bound``) that learn all tasks' conditions at once; empty for continual methods
+    tasks: tuple[TaskView, ...] = ()
 
     def pad_states(self, states: np.ndarray) -> np.ndarray:
         """Zero-pad states at the end to the sequence's largest state dim."""
@@ -81,7 +87,10 @@ class Method(ABC):
     """A continual-learning method.
 
     ``needs`` declares what the method requires of a task (``teacher_data``, ``env``,
-    ``cost``) so impossible pairs fail with an error naming the need.
+    ``cost``) so impossible pairs fail with an error naming the need.  ``build_keys`` are the
+    config keys the method reads once, when it builds what all tasks share (a network's sizes):
+    a run whose tasks would give them different values is refused before it starts, instead of
+    silently using the first task's.
     """
 
     name: ClassVar[str] = ""
@@ -92,12 +101,13 @@ class Method(ABC):
     # Config values that differ per task family or task name by default (the paper's values),
     # e.g. {"door": {"epochs": 150}}; a user's --set still wins.
     task_defaults: ClassVar[dict[str, dict[str, Any]]] = {}
+    build_keys: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, config: Any, spec: SequenceSpec, streams: Streams) -> None:
-        """``streams`` are the run-start generators (``seeding.run_streams``): what the
-        constructor draws (initial weights) comes from them, and on resume the same streams
-        rebuild the same method before its state is loaded."""
-        self.config = config
+        """``config`` is the first task's config, read for the ``build_keys`` only (learning
+        reads ``LearnContext.config``); ``streams`` are the run-start generators
+        (``seeding.run_streams``): what the constructor draws (initial weights) comes from them,
+        and on resume the same streams rebuild the same method before its state is loaded."""
         self.spec = spec
 
     @classmethod

@@ -38,7 +38,22 @@ class DDPGConfig(MethodConfig):
     gradient_steps: int = field(default=1, metadata={"min": 1})
 
 
-class _TaskEnv(gym.Env):
+class _SpacesEnv(gym.Env):
+    """The agent's observation and action spaces, for rebuilding it from a checkpoint; it is
+    never stepped (``learn`` gives the agent the task's env first)."""
+
+    def __init__(self, state_dim: int, action_dim: int) -> None:
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (state_dim,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (action_dim,), np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        raise RuntimeError("a rebuilt DDPG agent gets its task's env before it steps")
+
+    def step(self, action):
+        raise RuntimeError("a rebuilt DDPG agent gets its task's env before it steps")
+
+
+class _TaskEnv(_SpacesEnv):
     """A task's training conditions as one env: padded observations, actions in [-1, 1]."""
 
     def __init__(self, task: Any, state_dim: int, action_dim: int, rng: np.random.Generator) -> None:
@@ -47,14 +62,13 @@ class _TaskEnv(gym.Env):
         self.envs = [task.make_env(c) for c in self.conditions]
         self.rng = rng
         self.state_dim, self.action_dim = state_dim, action_dim
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (state_dim,), np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (action_dim,), np.float32)
+        super().__init__(state_dim, action_dim)
         space = self.envs[0].action_space
         self.lo, self.hi = space.low.astype(np.float64), space.high.astype(np.float64)
         self.current = self.envs[0]
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
+        gym.Env.reset(self, seed=seed)
         self.current = self.envs[int(self.rng.integers(len(self.envs)))]
         obs, info = self.current.reset()
         return pad_to(obs, self.state_dim).astype(np.float32), info
@@ -73,29 +87,45 @@ class DDPG(Method):
     Config = DDPGConfig
     needs = frozenset({"env"})
 
+    build_keys = ("net", "buffer_size")  # the agent's networks and replay buffer; the rest is set per task
+
     def __init__(self, config: DDPGConfig, spec: SequenceSpec, streams: Streams) -> None:
         super().__init__(config, spec, streams)
+        self.net, self.buffer_size = tuple(config.net), config.buffer_size
         self.model: Any = None
         self.scales: list[tuple[list[float], list[float]]] = []  # per learned task: control lo, hi
+
+    def _noise(self, cfg: DDPGConfig) -> Any:
+        from stable_baselines3.common.noise import NormalActionNoise
+
+        return NormalActionNoise(np.zeros(self.spec.action_dim), cfg.noise_std * np.ones(self.spec.action_dim))
 
     def _build(self, env: gym.Env, cfg: DDPGConfig) -> Any:
         """The SB3 agent; call inside ``global_seed``: SB3 draws its initial weights from torch's
         global generator (and its action noise from numpy's)."""
         from stable_baselines3 import DDPG as SB3DDPG
         from stable_baselines3.common.logger import Logger
-        from stable_baselines3.common.noise import NormalActionNoise
 
-        noise = NormalActionNoise(np.zeros(self.spec.action_dim), cfg.noise_std * np.ones(self.spec.action_dim))
         model = SB3DDPG(
-            "MlpPolicy", env, learning_rate=cfg.lr, buffer_size=cfg.buffer_size, learning_starts=cfg.learning_starts,
+            "MlpPolicy", env, learning_rate=cfg.lr, buffer_size=self.buffer_size, learning_starts=cfg.learning_starts,
             batch_size=cfg.batch_size, tau=cfg.tau, gamma=cfg.gamma, train_freq=cfg.train_freq,
-            gradient_steps=cfg.gradient_steps, action_noise=noise, policy_kwargs={"net_arch": list(cfg.net)},
+            gradient_steps=cfg.gradient_steps, action_noise=self._noise(cfg), policy_kwargs={"net_arch": list(self.net)},
             device="cpu", verbose=0,
         )
         # SB3's default logger makes an empty SB3-<date> folder in the temp dir on every learn();
         # clbench logs through ctx.log, so the agent gets a logger with no outputs.
         model.set_logger(Logger(folder=None, output_formats=[]))
         return model
+
+    def _configure(self, cfg: DDPGConfig) -> None:
+        """This task's hyper-parameters on the existing agent (``KEY@TASK`` values apply)."""
+        m = self.model
+        m.learning_rate = cfg.lr
+        m._setup_lr_schedule()
+        m.learning_starts, m.batch_size, m.tau, m.gamma = cfg.learning_starts, cfg.batch_size, cfg.tau, cfg.gamma
+        m.gradient_steps, m.train_freq = cfg.gradient_steps, cfg.train_freq
+        m._convert_train_freq()
+        m.action_noise = self._noise(cfg)
 
     def learn(self, ctx: LearnContext) -> None:
         cfg: DDPGConfig = ctx.config
@@ -110,7 +140,7 @@ class DDPG(Method):
             self.model = self._build(env, cfg)
         else:
             self.model.set_env(env)
-            self.model.learning_starts = cfg.learning_starts
+            self._configure(cfg)
             self.model.replay_buffer.reset()  # no replay of earlier tasks
         self.model.action_space.seed(seed)  # the random steps before learning starts
         from stable_baselines3.common.callbacks import BaseCallback
@@ -157,13 +187,10 @@ class DDPG(Method):
         self.scales = [(list(lo), list(hi)) for lo, hi in state["scales"]]
         if state["policy"] is None:
             return
-        # rebuild the agent on the first task's env shape; learn() switches envs as usual
-        from clbench.registry import make_task
-
-        task = make_task(self.spec.tasks[0])
-        env = _TaskEnv(task, self.spec.state_dim, self.spec.action_dim, np.random.default_rng(0))
+        # rebuild the agent on the spaces alone (they depend on no task); learn() sets the task's
+        # env and hyper-parameters as usual
         with global_seed(0):  # initial weights, overwritten next
-            self.model = self._build(env, self.config)
+            self.model = self._build(_SpacesEnv(self.spec.state_dim, self.spec.action_dim), DDPGConfig())
         self.model.policy.load_state_dict(state["policy"])
         self.model.actor.optimizer.load_state_dict(state["actor_opt"])
         self.model.critic.optimizer.load_state_dict(state["critic_opt"])

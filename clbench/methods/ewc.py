@@ -39,20 +39,17 @@ class EWC(TeacherLearner):
         super().__init__(config, spec, streams)
         self.anchors: list[dict[str, torch.Tensor]] = []
         self.fishers: list[dict[str, torch.Tensor]] = []
-        self._lambda = config.ewc_lambda
 
-    def start_task(self, ctx: LearnContext, x: torch.Tensor, y: torch.Tensor) -> None:
-        self._lambda = ctx.config.ewc_lambda
-
-    def penalty(self) -> torch.Tensor | None:
-        if not self.anchors or self._lambda == 0:
+    def penalty(self, ctx: LearnContext, xb: torch.Tensor, yb: torch.Tensor) -> torch.Tensor | None:
+        strength = ctx.config.ewc_lambda
+        if not self.anchors or strength == 0:
             return None
         total = torch.zeros(())
         params = dict(self.net.named_parameters())
         for anchor, fisher in zip(self.anchors, self.fishers):
             for name, p in params.items():
                 total = total + (fisher[name] * (p - anchor[name]) ** 2).sum()
-        return 0.5 * self._lambda * total
+        return 0.5 * strength * total
 
     def end_task(self, ctx: LearnContext, x: torch.Tensor, y: torch.Tensor) -> None:
         cfg: EWCConfig = ctx.config

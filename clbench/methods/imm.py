@@ -42,24 +42,20 @@ class IMM(TeacherLearner):
         self.task_params: list[dict[str, torch.Tensor]] = []
         self.fishers: list[dict[str, torch.Tensor]] = []
         self.init_params = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
-        self._cfg = config
-        self._gen: torch.Generator | None = None
 
     def start_task(self, ctx: LearnContext, x: torch.Tensor, y: torch.Tensor) -> None:
-        self._cfg = ctx.config
         start = self.task_params[-1] if (self.task_params and ctx.config.weight_transfer) else self.init_params
         self.net.load_state_dict(start)
-        self._gen = ctx.torch_rng
         if ctx.config.drop_transfer > 0 and self.task_params:
-            self._install_drop_transfer(self.task_params[-1], ctx.config.drop_transfer)
+            self._install_drop_transfer(self.task_params[-1], ctx.config.drop_transfer, ctx.torch_rng)
 
-    def _install_drop_transfer(self, prev: dict[str, torch.Tensor], rate: float) -> None:
+    def _install_drop_transfer(self, prev: dict[str, torch.Tensor], rate: float, gen: torch.Generator) -> None:
         """theta_hat = prev + mask * (theta - prev) / keep on every training forward."""
         for mod_name, module in self.net.named_modules():
             if isinstance(module, torch.nn.Linear):
                 for pname in ("weight", "bias"):
                     base = prev[f"{mod_name}.{pname}"]
-                    torch.nn.utils.parametrize.register_parametrization(module, pname, _DropTransfer(base, 1.0 - rate, self._gen))
+                    torch.nn.utils.parametrize.register_parametrization(module, pname, _DropTransfer(base, 1.0 - rate, gen))
 
     def _remove_drop_transfer(self) -> None:
         for module in self.net.modules():
@@ -68,14 +64,15 @@ class IMM(TeacherLearner):
                     if torch.nn.utils.parametrize.is_parametrized(module, pname):
                         torch.nn.utils.parametrize.remove_parametrizations(module, pname, leave_parametrized=False)
 
-    def penalty(self) -> torch.Tensor | None:
-        if not self.task_params or self._cfg.l2_transfer == 0:
+    def penalty(self, ctx: LearnContext, xb: torch.Tensor, yb: torch.Tensor) -> torch.Tensor | None:
+        strength = ctx.config.l2_transfer
+        if not self.task_params or strength == 0:
             return None
         prev = self.task_params[-1]
         total = torch.zeros(())
         for name, p in self._raw_params().items():
             total = total + ((p - prev[name]) ** 2).sum()
-        return self._cfg.l2_transfer * total
+        return strength * total
 
     def _raw_params(self) -> dict[str, torch.Tensor]:
         out = {}
@@ -124,7 +121,7 @@ class IMM(TeacherLearner):
 class _DropTransfer(torch.nn.Module):
     """Parametrization: dropout of the change from the previous task's parameter."""
 
-    def __init__(self, base: torch.Tensor, keep: float, gen: torch.Generator | None) -> None:
+    def __init__(self, base: torch.Tensor, keep: float, gen: torch.Generator) -> None:
         super().__init__()
         self.register_buffer("base", base.clone())
         self.keep = keep

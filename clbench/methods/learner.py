@@ -1,9 +1,11 @@
 """The base learner on teacher data: one network trained on each task's pairs in turn.
 
-Continual-learning baselines differ from it only in small hooks, so each stays a page long:
-``start_task`` before training, ``penalty`` added to the loss of every minibatch, ``end_task``
-after training (EWC computes its Fisher there, IMM merges there).  Finetune is this class with
-no hooks at all.
+Continual-learning baselines differ from it only in hooks, so each stays a page long; every
+hook gets the task's context: ``start_task`` before training, ``penalty`` added to the loss of
+every minibatch, ``after_backward`` between the backward pass and the optimiser step (gradient
+surgery: A-GEM, OGD), ``after_step`` after each optimiser step (SI's path integral, PackNet's
+masks), ``end_task`` after training (EWC computes its Fisher there, IMM merges there).
+Finetune is this class with no hooks at all.
 
 Inputs and targets are standardised, because joint velocities, positions and torques differ by
 orders of magnitude and an unscaled MSE would fit the torques alone.  By default the statistics
@@ -110,6 +112,7 @@ class TeacherLearner(Method):
 
     Config = LearnerConfig
     needs = frozenset({"teacher_data"})
+    build_keys = ("hidden",)
 
     def __init__(self, config: LearnerConfig, spec: SequenceSpec, streams: Streams) -> None:
         super().__init__(config, spec, streams)
@@ -118,16 +121,22 @@ class TeacherLearner(Method):
         self.y_stats = RunningMoments(spec.action_dim)
         self.tasks_learned = 0
 
-    # -- hooks for CL variants ---------------------------------------------------------------
+    # -- hooks for CL variants (inputs and targets arrive standardised) ------------------------
     def start_task(self, ctx: LearnContext, x: torch.Tensor, y: torch.Tensor) -> None:
-        """Before training on a task (normalised inputs/targets given)."""
+        """Before training on a task, with all its pairs."""
 
-    def penalty(self) -> torch.Tensor | None:
-        """Extra loss term added to every minibatch (None for none)."""
+    def penalty(self, ctx: LearnContext, xb: torch.Tensor, yb: torch.Tensor) -> torch.Tensor | None:
+        """Extra loss term for this minibatch (None for none)."""
         return None
 
+    def after_backward(self, ctx: LearnContext, xb: torch.Tensor, yb: torch.Tensor) -> None:
+        """The minibatch's gradients are in ``.grad``; the optimiser has not stepped yet."""
+
+    def after_step(self, ctx: LearnContext) -> None:
+        """After each optimiser step."""
+
     def end_task(self, ctx: LearnContext, x: torch.Tensor, y: torch.Tensor) -> None:
-        """After training on a task."""
+        """After training on a task, with all its pairs."""
 
     # -- the shared training loop -------------------------------------------------------------
     def task_pairs(self, ctx: LearnContext) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -140,9 +149,10 @@ class TeacherLearner(Method):
         mask[: actions.shape[-1]] = 1.0
         return x, y, mask
 
-    def _normalized(self, x: np.ndarray, y: np.ndarray, mask: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        cfg: LearnerConfig = self.config
-        if cfg.normalize == "running" or (cfg.normalize == "first" and self.tasks_learned == 0):
+    def _normalized(self, ctx: LearnContext, x: np.ndarray, y: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """Standardised pairs; this task's pairs join the statistics as its ``normalize`` says."""
+        mode = ctx.config.normalize
+        if mode == "running" or (mode == "first" and self.tasks_learned == 0):
             self.x_stats.update(x)
             self.y_stats.update(y)
         return self.x_stats.standardise(x), self.y_stats.standardise(y)
@@ -150,7 +160,7 @@ class TeacherLearner(Method):
     def learn(self, ctx: LearnContext) -> None:
         cfg: LearnerConfig = ctx.config
         x, y, mask = self.task_pairs(ctx)
-        xt, yt = self._normalized(x, y, mask)
+        xt, yt = self._normalized(ctx, x, y)
         mask_t = torch.as_tensor(mask, dtype=torch.float32)
         n_actions = mask_t.sum()  # once, not per minibatch
         self.start_task(ctx, xt, yt)
@@ -162,13 +172,16 @@ class TeacherLearner(Method):
             total = torch.zeros(())
             for b in range(steps_per_epoch):
                 idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
-                pred = self.net(xt[idx])
-                loss = (((pred - yt[idx]) ** 2) * mask_t).sum(1).mean() / n_actions
-                extra = self.penalty()
+                xb, yb = xt[idx], yt[idx]
+                pred = self.net(xb)
+                loss = (((pred - yb) ** 2) * mask_t).sum(1).mean() / n_actions
+                extra = self.penalty(ctx, xb, yb)
                 full = loss + extra if extra is not None else loss
                 opt.zero_grad()
                 full.backward()
+                self.after_backward(ctx, xb, yb)
                 opt.step()
+                self.after_step(ctx)
                 total += loss.detach()
             ctx.log("train/policy_loss", float(total) / steps_per_epoch, epoch)
             ctx.progress(epoch + 1, cfg.epochs)

@@ -26,6 +26,8 @@ metrics.json and the leaderboard.
 
 from __future__ import annotations
 
+import dataclasses
+
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -64,6 +66,8 @@ class MDGPSBatch(Method):
     # validation offsets, 10 seeds: 0.892 -> 1.000; docs/results/2026-12-17-smtgps-fit.md)
     task_defaults = {"pendulum": {"samples": 10, "local_init": "ilqr"},
                      "peg": {"policy_time": True, "sstep_inputs": "declared", "sstep_output": "declared"}}
+    # every condition of every task is learned at the first task: a per-task value would be ignored
+    build_keys = tuple(f.name for f in dataclasses.fields(MDGPSMethodConfig))
 
     @classmethod
     def check_config(cls, config: MDGPSMethodConfig, task: str) -> None:
@@ -122,4 +126,4 @@ class MDGPSBatch(Method):
         return {"policy": policy_state(self.policy)}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.policy = load_policy(state["policy"], tuple(self.config.policy_hidden))
+        self.policy = load_policy(state["policy"])

@@ -84,7 +84,6 @@ class PGPLConfig(MethodConfig):
                   "help": "input statistics of the frozen encoder: the first task's for every task, or each task's own "
                           "(task inference scores each candidate under its own statistics)"},
     )
-    curve_every: int = field(default=0, metadata={"min": 0, "help": "every N epochs, evaluate the current and earlier tasks (the paper's Figure 7; 0 = off)"})
 
 
 class VAE(nn.Module):
@@ -113,6 +112,7 @@ class PGPL(Method):
     Config = PGPLConfig
     needs = frozenset({"teacher_data"})
     task_defaults = {"door": {"epochs": 150}}
+    build_keys = ("encoder", "latent")  # the shared VAE; each head is built from its task's config
 
     def __init__(self, config: PGPLConfig, spec: SequenceSpec, streams: Streams) -> None:
         super().__init__(config, spec, streams)
@@ -120,6 +120,8 @@ class PGPL(Method):
         self.heads = nn.ModuleList()
         self.x_stats = nn.ModuleList()  # per learned task: the input statistics its head acts under
         self.y_stats = nn.ModuleList()
+        self.latent = config.latent
+        self.head_sizes: list[list[int]] = []  # per learned task: its head's hidden sizes
         self.rec_losses: list[float] = []  # mean training reconstruction loss per learned task
         self.primitive_means: list[list[float]] = []  # mean primitive per task (Figures 5-6)
 
@@ -159,6 +161,7 @@ class PGPL(Method):
 
         head = mlp([cfg.latent, *cfg.head, self.spec.action_dim], ctx.torch_rng)
         self.heads.append(head)
+        self.head_sizes.append(list(cfg.head))
         train_vae = first or not cfg.freeze_vae
         for p in self.vae.parameters():
             p.requires_grad_(train_vae)
@@ -209,9 +212,6 @@ class PGPL(Method):
             names = ("policy_loss", "reconstruction_loss", "kl") if train_vae else ("policy_loss",)
             for name, value in zip(names, (sums / steps).tolist()):
                 ctx.log(f"train/{name}", float(value), epoch)
-            if cfg.curve_every and ((epoch + 1) % cfg.curve_every == 0 or epoch + 1 == cfg.epochs):
-                for j in range(ctx.task_index + 1):  # each learned task with its own head
-                    ctx.log(f"eval/success/{ctx.spec.tasks[j]}", ctx.evaluate(j, j), epoch + 1)
             ctx.progress(epoch + 1, cfg.epochs)
         for p in self.vae.parameters():
             p.requires_grad_(False)
@@ -246,6 +246,7 @@ class PGPL(Method):
         return {
             "vae": self.vae.state_dict(),
             "heads": [h.state_dict() for h in self.heads],
+            "head_sizes": [list(h) for h in self.head_sizes],
             "x_stats": [st.state_dict() for st in self.x_stats],
             "y_stats": [s.state_dict() for s in self.y_stats],
             "rec_losses": list(self.rec_losses),
@@ -253,12 +254,12 @@ class PGPL(Method):
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        cfg: PGPLConfig = self.config
         self.vae.load_state_dict(state["vae"])
         self.heads = nn.ModuleList()
         self.y_stats = nn.ModuleList()
-        for h, s in zip(state["heads"], state["y_stats"]):
-            head = mlp([cfg.latent, *cfg.head, self.spec.action_dim], torch_generator(0))  # weights loaded next
+        self.head_sizes = [[int(v) for v in h] for h in state["head_sizes"]]
+        for h, s, sizes in zip(state["heads"], state["y_stats"], self.head_sizes):
+            head = mlp([self.latent, *sizes, self.spec.action_dim], torch_generator(0))  # weights loaded next
             head.load_state_dict(h)
             self.heads.append(head)
             stats = RunningMoments(self.spec.action_dim)

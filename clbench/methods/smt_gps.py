@@ -199,7 +199,7 @@ def policy_state(policy: GlobalPolicy | None) -> dict[str, Any] | None:
         return None
     st = policy.state_dict()
     return {
-        "net": st["net"], "obs_dim": policy.obs_dim, "act_dim": policy.act_dim,
+        "net": st["net"], "obs_dim": policy.obs_dim, "act_dim": policy.act_dim, "hidden": list(policy.hidden),
         "scale": None if st["scale"] is None else torch.from_numpy(st["scale"]),
         "bias": None if st["bias"] is None else torch.from_numpy(st["bias"]),
         "var": torch.from_numpy(st["var"]), "horizon": policy.horizon,
@@ -208,10 +208,11 @@ def policy_state(policy: GlobalPolicy | None) -> dict[str, Any] | None:
     }
 
 
-def load_policy(state: dict[str, Any] | None, hidden: tuple[int, ...]) -> GlobalPolicy | None:
+def load_policy(state: dict[str, Any] | None) -> GlobalPolicy | None:
     if state is None:
         return None
-    policy = GlobalPolicy(int(state["obs_dim"]), int(state["act_dim"]), tuple(hidden), 0, int(state.get("horizon", 0)))
+    hidden = tuple(int(h) for h in state["hidden"])
+    policy = GlobalPolicy(int(state["obs_dim"]), int(state["act_dim"]), hidden, 0, int(state.get("horizon", 0)))
     policy.load_state_dict({k: (v.numpy() if isinstance(v, torch.Tensor) and k != "net" else v) for k, v in state.items()})
     return policy
 
@@ -239,6 +240,8 @@ class SMTGPS(Method):
     task_defaults = {"pendulum": {"samples": 10, "local_init": "ilqr", "min_iterations": 1, "local_update": "mdgps"},
                      "peg": {"sstep_iterations": 8000, "policy_time": True, "sstep_inputs": "declared",
                              "sstep_output": "declared", "sstep_weight_decay": 0.0}}
+    # the global policy is built at the first condition and kept: its shape, inputs and output map
+    build_keys = ("policy_hidden", "policy_time", "sstep_inputs", "sstep_output")
 
     def __init__(self, config: SMTGPSConfig, spec: SequenceSpec, streams: Streams) -> None:
         super().__init__(config, spec, streams)
@@ -310,5 +313,5 @@ class SMTGPS(Method):
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.policy = load_policy(state["policy"], tuple(self.config.policy_hidden))
+        self.policy = load_policy(state["policy"])
         self.anchors = [term_from_state(a) for a in state["anchors"]]

@@ -125,6 +125,8 @@ class Task(ABC):
     # What the task offers methods: "env" (a Gymnasium env), "cost" (derivatives for
     # trajectory optimisation), "teacher_data" (a teacher that makes a dataset).
     provides: ClassVar[frozenset[str]] = frozenset({"env"})
+    # Members that make test conditions: hidden from learning methods (``tasks.view``)
+    test_only: ClassVar[frozenset[str]] = frozenset({"test_conditions"})
 
     def __init__(self, name: str, config: TaskConfig | None = None) -> None:
         self.name = name

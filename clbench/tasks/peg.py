@@ -210,6 +210,7 @@ class PegTask(MujocoTask):
     """Peg insertion: a PR2-like 7-DoF arm puts a peg in a hole; the arm base moves."""
 
     family: ClassVar[str] = "peg"
+    test_only: ClassVar[frozenset[str]] = frozenset({"test_conditions", "grid_conditions", "quarter_test_conditions"})
     description: ClassVar[str] = "PR2-like 7-DoF arm peg insertion; conditions move the arm base"
     Config: ClassVar[type[TaskConfig]] = PegConfig
     frame_skip: ClassVar[int] = 5
