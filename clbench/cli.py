@@ -127,6 +127,10 @@ def main(argv: list[str] | None = None) -> int:
     except ClbenchError as exc:
         sys.stderr.write(f"clbench: error: {exc}\n")
         return EXIT_USER_ERROR
+    except OSError as exc:  # a file system that refuses a write or a read part-way (full, read-only, gone)
+        where = f"{exc.filename}: " if exc.filename else ""
+        sys.stderr.write(f"clbench: error: {where}{exc.strerror or exc}\n")
+        return EXIT_USER_ERROR
     except KeyboardInterrupt:
         sys.stderr.write("clbench: interrupted\n")
         return 130

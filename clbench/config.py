@@ -4,7 +4,8 @@ Keys are namespaced by what they configure: a bare key (``epochs``) belongs to t
 ``task.KEY`` to the tasks, ``teacher.KEY`` to the teachers and ``protocol.KEY`` to the loop.
 ``KEY@TASK=VALUE`` restricts a value to one task of the sequence (``epochs@door=150``).  Values
 are parsed by the field's type and checked against the field's ``min`` / ``max`` / ``gt``
-metadata, so a typo or a nonsensical value is caught before anything is written.
+metadata (each element of a tuple; ``min_len`` bounds its length), so a typo or a nonsensical
+value is caught before anything is written.
 """
 
 from __future__ import annotations
@@ -25,16 +26,16 @@ NAMESPACES = ("task", "teacher", "protocol")
 class ProtocolConfig:
     """Settings of the evaluation loop itself (``--set protocol.KEY=``)."""
 
-    probe_rollouts: int = field(default=5, metadata={"min": 1, "help": "zero-action probe rollouts per evaluated task"})
-    probe_steps: int = field(default=10, metadata={"min": 1, "help": "steps of each probe rollout"})
-    eval_limit: int = field(default=0, metadata={"min": 0, "help": "evaluate only the first N conditions (0 = all)"})
+    probe_rollouts: int = field(default=5, metadata={"min": 1, "max": 1000, "help": "zero-action probe rollouts per evaluated task"})
+    probe_steps: int = field(default=10, metadata={"min": 1, "max": 10_000, "help": "steps of each probe rollout"})
+    eval_limit: int = field(default=0, metadata={"min": 0, "max": 10_000, "help": "evaluate only the first N conditions (0 = all)"})
     eval_set: str = field(
         default="test",
         metadata={"choices": ("test", "validation"), "help": "evaluate on the test sets, or on the validation conditions (hyper-parameter selection)"},
     )
     curve_every: int = field(
         default=0,
-        metadata={"min": 0, "help": "every N progress units of a task's learning (epochs for the teacher-data learners), "
+        metadata={"min": 0, "max": 10_000_000, "help": "every N progress units of a task's learning (epochs for the teacher-data learners), "
                                     "record each learned task's success on the evaluation set as curves (0 = off)"},
     )
     teachers: str = field(
@@ -94,17 +95,30 @@ def coerce(cls: type, key: str, raw: str, where: str) -> Any:
 
 
 def check_value(where: str, key: str, value: Any, meta: Any, raw: str | None = None) -> None:
-    """Raise a ClbenchError if ``value`` breaks the field metadata's min / max / gt / choices."""
+    """Raise a ClbenchError if ``value`` breaks the field metadata's min / max / gt / choices / min_len.
+
+    The numeric bounds of a tuple field hold for each of its elements.
+    """
     shown = raw if raw is not None else repr(value)
-    if isinstance(value, (int, float)) and not isinstance(value, bool):
-        if "min" in meta and value < meta["min"]:
-            raise ClbenchError(f"{where} key {key!r} must be >= {meta['min']}, got {shown}")
-        if "max" in meta and value > meta["max"]:
-            raise ClbenchError(f"{where} key {key!r} must be <= {meta['max']}, got {shown}")
-        if "gt" in meta and not value > meta["gt"]:
-            raise ClbenchError(f"{where} key {key!r} must be > {meta['gt']}, got {shown}")
+    if isinstance(value, tuple):
+        if len(value) < meta.get("min_len", 0):
+            raise ClbenchError(f"{where} key {key!r} must have at least {meta['min_len']} element(s), got {shown or repr(shown)}")
+        for element in value:
+            _check_number(where, key, element, meta, shown, " (each element)")
+    else:
+        _check_number(where, key, value, meta, shown, "")
     if "choices" in meta and value not in meta["choices"]:
         raise ClbenchError(f"{where} key {key!r} must be one of {', '.join(map(str, meta['choices']))}, got {shown}")
+
+
+def _check_number(where: str, key: str, value: Any, meta: Any, shown: str, each: str) -> None:
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if "min" in meta and value < meta["min"]:
+            raise ClbenchError(f"{where} key {key!r} must be >= {meta['min']}{each}, got {shown}")
+        if "max" in meta and value > meta["max"]:
+            raise ClbenchError(f"{where} key {key!r} must be <= {meta['max']}{each}, got {shown}")
+        if "gt" in meta and not value > meta["gt"]:
+            raise ClbenchError(f"{where} key {key!r} must be > {meta['gt']}{each}, got {shown}")
 
 
 def validate(config: Any, where: str) -> None:

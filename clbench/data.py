@@ -12,6 +12,7 @@ import hashlib
 import io
 import json
 import os
+import shutil
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -104,16 +105,28 @@ def load_cached(key: str, task_name: str) -> TeacherDataset | None:
         return None
     try:
         metadata = json.loads(meta_path.read_text())
+        if not isinstance(metadata, dict):
+            raise ValueError(f"its metadata is a JSON {type(metadata).__name__}, not an object")
         raw = arrays_path.read_bytes()
         if hashlib.sha256(raw).hexdigest() != metadata.get("sha256"):
             raise ValueError("content hash mismatch")
         return TeacherDataset.from_bytes(raw, metadata)
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+    except Exception as exc:  # whatever a damaged file raises (OSError, BadZipFile, KeyError, ...)
         warnings.warn(
-            f"teacher cache for {task_name} ({arrays_path.name}) is damaged ({exc}); regenerating",
+            f"teacher cache for {task_name} ({arrays_path.name}) is damaged ({type(exc).__name__}: {exc}); regenerating",
             stacklevel=2,
         )
+        _remove(arrays_path, meta_path)
         return None
+
+
+def _remove(*paths: Path) -> None:
+    """Clear a damaged cache entry, whatever took its place (a file or a directory)."""
+    for path in paths:
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        elif path.exists() or path.is_symlink():
+            path.unlink()
 
 
 def store(key: str, task_name: str, dataset: TeacherDataset) -> None:

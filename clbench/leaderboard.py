@@ -26,7 +26,7 @@ from clbench import metrics, runs
 from clbench.atomic import atomic_write_bytes
 from clbench.errors import ClbenchError
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 # column -> meaning (the README's schema table is generated from this)
 COLUMNS: dict[str, str] = {
     "sequence": "task names joined by commas, in learning order",
@@ -35,10 +35,13 @@ COLUMNS: dict[str, str] = {
     "task_aware": "True if the true task id was handed to the method",
     "seed": "run seed",
     "average_success": "mean success over all tasks after the last task",
-    "forgetting": "mean of R[after j][j] - R[after last][j] over j < T-1",
-    "max_forgetting": "mean of max_i R[after i][j] - R[after last][j] over j < T-1",
-    "bwt": "backward transfer, -forgetting (GEM form)",
-    "forward_transfer": "mean of R[after j-1][j] - R[init][j] over j >= 1 (GEM form)",
+    "episodes": "test episodes behind average_success (every task's final evaluation; n/a: a row older than schema 3)",
+    "average_success_wilson_lo": "lower end of the 95 % Wilson interval of average_success from those episodes",
+    "average_success_wilson_hi": "upper end of that interval",
+    "forgetting": "mean of R[after j][j] - R[after last][j] over j < T-1 (empty for one task)",
+    "max_forgetting": "mean of max_{l<T-1} R[after l][j] - R[after last][j] over j < T-1 (Chaudhry et al. 2018; empty for one task)",
+    "bwt": "backward transfer, -forgetting (GEM form; empty for one task)",
+    "forward_transfer": "mean of R[after j-1][j] - R[init][j] over j >= 1 (GEM form; empty for one task)",
     "task_id_accuracy": "fraction of correct task inferences (empty if the method infers none)",
     "final_success": "JSON object task -> success after the last task",
     "wall_time_s": "learning plus evaluation time of the run, seconds",
@@ -56,7 +59,7 @@ COLUMNS: dict[str, str] = {
 }
 AGGREGATED = ("average_success", "forgetting", "bwt", "forward_transfer", "task_id_accuracy")
 # the schema version that added each column after version 1: older CSVs show it as n/a
-ADDED_IN: dict[str, int] = {"teachers": 2}
+ADDED_IN: dict[str, int] = {"teachers": 2, "episodes": 3, "average_success_wilson_lo": 3, "average_success_wilson_hi": 3}
 NOT_AVAILABLE = "n/a"
 
 
@@ -71,14 +74,18 @@ def row_from_run(path: Path) -> dict[str, Any]:
         raise ClbenchError(f"{path} is not a clbench run directory")
     if not runs.is_finished(path):
         raise ClbenchError(f"{path} is not finished (no metrics.json); resume it first")
-    m = json.loads((path / runs.METRICS).read_text())
-    v = json.loads((path / "versions.json").read_text())
-    teachers_path = path / runs.TEACHERS
-    teachers = json.loads(teachers_path.read_text()) if teachers_path.exists() else {}
-    timing_path = path / "timing.json"
+    m = _run_json(path, runs.METRICS, dict)
+    missing = [k for k in RUN_METRICS if k not in m]
+    if missing:
+        raise ClbenchError(f"{path / runs.METRICS} is damaged (no {', '.join(missing)}); rerun with --resume to rebuild it")
+    v = _run_json(path, "versions.json", dict)
+    teachers = _run_json(path, runs.TEACHERS, dict) if (path / runs.TEACHERS).exists() else {}
     wall = 0.0
-    if timing_path.exists():
-        wall = float(sum(p["seconds"] for p in json.loads(timing_path.read_text())["phases"]))
+    if (path / "timing.json").exists():
+        try:
+            wall = float(sum(p["seconds"] for p in _run_json(path, "timing.json", dict)["phases"]))
+        except (KeyError, TypeError, ValueError):
+            raise ClbenchError(f"{path / 'timing.json'} is damaged (no phases with seconds)") from None
     tasks = list(m["sequence"])
     row = {
         "sequence": ",".join(tasks),
@@ -87,6 +94,9 @@ def row_from_run(path: Path) -> dict[str, Any]:
         "task_aware": bool(m.get("task_aware", False)),
         "seed": int(m["seed"]),
         "average_success": m["average_success"],
+        "episodes": int(sum(m["episodes_per_task"])) if "episodes_per_task" in m else None,
+        "average_success_wilson_lo": m["average_success_wilson95"][0] if "average_success_wilson95" in m else None,
+        "average_success_wilson_hi": m["average_success_wilson95"][1] if "average_success_wilson95" in m else None,
         "forgetting": m["forgetting"],
         "max_forgetting": m["max_forgetting"],
         "bwt": m["bwt"],
@@ -109,6 +119,46 @@ def row_from_run(path: Path) -> dict[str, Any]:
     return row
 
 
+# what a row needs of metrics.json
+RUN_METRICS = ("sequence", "method", "seed", "average_success", "forgetting", "max_forgetting", "bwt",
+               "forward_transfer", "final_success_per_task", "config_hash")
+
+
+def _run_json(run_dir: Path, name: str, kind: type) -> Any:
+    """A run file's JSON, a one-line ClbenchError if it is unreadable or of the wrong kind."""
+    try:
+        value = json.loads((run_dir / name).read_text())
+    except (OSError, ValueError) as exc:
+        raise ClbenchError(f"{run_dir / name} is damaged ({type(exc).__name__}); rerun with --resume to rebuild it") from None
+    if not isinstance(value, kind):
+        raise ClbenchError(f"{run_dir / name} is damaged (a JSON {type(value).__name__}, not an object)")
+    return value
+
+
+# columns that hold numbers (or are empty / n/a)
+NUMERIC = ("seed", "average_success", "episodes", "average_success_wilson_lo", "average_success_wilson_hi", "forgetting",
+           "max_forgetting", "bwt", "forward_transfer", "task_id_accuracy", "wall_time_s", "schema")
+
+
+def _check_cells(frame: pd.DataFrame, path: Path) -> None:
+    """Every numeric cell a number and every final_success a JSON object, else one line naming
+    the first bad cell (a CSV row number as a spreadsheet shows it: the header is row 1)."""
+    for col in NUMERIC:
+        values = frame[col]
+        blank = values.isna() | values.astype(str).str.strip().isin(["", NOT_AVAILABLE])
+        bad = ~blank & pd.to_numeric(values.where(~blank), errors="coerce").isna()
+        if bad.any():
+            k = int(np.flatnonzero(bad.to_numpy())[0])
+            raise ClbenchError(f"{path}: row {k + 2}, column {col} holds {values.iloc[k]!r}, not a number")
+    for k, cell in enumerate(frame["final_success"]):
+        try:
+            ok = isinstance(json.loads(str(cell)), dict)
+        except ValueError:
+            ok = False
+        if not ok:
+            raise ClbenchError(f"{path}: row {k + 2}, column final_success holds {cell!r}, not a JSON object")
+
+
 def read(path: Path) -> pd.DataFrame:
     """A leaderboard CSV, checked against the schema (an empty frame if the file is absent).
     A CSV of an older schema version reads too: the columns added since show as n/a."""
@@ -129,7 +179,9 @@ def read(path: Path) -> pd.DataFrame:
     if missing or extra:
         what = f"missing {', '.join(missing)}" if missing else f"unexpected {', '.join(extra)}"
         raise ClbenchError(f"{path} does not have the leaderboard schema v{SCHEMA_VERSION} ({what})")
-    return frame[list(COLUMNS)]
+    frame = frame[list(COLUMNS)]
+    _check_cells(frame, path)
+    return frame
 
 
 def _to_csv(frame: pd.DataFrame) -> bytes:
@@ -171,6 +223,13 @@ def publish(run_dirs: Iterable[Path], path: Path, replace: bool = False) -> int:
     is an error unless ``replace``."""
     new_rows = [row_from_run(Path(d)) for d in run_dirs]  # validate all before locking
     path = Path(path)
+    for parent in (path.parent, *path.parent.parents):
+        if parent.exists():
+            if not parent.is_dir():
+                raise ClbenchError(f"leaderboard directory {path.parent} cannot be made: {parent} is a file")
+            break
+    if path.is_dir():
+        raise ClbenchError(f"leaderboard {path} is a directory")
     path.parent.mkdir(parents=True, exist_ok=True)
     with FileLock(str(path) + ".lock", timeout=120):
         frame = read(path)
@@ -223,24 +282,41 @@ def aggregate(frame: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
                     reps=2000, confidence_interval_size=0.90, random_state=np.random.RandomState(seed),  # rliable 1.2's API
                 )
                 rec.update(iqm=float(point["m"][0]), iqm_lo=float(ci["m"][0][0]), iqm_hi=float(ci["m"][1][0]))
+        rec.update(_pooled_wilson(rows))
         out.append(rec)
     return pd.DataFrame(out)
+
+
+def _pooled_wilson(rows: pd.DataFrame) -> dict[str, float]:
+    """The 95 % Wilson interval of the success rate over every seed's final episodes pooled
+    (NaN when a row predates schema 3): episode noise, beside the seed CI's run-to-run spread."""
+    n = pd.to_numeric(rows["episodes"], errors="coerce")
+    rate = pd.to_numeric(rows["average_success"], errors="coerce")
+    if n.isna().any() or rate.isna().any() or not len(rows):
+        return {"wilson_lo": np.nan, "wilson_hi": np.nan, "episodes": np.nan}
+    lo, hi = metrics.wilson_interval(float(np.rint(rate * n).sum()), int(n.sum()))
+    return {"wilson_lo": lo, "wilson_hi": hi, "episodes": int(n.sum())}
+
+
+def _cell(value: Any) -> str:
+    return "n/a" if value is None or pd.isna(value) else f"{value:.3f}"
 
 
 def render_markdown(frame: pd.DataFrame) -> str:
     """A markdown table of ``aggregate`` output."""
     agg = aggregate(frame)
     lines = [
-        "| sequence | method | setting | seeds | average success (90 % CI) | IQM (90 % CI) | forgetting | BWT | FWT | task-ID acc. |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| sequence | method | setting | seeds | average success (90 % CI) | episodes (95 % Wilson) | IQM (90 % CI) | forgetting | BWT | FWT | task-ID acc. |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for _, r in agg.iterrows():
         tid = "" if pd.isna(r["task_id_accuracy"]) else f"{r['task_id_accuracy']:.3f}"
+        wilson = "n/a" if pd.isna(r["wilson_lo"]) else f"{int(r['episodes'])} [{r['wilson_lo']:.3f}, {r['wilson_hi']:.3f}]"
         lines.append(
             f"| {r['sequence']} | {r['method']} | {r['setting']}{' (task-aware)' if r['task_aware'] else ''} | {r['seeds']} "
-            f"| {r['average_success']:.3f} [{r['average_success_lo']:.3f}, {r['average_success_hi']:.3f}] "
+            f"| {r['average_success']:.3f} [{r['average_success_lo']:.3f}, {r['average_success_hi']:.3f}] | {wilson} "
             f"| {r['iqm']:.3f} [{r['iqm_lo']:.3f}, {r['iqm_hi']:.3f}] "
-            f"| {r['forgetting']:.3f} | {r['bwt']:.3f} | {r['forward_transfer']:.3f} | {tid} |"
+            f"| {_cell(r['forgetting'])} | {_cell(r['bwt'])} | {_cell(r['forward_transfer'])} | {tid} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -36,27 +36,32 @@ def forgetting_per_task(R: np.ndarray) -> np.ndarray:
     return np.array([R[j + 1, j] - R[-1, j] for j in range(T - 1)])
 
 
-def forgetting(R: np.ndarray) -> float:
-    """Mean after-learning forgetting over j < T-1; 0 for a single task (nothing to forget)."""
+def forgetting(R: np.ndarray) -> float | None:
+    """Mean after-learning forgetting over j < T-1; None for a single task (nothing is
+    learned after it, so there is nothing it could be forgotten by)."""
     f = forgetting_per_task(R)
-    return float(np.mean(f)) if f.size else 0.0
+    return float(np.mean(f)) if f.size else None
 
 
 def max_forgetting_per_task(R: np.ndarray) -> np.ndarray:
-    """max_{i<T-1} R[after i][j] - R[after T-1][j] for j < T-1 (rows from after task j on)."""
+    """Chaudhry et al. 2018 (RWalk, eq. 10): f_j = max_{l<T-1} R[after l][j] - R[after T-1][j]
+    for j < T-1.  The max runs over every row after a task before the last one, rows before
+    task j included (a task can be solved before it is learned); the init row is not a
+    learning stage and does not count."""
     R = _check(R)
     T = R.shape[1]
-    return np.array([np.max(R[j + 1 : T, j]) - R[-1, j] for j in range(T - 1)])
+    return np.array([np.max(R[1:T, j]) - R[-1, j] for j in range(T - 1)])
 
 
-def max_forgetting(R: np.ndarray) -> float:
+def max_forgetting(R: np.ndarray) -> float | None:
     f = max_forgetting_per_task(R)
-    return float(np.mean(f)) if f.size else 0.0
+    return float(np.mean(f)) if f.size else None
 
 
-def backward_transfer(R: np.ndarray) -> float:
-    """BWT = -mean_{j<T-1} F_j (GEM form): negative when tasks are forgotten."""
-    return 0.0 - forgetting(R) + 0.0  # + 0.0 turns -0.0 into 0.0
+def backward_transfer(R: np.ndarray) -> float | None:
+    """BWT = -mean_{j<T-1} F_j (GEM form): negative when tasks are forgotten; None for one task."""
+    f = forgetting(R)
+    return None if f is None else 0.0 - f + 0.0  # + 0.0 turns -0.0 into 0.0
 
 
 def forward_transfer_per_task(R: np.ndarray) -> np.ndarray:
@@ -66,9 +71,37 @@ def forward_transfer_per_task(R: np.ndarray) -> np.ndarray:
     return np.array([R[j, j] - R[0, j] for j in range(1, T)])
 
 
-def forward_transfer(R: np.ndarray) -> float:
+def forward_transfer(R: np.ndarray) -> float | None:
+    """Mean GEM forward transfer; None for a single task (no task comes after another)."""
     f = forward_transfer_per_task(R)
-    return float(np.mean(f)) if f.size else 0.0
+    return float(np.mean(f)) if f.size else None
+
+
+def wilson_interval(successes: float, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """The 95 % Wilson score interval of a success rate from n episodes (Wilson 1927): unlike
+    the normal approximation it stays inside [0, 1] and is not empty at 0 or n successes."""
+    if n <= 0:
+        return float("nan"), float("nan")
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
+def success_intervals(R: np.ndarray, episodes: list[int]) -> dict[str, object]:
+    """Wilson intervals of every success rate of a run: each R entry (task j from
+    ``episodes[j]`` test episodes), each task's final success, and the average success
+    (all final episodes pooled)."""
+    R = _check(R)
+    n = np.asarray(episodes, int)
+    wins = np.rint(R * n)  # a rate is a count of successes out of n
+    cells = [[list(wilson_interval(wins[i, j], int(n[j]))) for j in range(R.shape[1])] for i in range(R.shape[0])]
+    return {
+        "episodes_per_task": n.tolist(),
+        "R_wilson95": cells,
+        "final_success_wilson95": cells[-1],
+        "average_success_wilson95": list(wilson_interval(float(wins[-1].sum()), int(n.sum()))),
+    }
 
 
 def normalized_forward_transfer(auc_cl: np.ndarray, auc_ref: np.ndarray) -> float:
@@ -116,17 +149,21 @@ def bootstrap_ci(
 def conventions() -> dict[str, str]:
     return {
         "R": "rows: init, then after learning each task; columns: evaluated task; success rate over the test set",
-        "forgetting": "R[after j][j] - R[after last][j], mean over j < T-1 (after-learning reference)",
-        "max_forgetting": "max_{i<T-1} R[after i][j] - R[after last][j], mean over j < T-1",
-        "bwt": "-forgetting (GEM form)",
-        "forward_transfer": "R[after j-1][j] - R[init][j], mean over j >= 1 (GEM form)",
+        "forgetting": "R[after j][j] - R[after last][j], mean over j < T-1 (after-learning reference); null for one task",
+        "max_forgetting": "max over l < T-1 of R[after l][j] - R[after last][j], mean over j < T-1 (Chaudhry et al. 2018); "
+                          "rows after tasks before j count, the init row does not; null for one task",
+        "bwt": "-forgetting (GEM form); null for one task",
+        "forward_transfer": "R[after j-1][j] - R[init][j], mean over j >= 1 (GEM form); null for one task",
+        "wilson95": "95 % Wilson score interval of a success rate from its test episodes (average: all final episodes pooled)",
         "task_id_accuracy": "over evaluated pairs (after i, task j <= i) of task-agnostic runs",
         "ci": "percentile bootstrap of the mean across seeds, 90 %, 10000 resamples, seed 0",
     }
 
 
-def summarize(R: np.ndarray, true_ids: np.ndarray | None = None, inferred: np.ndarray | None = None) -> dict:
-    """All single-run metrics of section 4 as plain floats (for metrics.json)."""
+def summarize(R: np.ndarray, true_ids: np.ndarray | None = None, inferred: np.ndarray | None = None,
+              episodes: list[int] | None = None) -> dict:
+    """All single-run metrics of section 4 as plain floats (for metrics.json); with the number
+    of test episodes per task, the Wilson interval of every success rate too."""
     R = _check(R)
     out = {
         "average_success": average_success(R),
@@ -143,4 +180,6 @@ def summarize(R: np.ndarray, true_ids: np.ndarray | None = None, inferred: np.nd
         out["task_id_confusion"] = confusion_matrix(true_ids, inferred, R.shape[1]).tolist()
     else:
         out["task_id_accuracy"] = None
+    if episodes is not None:
+        out.update(success_intervals(R, episodes))
     return out

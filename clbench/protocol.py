@@ -15,6 +15,7 @@ import dataclasses
 import io
 import pickle
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +37,7 @@ from clbench.tasks.base import Task
 from clbench.tasks.view import TaskView
 
 CHECKPOINT_FORMAT = 1
+MAX_SEED = 2**63  # torch generators take 64-bit seeds
 
 
 @dataclass
@@ -86,8 +88,8 @@ def resolve(req: RunRequest) -> ResolvedRun:
 
 def _resolve_config(req: RunRequest) -> ResolvedRun:
     """The run a request describes, every name, key and value checked; touches no file."""
-    if isinstance(req.seed, bool) or not isinstance(req.seed, int) or req.seed < 0:
-        raise ClbenchError(f"seed must be a non-negative integer, got {req.seed!r}")
+    if isinstance(req.seed, bool) or not isinstance(req.seed, int) or not 0 <= req.seed < MAX_SEED:
+        raise ClbenchError(f"seed must be a non-negative integer below 2**63, got {req.seed!r}")
     names = expand_sequence(req.seq)
     method_cls = METHODS.get(req.method)
     overrides = cfg.parse_overrides(req.overrides)
@@ -125,6 +127,10 @@ def _resolve_config(req: RunRequest) -> ResolvedRun:
             raise ClbenchError(f"--set teacher.*: task {name!r} has no teacher")
         teacher_configs.append(teacher)
     protocol = cfg.apply(cfg.ProtocolConfig(), overrides, "protocol", None, "protocol")
+    for task in tasks:  # an empty evaluation or probe set must fail here, before anything is written
+        _nonempty(task, protocol.eval_set)
+        if not req.task_aware:
+            _nonempty(task, "test")  # the task-inference probe starts from test conditions
 
     spec = SequenceSpec(
         tasks=tuple(names),
@@ -151,6 +157,12 @@ def _resolve_config(req: RunRequest) -> ResolvedRun:
     config["config_hash"] = config_hash
     path = runs.run_dir(Path(req.out), runs.sequence_slug(names), req.method, req.seed, config_hash)
     return ResolvedRun(req, names, tasks, method_cls, method_configs, teacher_configs, protocol, spec, config, config_hash, path)
+
+
+def _nonempty(task: Task, which: str) -> None:
+    conditions = task.test_conditions() if which == "test" else task.validation_conditions()
+    if not conditions:
+        raise ClbenchError(f"task {task.name} has no {which} conditions")
 
 
 def _check_build_keys(method_cls: type[Method], method: str, names: list[str], configs: list[Any]) -> None:
@@ -207,13 +219,19 @@ def _evaluate_all(run: ResolvedRun, method: Method, after: int, results: _Result
     return row
 
 
-def _eval_batch(run: ResolvedRun, j: int) -> tuple[list[Any], Any]:
-    """Task j's evaluation conditions and their batch, built once per run and reused."""
+def _eval_conditions(run: ResolvedRun, j: int) -> list[Any]:
+    """Task j's evaluation conditions (its test or validation set, ``eval_limit`` applied)."""
     task = run.tasks[j]
     conditions = task.test_conditions() if run.protocol.eval_set == "test" else task.validation_conditions()
     if not conditions:
         raise ClbenchError(f"task {task.name} has no {run.protocol.eval_set} conditions")
-    conditions = conditions[: run.protocol.eval_limit] if run.protocol.eval_limit else conditions
+    return conditions[: run.protocol.eval_limit] if run.protocol.eval_limit else conditions
+
+
+def _eval_batch(run: ResolvedRun, j: int) -> tuple[list[Any], Any]:
+    """Task j's evaluation conditions and their batch, built once per run and reused."""
+    task = run.tasks[j]
+    conditions = _eval_conditions(run, j)
     key = (j, run.protocol.eval_set)
     if key not in run.sims:
         run.sims[key] = task.batch(conditions)
@@ -257,7 +275,9 @@ def save_checkpoint(run: ResolvedRun, index: int, method: Method, results: _Resu
 def load_checkpoint(path: Path) -> dict[str, Any]:
     """A checkpoint, loaded safely (tensors and plain containers only)."""
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch warns about a foreign pickle before refusing it
+            warnings.simplefilter("ignore")
+            payload = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         raise ClbenchError(f"checkpoint {path} refused: it is not a plain-data checkpoint ({str(exc).splitlines()[0]})") from None
     except Exception as exc:  # truncated zip, bad magic, ...
@@ -292,7 +312,10 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
     reporter = reporter or Reporter()
     req = run.request
     if req.resume and runs.is_finished(run.path):
-        return _finished_result(run)
+        finished = _finished_result(run)
+        if finished is not None:
+            return finished
+        reporter.message(f"{run.path / runs.METRICS} is damaged; rebuilding the outputs from the last checkpoint")
 
     torch.set_num_threads(1)
     # torch.use_deterministic_algorithms(True) would also import the compiler (1.5 s, measured)
@@ -314,8 +337,8 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
     latest = _latest_checkpoint(run) if req.resume and run.path.exists() else None
     if latest is not None:
         index, payload = latest
-        method.load_state_dict(payload["method"])
-        results = _Results(**payload["results"])
+        _load_state(method, payload, _checkpoint_path(run, index))
+        results = _results_from(payload, _checkpoint_path(run, index))
         start, resumed_from = index + 1, index
         message(f"resumed after task {index} ({run.task_names[index]})")
     else:
@@ -357,9 +380,9 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
         t2 = time.perf_counter()
         results.timing.append({"phase": "learn", "after_task": task.name, "seconds": t1 - t0})
         results.timing.append({"phase": "eval", "after_task": task.name, "seconds": t2 - t1})
-        save_checkpoint(run, i, method, results)
         message(f"after {task.name}: " + ", ".join(f"{n}={r:.3f}" for n, r in zip(run.task_names, row)))
-        _write_log(run, log_lines)
+        _write_log(run, log_lines)  # before the checkpoint: a task that counts as learned is in the log
+        save_checkpoint(run, i, method, results)
         reporter.task_finished(i, task.name, row, t2 - t0)
 
     if req.record:
@@ -410,10 +433,11 @@ def resolve_run_dir(run_dir: str | Path) -> ResolvedRun:
     run_dir = Path(run_dir)
     try:
         config = json.loads((run_dir / runs.CONFIG).read_text())
-    except (OSError, ValueError) as exc:
-        raise ClbenchError(f"{run_dir} is not a readable clbench run ({type(exc).__name__})") from None
-    req = RunRequest(method=config["method"], seq=",".join(config["sequence"]), seed=int(config["seed"]),
-                     out=run_dir, overrides=list(config["overrides"]), task_aware=bool(config["task_aware"]))
+        req = RunRequest(method=config["method"], seq=",".join(config["sequence"]), seed=int(config["seed"]),
+                         out=run_dir, overrides=list(config["overrides"]), task_aware=bool(config["task_aware"]))
+        config["config_hash"] = str(config["config_hash"])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise ClbenchError(f"{run_dir / runs.CONFIG} is not a readable clbench run config ({type(exc).__name__}: {exc})") from None
     run = _resolve_config(req)
     if run.config_hash != config["config_hash"]:
         raise ClbenchError(f"{run_dir} was made by another version of {config['method']} or its tasks "
@@ -436,8 +460,26 @@ def load_method(run_dir: str | Path, after_task: int | None = None) -> Method:
     if not path.exists():
         raise ClbenchError(f"{run_dir} has no checkpoint after task {after_task}")
     method = build_method(run)
-    method.load_state_dict(load_checkpoint(path)["method"])
+    _load_state(method, load_checkpoint(path), path)
     return method
+
+
+def _load_state(method: Method, payload: dict[str, Any], path: Path) -> None:
+    """``method.load_state_dict`` on a checkpoint's state, a ClbenchError if it does not fit."""
+    try:
+        method.load_state_dict(payload["method"])
+    except (KeyError, IndexError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
+        first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else ""
+        raise ClbenchError(f"checkpoint {path} does not fit method {method.name!r} ({type(exc).__name__}: {first}); "
+                           "delete it or rerun with --force") from None
+
+
+def _results_from(payload: dict[str, Any], path: Path) -> _Results:
+    try:
+        return _Results(**payload["results"])
+    except (KeyError, TypeError) as exc:
+        raise ClbenchError(f"checkpoint {path} holds no valid results ({type(exc).__name__}: {exc}); "
+                           "delete it or rerun with --force") from None
 
 
 def _no_teacher() -> Any:
@@ -464,7 +506,8 @@ def _write_outputs(run: ResolvedRun, results: _Results, resumed_from: int | None
     true_ids = np.array([r["true_id"] for r in counted], dtype=int)
     inferred = np.array([r["inferred_id"] for r in counted], dtype=int)
     has_inference = bool(counted) and bool(np.any(inferred >= 0))
-    summary = metrics.summarize(R, true_ids if has_inference else None, inferred if has_inference else None)
+    episodes = [len(_eval_conditions(run, j)) for j in range(len(run.tasks))]
+    summary = metrics.summarize(R, true_ids if has_inference else None, inferred if has_inference else None, episodes)
     summary.update(
         method=run.request.method,
         sequence=run.task_names,
@@ -488,11 +531,18 @@ def _write_outputs(run: ResolvedRun, results: _Results, resumed_from: int | None
     return RunResult(run.path, R, summary, run.task_names, resumed_from)
 
 
-def _finished_result(run: ResolvedRun) -> RunResult:
+def _finished_result(run: ResolvedRun) -> RunResult | None:
+    """The finished run's result, or None if its metrics.json does not read as this run's."""
     import json
 
-    summary = json.loads((run.path / runs.METRICS).read_text())
-    return RunResult(run.path, np.asarray(summary["R"], float), summary, run.task_names, None)
+    try:
+        summary = json.loads((run.path / runs.METRICS).read_text())
+        R = np.asarray(summary["R"], float)
+        if R.shape != (len(run.tasks) + 1, len(run.tasks)) or summary.get("config_hash") != run.config_hash:
+            raise ValueError("not this run's matrix")
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+    return RunResult(run.path, R, summary, run.task_names, None)
 
 
 def run(method: str, seq: str, seed: int = 0, out: str | Path = "runs", overrides: list[str] | None = None, **kwargs: Any) -> RunResult:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import tempfile
 import platform
 import subprocess
 from importlib.metadata import PackageNotFoundError, version
@@ -47,6 +48,12 @@ def check_writable(out: Path) -> None:
         raise ClbenchError(f"--out {out} is not a directory ({probe} is a file)")
     if not os.access(probe, os.W_OK | os.X_OK):
         raise ClbenchError(f"--out {out} is not writable")
+    try:  # permission bits do not tell a read-only file system (or a full disk): try it
+        fd, name = tempfile.mkstemp(prefix=".clbench-write-check-", dir=probe)
+        os.close(fd)
+        os.unlink(name)
+    except OSError as exc:
+        raise ClbenchError(f"--out {out} is not writable ({exc.strerror or type(exc).__name__})") from None
 
 
 def is_run_dir(path: Path) -> bool:

@@ -118,8 +118,9 @@ def load_shipped(task: Task, manifest: dict[str, Any]) -> datamod.TeacherDataset
             raise ValueError("SHA-256 differs from the manifest")
         dataset = datamod.TeacherDataset.from_bytes(raw, manifest)
         check_structure(dataset, task)
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise ClbenchError(f"shipped teacher dataset {arrays_path} is damaged ({exc}); reinstall clbench") from None
+    except Exception as exc:  # whatever a damaged file raises (OSError, BadZipFile, KeyError, ...)
+        raise ClbenchError(f"shipped teacher dataset {arrays_path} is damaged ({type(exc).__name__}: {exc}); "
+                           "reinstall clbench") from None
     return dataset
 
 

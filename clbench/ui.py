@@ -54,10 +54,14 @@ def print_summary(result: RunResult) -> None:
         table.add_row(label, *(f"{v:.3f}" for v in row))
     console.print(table)
     m = result.metrics
-    tid = m.get("task_id_accuracy")
+
+    def num(key: str) -> str:  # null for one task (forgetting, transfer) or no inference
+        return "n/a" if m.get(key) is None else f"{m[key]:.3f}"
+
+    wilson = m.get("average_success_wilson95")
+    interval = f" [{wilson[0]:.3f}, {wilson[1]:.3f}]" if wilson else ""
     console.print(
-        f"average success {m['average_success']:.3f}  forgetting {m['forgetting']:.3f}  "
-        f"BWT {m['bwt']:.3f}  FWT {m['forward_transfer']:.3f}  "
-        f"task-ID accuracy {'n/a' if tid is None else f'{tid:.3f}'}"
+        f"average success {num('average_success')}{interval}  forgetting {num('forgetting')}  "
+        f"BWT {num('bwt')}  FWT {num('forward_transfer')}  task-ID accuracy {num('task_id_accuracy')}"
     )
     console.print(f"run dir: {result.path}")

@@ -128,6 +128,28 @@ def test_show_and_render_aggregate_across_seeds(board: Path):
     assert "<table" in page.read_text()
 
 
+def test_the_board_carries_the_pooled_wilson_interval(board: Path, recorded_run):
+    """Each row has its episodes and Wilson interval; shown, the episodes of all seeds pool."""
+    frame = lb.read(board / lb.leaderboard_name(SEQ.split(",")))
+    metrics = json.loads((recorded_run.path / "metrics.json").read_text())
+    n = sum(metrics["episodes_per_task"])
+    assert n == 16 and list(frame["episodes"]) == [n] * 5  # 2 tasks x eval_limit 8
+    agg = lb.aggregate(frame)
+    lo, hi = lb.metrics.wilson_interval(round(0.2 * n) + round(0.4 * n) + round(0.6 * n) + round(0.8 * n) + n, 5 * n)
+    assert agg.loc[0, "episodes"] == 5 * n and agg.loc[0, "wilson_lo"] == pytest.approx(lo) and agg.loc[0, "wilson_hi"] == pytest.approx(hi)
+    assert f"{5 * n} [{lo:.3f}, {hi:.3f}]" in lb.render_markdown(frame)
+
+
+def test_a_schema_2_board_reads_with_the_wilson_columns_as_na(board: Path, tmp_path: Path):
+    frame = lb.read(board / lb.leaderboard_name(SEQ.split(",")))
+    old = frame.drop(columns=["episodes", "average_success_wilson_lo", "average_success_wilson_hi"]).assign(schema=2)
+    path = tmp_path / "old.csv"
+    old.to_csv(path, index=False)
+    back = lb.read(path)
+    assert (back["episodes"] == lb.NOT_AVAILABLE).all()
+    assert "| n/a |" in lb.render_markdown(back)
+
+
 def _chromium() -> str | None:
     return shutil.which("chromium") or shutil.which("chromium-browser")
 

@@ -73,7 +73,9 @@ def test_cache_key_changes_with_task_and_teacher_config():
 
 
 def test_unstable_physics_fails_that_episode_only():
-    task = make_task("pendulum@0", PendulumConfig(torque_limit=1e10))
+    unbounded = PendulumConfig()
+    object.__setattr__(unbounded, "torque_limit", 1e10)  # far past the settable range: the motor can blow the physics up
+    task = make_task("pendulum@0", unbounded)
 
     class Blaster:
         def act(self, obs, task_id):

@@ -106,29 +106,37 @@ ALGOS = ("ilqr", "mdgps", "pilqr")
 @dataclass(frozen=True)
 class TeacherConfig:
     algo: str = field(default="ilqr", metadata={"choices": ALGOS, "help": "teacher algorithm"})
-    trajectories_per_condition: int = 10
-    noise_std: float = 0.1  # relative to the noise scale (default: the torque limit)
-    noise_smoothing: float = 2.0  # Gaussian kernel sigma, control steps (0 = white)
-    ilqr_iterations: int = 100  # per stage and initial guess
-    ilqr_random_restarts: int = 2  # smooth random guesses beside zero and +-10 %
-    ilqr_tol: float = 1e-6
-    constrained_gains: bool = True  # gains zero on controls saturated in the nominal
-    control_margin: float = 0.0  # plan within (1 - margin) of each half-range; feedback uses all
-    # GPS teachers (mdgps, pilqr): None = the algorithm's default (MDGPSConfig / PILQRConfig)
-    gps_iterations: int | None = field(default=None, metadata={"min": 1, "help": "GPS iterations"})
-    gps_samples: int | None = field(default=None, metadata={"min": 2, "help": "samples per condition and iteration"})
-    gps_kl_step: float | None = field(
-        default=None, metadata={"gt": 0.0, "help": "MDGPS kl_step; PILQR: multiplier of its per-step KL bounds"}
+    trajectories_per_condition: int = field(default=10, metadata={"min": 1, "max": 1000, "help": "noisy rollouts per training condition"})
+    noise_std: float = field(
+        default=0.1, metadata={"min": 0.0, "max": 10.0, "help": "dataset rollouts' noise std, relative to the noise scale (default: the torque limit)"}
     )
-    gps_init_var: float | None = field(default=None, metadata={"gt": 0.0, "help": "init_lqr variance"})
-    gps_noise_smoothing: float | None = field(default=None, metadata={"min": 0.0, "help": "noise filter sigma (steps)"})
-    gps_policy_hidden: tuple[int, ...] | None = field(default=None, metadata={"help": "MDGPS policy hidden sizes"})
-    gps_sstep_iterations: int | None = field(default=None, metadata={"min": 1, "help": "MDGPS Adam steps per S-step"})
+    noise_smoothing: float = field(
+        default=2.0, metadata={"min": 0.0, "max": 1000.0, "help": "Gaussian noise kernel sigma, control steps (0 = white)"}
+    )
+    ilqr_iterations: int = field(default=100, metadata={"min": 1, "max": 100_000, "help": "iLQR iterations per stage and initial guess"})
+    ilqr_random_restarts: int = field(
+        default=2, metadata={"min": 0, "max": 100, "help": "smooth random initial guesses beside zero and +-10 %"}
+    )
+    ilqr_tol: float = field(default=1e-6, metadata={"min": 0.0, "max": 1.0, "help": "iLQR relative cost reduction counted as converged"})
+    constrained_gains: bool = True  # gains zero on controls saturated in the nominal
+    control_margin: float = field(
+        default=0.0, metadata={"min": 0.0, "max": 0.9, "help": "plan within (1 - margin) of each half-range; feedback uses all"}
+    )
+    # GPS teachers (mdgps, pilqr): None = the algorithm's default (MDGPSConfig / PILQRConfig)
+    gps_iterations: int | None = field(default=None, metadata={"min": 1, "max": 1000, "help": "GPS iterations"})
+    gps_samples: int | None = field(default=None, metadata={"min": 2, "max": 1000, "help": "samples per condition and iteration"})
+    gps_kl_step: float | None = field(
+        default=None, metadata={"gt": 0.0, "max": 100.0, "help": "MDGPS kl_step; PILQR: multiplier of its per-step KL bounds"}
+    )
+    gps_init_var: float | None = field(default=None, metadata={"gt": 0.0, "max": 1e4, "help": "init_lqr variance"})
+    gps_noise_smoothing: float | None = field(default=None, metadata={"min": 0.0, "max": 1000.0, "help": "noise filter sigma (steps)"})
+    gps_policy_hidden: tuple[int, ...] | None = field(default=None, metadata={"min": 1, "max": 4096, "min_len": 1, "help": "MDGPS policy hidden sizes"})
+    gps_sstep_iterations: int | None = field(default=None, metadata={"min": 1, "max": 1_000_000, "help": "MDGPS Adam steps per S-step"})
     gps_sample_noise: float = field(
-        default=1.0, metadata={"min": 0.0, "help": "dataset rollouts: multiplier of the controllers' noise std"}
+        default=1.0, metadata={"min": 0.0, "max": 100.0, "help": "dataset rollouts: multiplier of the controllers' noise std"}
     )
     gps_dataset_noise_smoothing: float | None = field(
-        default=None, metadata={"min": 0.0, "help": "dataset rollouts: noise filter sigma in steps (None = the algorithm's)"}
+        default=None, metadata={"min": 0.0, "max": 1000.0, "help": "dataset rollouts: noise filter sigma in steps (None = the algorithm's)"}
     )
     gps_dataset_controllers: str = field(
         default="success",

@@ -25,17 +25,17 @@ from clbench.seeding import Streams, global_seed
 
 @dataclass(frozen=True)
 class DDPGConfig(MethodConfig):
-    steps: int = field(default=20000, metadata={"min": 1, "help": "environment steps per task"})
-    learning_starts: int = field(default=10000, metadata={"min": 0, "help": "random steps before learning, per task"})
-    buffer_size: int = field(default=200000, metadata={"min": 1})
-    batch_size: int = field(default=256, metadata={"min": 1})
+    steps: int = field(default=20000, metadata={"min": 1, "max": 10_000_000, "help": "environment steps per task"})
+    learning_starts: int = field(default=10000, metadata={"min": 0, "max": 10_000_000, "help": "random steps before learning, per task"})
+    buffer_size: int = field(default=200000, metadata={"min": 1, "max": 10_000_000})
+    batch_size: int = field(default=256, metadata={"min": 1, "max": 1_000_000})
     gamma: float = field(default=0.98, metadata={"min": 0.0, "max": 1.0})
     tau: float = field(default=0.005, metadata={"gt": 0.0, "max": 1.0})
-    lr: float = field(default=1e-3, metadata={"gt": 0.0})
-    noise_std: float = field(default=0.1, metadata={"min": 0.0, "help": "Gaussian action noise (in [-1, 1] units)"})
-    net: tuple[int, ...] = field(default=(400, 300), metadata={"help": "actor and critic hidden sizes"})
-    train_freq: int = field(default=1, metadata={"min": 1})
-    gradient_steps: int = field(default=1, metadata={"min": 1})
+    lr: float = field(default=1e-3, metadata={"gt": 0.0, "max": 1.0})
+    noise_std: float = field(default=0.1, metadata={"min": 0.0, "max": 2.0, "help": "Gaussian action noise (in [-1, 1] units)"})
+    net: tuple[int, ...] = field(default=(400, 300), metadata={"min": 1, "max": 4096, "min_len": 1, "help": "actor and critic hidden sizes"})
+    train_freq: int = field(default=1, metadata={"min": 1, "max": 100_000})
+    gradient_steps: int = field(default=1, metadata={"min": 1, "max": 10_000})
 
 
 class _SpacesEnv(gym.Env):

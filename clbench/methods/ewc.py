@@ -23,7 +23,7 @@ from clbench.seeding import Streams
 
 @dataclass(frozen=True)
 class EWCConfig(LearnerConfig):
-    ewc_lambda: float = field(default=100.0, metadata={"min": 0.0, "help": "penalty strength (sweep it: clbench sweep --vary ewc_lambda=...)"})
+    ewc_lambda: float = field(default=100.0, metadata={"min": 0.0, "max": 1e6, "help": "penalty strength (sweep it: clbench sweep --vary ewc_lambda=...)"})
     fisher: str = field(default="expected", metadata={"choices": ("expected", "empirical"), "help": "Fisher of the Gaussian-output likelihood"})
     mode: str = field(default="separate", metadata={"choices": ("separate", "online"), "help": "one penalty per task, or one accumulated penalty"})
     gamma: float = field(default=1.0, metadata={"min": 0.0, "max": 1.0, "help": "online mode: decay of the accumulated Fisher"})

@@ -26,7 +26,7 @@ from clbench.seeding import Streams
 class IMMConfig(LearnerConfig):
     merge: str = field(default="mean", metadata={"choices": ("mean", "mode"), "help": "mean-IMM or mode-IMM (Fisher-weighted)"})
     alpha: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0, "help": "merge weight of the newest task"})
-    l2_transfer: float = field(default=1e-4, metadata={"min": 0.0, "help": "L2-transfer strength toward the previous task's parameters (0 = off)"})
+    l2_transfer: float = field(default=1e-4, metadata={"min": 0.0, "max": 1e6, "help": "L2-transfer strength toward the previous task's parameters (0 = off)"})
     drop_transfer: float = field(default=0.0, metadata={"min": 0.0, "max": 0.95, "help": "drop-transfer rate of the parameter change (0 = off)"})
     weight_transfer: bool = field(default=True, metadata={"help": "initialise each task from the previous task's parameters"})
 

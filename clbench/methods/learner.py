@@ -32,11 +32,11 @@ from clbench.seeding import Streams
 
 @dataclass(frozen=True)
 class LearnerConfig(MethodConfig):
-    hidden: tuple[int, ...] = field(default=(64, 100, 64, 32), metadata={"help": "hidden layer sizes (the PGPL paper's baselines)"})
-    lr: float = field(default=1e-3, metadata={"gt": 0.0, "help": "Adam learning rate"})
-    batch_size: int = field(default=25, metadata={"min": 1, "help": "minibatch size"})
-    epochs: int = field(default=100, metadata={"min": 1, "help": "passes over the task's teacher pairs"})
-    weight_decay: float = field(default=0.0, metadata={"min": 0.0, "help": "Adam weight decay"})
+    hidden: tuple[int, ...] = field(default=(64, 100, 64, 32), metadata={"min": 1, "max": 4096, "min_len": 1, "help": "hidden layer sizes (the PGPL paper's baselines)"})
+    lr: float = field(default=1e-3, metadata={"gt": 0.0, "max": 1.0, "help": "Adam learning rate"})
+    batch_size: int = field(default=25, metadata={"min": 1, "max": 1_000_000, "help": "minibatch size"})
+    epochs: int = field(default=100, metadata={"min": 1, "max": 100_000, "help": "passes over the task's teacher pairs"})
+    weight_decay: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0, "help": "Adam weight decay"})
     normalize: str = field(
         default="first",
         metadata={"help": "standardise inputs/targets: first task's stats (frozen), running, or none", "choices": ("first", "running", "none")},

@@ -47,18 +47,18 @@ from clbench.seeding import Streams, torch_generator
 
 @dataclass(frozen=True)
 class PGPLConfig(MethodConfig):
-    encoder: tuple[int, ...] = field(default=(64, 32), metadata={"help": "encoder hidden sizes (input: state dim)"})
-    latent: int = field(default=10, metadata={"min": 1, "help": "number of state primitives"})
-    head: tuple[int, ...] = field(default=(32,), metadata={"help": "policy head hidden sizes"})
-    rec_weight: float = field(default=0.7, metadata={"min": 0.0, "help": "alpha: weight of the reconstruction loss"})
+    encoder: tuple[int, ...] = field(default=(64, 32), metadata={"min": 1, "max": 4096, "min_len": 1, "help": "encoder hidden sizes (input: state dim)"})
+    latent: int = field(default=10, metadata={"min": 1, "max": 1024, "help": "number of state primitives"})
+    head: tuple[int, ...] = field(default=(32,), metadata={"min": 1, "max": 4096, "min_len": 1, "help": "policy head hidden sizes"})
+    rec_weight: float = field(default=0.7, metadata={"min": 0.0, "max": 1e6, "help": "alpha: weight of the reconstruction loss"})
     rec_reduction: str = field(
         default="sum",
         metadata={"help": "reconstruction error over state dims: summed (the Gaussian negative log-likelihood, eq. 4) or averaged", "choices": ("sum", "mean")},
     )
-    kl_weight: float = field(default=0.001, metadata={"min": 0.0, "help": "beta: weight of the KL term"})
-    lr: float = field(default=1e-3, metadata={"gt": 0.0, "help": "Adam learning rate"})
-    batch_size: int = field(default=25, metadata={"min": 1})
-    epochs: int = field(default=100, metadata={"min": 1, "help": "epochs (paper: 100 peg, 150 door)"})
+    kl_weight: float = field(default=0.001, metadata={"min": 0.0, "max": 1e6, "help": "beta: weight of the KL term"})
+    lr: float = field(default=1e-3, metadata={"gt": 0.0, "max": 1.0, "help": "Adam learning rate"})
+    batch_size: int = field(default=25, metadata={"min": 1, "max": 1_000_000})
+    epochs: int = field(default=100, metadata={"min": 1, "max": 100_000, "help": "epochs (paper: 100 peg, 150 door)"})
     head_input: str = field(
         default="mean",
         metadata={"help": "what the heads are trained on: sampled primitives mu + std * eps (the paper's eq. 2) or their mean", "choices": ("sample", "mean")},

@@ -105,7 +105,7 @@ class PegConfig(TaskConfig):
     """Peg-insertion settings (``--set task.KEY=VALUE``)."""
 
     success_threshold: float = field(
-        default=0.06, metadata={"gt": 0.0, "help": "success iff final peg-tip distance (m) < this"}
+        default=0.06, metadata={"gt": 0.0, "max": 1.0, "help": "success iff final peg-tip distance (m) < this"}
     )
     horizon: int = field(default=100, metadata={"min": 1, "max": 10000, "help": "control steps per episode"})
     grid_n: int = field(default=9, metadata={"min": 2, "max": 50, "help": "peg test grid is grid_n x grid_n"})
@@ -114,10 +114,10 @@ class PegConfig(TaskConfig):
         metadata={"min": 1, "max": 10000, "help": "peg@k test positions (30 Table III, 70 Figure 4)"},
     )
     torque_weight: float = field(
-        default=1e-3, metadata={"min": 0.0, "help": "torque cost wu = torque_weight / PR2_GAINS"}
+        default=1e-3, metadata={"min": 0.0, "max": 1e6, "help": "torque cost wu = torque_weight / PR2_GAINS"}
     )
     final_multiplier: float = field(
-        default=10.0, metadata={"min": 0.0, "help": "wp multiplier of the final FK term"}
+        default=10.0, metadata={"min": 0.0, "max": 1e6, "help": "wp multiplier of the final FK term"}
     )
     timed_path: bool = field(
         default=True, metadata={"help": "teacher cost: running FK target follows a timed path above the hole"}
@@ -135,7 +135,7 @@ class PegConfig(TaskConfig):
     )
     posture_weight: float = field(
         default=10.0,
-        metadata={"min": 0.0, "help": "with timed_path: weight of 0.5 |q - q_ref(t)|^2 (IK on the path)"},
+        metadata={"min": 0.0, "max": 1e6, "help": "with timed_path: weight of 0.5 |q - q_ref(t)|^2 (IK on the path)"},
     )
     psd_hessian: bool = field(
         default=True,

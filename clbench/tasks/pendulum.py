@@ -71,34 +71,34 @@ def _meta(help: str, **bounds: float) -> dict[str, Any]:
 class PendulumConfig(TaskConfig):
     """Physical model, test-set perturbations, success thresholds and cost weights."""
 
-    mass: float = field(default=1.0, metadata=_meta("bob (or rod) mass, kg", gt=0.0))
-    length: float = field(default=1.0, metadata=_meta("hinge to bob distance, m", gt=0.0))
+    mass: float = field(default=1.0, metadata=_meta("bob (or rod) mass, kg", gt=0.0, max=100.0))
+    length: float = field(default=1.0, metadata=_meta("hinge to bob distance, m", gt=0.0, max=10.0))
     mass_model: str = field(
         default="point",
         metadata={"help": "'point' (all mass in the bob) or 'rod' (uniform rod)", "choices": ("point", "rod")},
     )
-    gravity: float = field(default=9.81, metadata=_meta("gravity magnitude, m/s^2", min=0.0))
-    torque_limit: float = field(default=3.0, metadata=_meta("motor ctrlrange +-, Nm", gt=0.0))
-    damping: float = field(default=0.0, metadata=_meta("hinge damping, Nm s/rad", min=0.0))
+    gravity: float = field(default=9.81, metadata=_meta("gravity magnitude, m/s^2", min=0.0, max=100.0))
+    torque_limit: float = field(default=3.0, metadata=_meta("motor ctrlrange +-, Nm", gt=0.0, max=1000.0))
+    damping: float = field(default=0.0, metadata=_meta("hinge damping, Nm s/rad", min=0.0, max=100.0))
     success_angle: float = field(
-        default=0.1 * math.pi, metadata=_meta("success if final |theta| below, rad", gt=0.0)
+        default=0.1 * math.pi, metadata=_meta("success if final |theta| below, rad", gt=0.0, max=math.pi)
     )
     success_velocity: float = field(
-        default=0.5, metadata=_meta("success if final |theta_dot| below, rad/s", gt=0.0)
+        default=0.5, metadata=_meta("success if final |theta_dot| below, rad/s", gt=0.0, max=100.0)
     )
     test_angle_jitter: float = field(
-        default=0.05 * math.pi, metadata=_meta("test starts: theta0 +- U(jitter), rad", min=0.0)
+        default=0.05 * math.pi, metadata=_meta("test starts: theta0 +- U(jitter), rad", min=0.0, max=math.pi)
     )
     test_velocity_jitter: float = field(
-        default=0.2, metadata=_meta("test starts: theta_dot0 = U(+-jitter), rad/s", min=0.0)
+        default=0.2, metadata=_meta("test starts: theta_dot0 = U(+-jitter), rad/s", min=0.0, max=100.0)
     )
-    n_test: int = field(default=50, metadata=_meta("test starts per task", min=1))
-    n_validation: int = field(default=10, metadata=_meta("validation starts per task", min=0))
-    w_u: float = field(default=0.01, metadata=_meta("cost weight of 0.5 u^2", min=0.0))
-    w_angle: float = field(default=1.0, metadata=_meta("cost weight of 0.5 wrap(theta)^2", min=0.0))
-    w_velocity: float = field(default=0.1, metadata=_meta("cost weight of 0.5 theta_dot^2", min=0.0))
+    n_test: int = field(default=50, metadata=_meta("test starts per task", min=1, max=10_000))
+    n_validation: int = field(default=10, metadata=_meta("validation starts per task", min=0, max=10_000))
+    w_u: float = field(default=0.01, metadata=_meta("cost weight of 0.5 u^2", min=0.0, max=1e6))
+    w_angle: float = field(default=1.0, metadata=_meta("cost weight of 0.5 wrap(theta)^2", min=0.0, max=1e6))
+    w_velocity: float = field(default=0.1, metadata=_meta("cost weight of 0.5 theta_dot^2", min=0.0, max=1e6))
     final_weight: float = field(
-        default=50.0, metadata=_meta("extra multiple of the state cost at the last step", min=0.0)
+        default=50.0, metadata=_meta("extra multiple of the state cost at the last step", min=0.0, max=1e6)
     )
 
 

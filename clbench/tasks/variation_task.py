@@ -42,7 +42,7 @@ class ScriptedTeacherConfig:
     4 x 10 gave 0.00, 20 x 2 gave 0.50 and 40 x 1 gave 0.90 success.
     """
 
-    trajectories_per_condition: int = field(default=1, metadata={"min": 1, "help": "rollouts per training variation"})
+    trajectories_per_condition: int = field(default=1, metadata={"min": 1, "max": 1000, "help": "rollouts per training variation"})
     noise_std: float = field(default=0.1, metadata={"min": 0.0, "max": 2.0, "help": "std of the noise on the applied action (range [-1, 1])"})
     evaluate_test: bool = field(default=True, metadata={"help": "also measure the noise-free teacher on the test set"})
     seed: int = field(default=0, metadata={"min": 0, "help": "noise seed"})
