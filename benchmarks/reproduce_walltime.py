@@ -2,7 +2,7 @@
 
 Runs the command the way a user does (a subprocess, default workers = one per core) into a
 fresh runs folder and a scratch leaderboard folder, then prints the total and each run's own
-learn / eval time from its ``timing.json``, so a slow method shows.  Target (issue 5):
+learn / eval time from its ``timing.json``, so a slow method shows.  Target:
 ``pgpl-table2`` under 15 minutes on 2 cores.
 
     python benchmarks/reproduce_walltime.py [--target pgpl-table2] [--seeds 0:5] [--cache DIR]

@@ -2,7 +2,7 @@
 
 Runs the same command twice as a subprocess — the way a user runs it, torch import included —
 first against an empty teacher cache, then against the cache the first run filled, each into a
-fresh output folder.  Target (issue 5): warm ``--method pgpl --seq peg,door`` under 60 s.
+fresh output folder.  Target: warm ``--method pgpl --seq peg,door`` under 60 s.
 
     python benchmarks/run_walltime.py [--method pgpl] [--seq peg,door] [--cache DIR] [--warm-only]
 """

@@ -1,4 +1,4 @@
-"""How much of SMT-GPS's gap to the batch upper bound on ``peg4`` is consolidation (issue #6):
+"""How much of SMT-GPS's gap to the batch upper bound on ``peg4`` is consolidation:
 the EWC term's curvature model against a memory that SMT-GPS is not allowed to keep.
 
     python benchmarks/smtgps_consolidation.py --seeds 0:5 [--workers 2] [--method mdgps] [--replay] [--set fisher=kronecker ...]

@@ -1,4 +1,4 @@
-"""Global-policy quality of MDGPS on ``peg`` (issue #4): success on the 9 x 9 grid and on peg4's
+"""Global-policy quality of MDGPS on ``peg``: success on the 9 x 9 grid and on peg4's
 120 test positions, for MDGPS settings given on the command line.
 
     python benchmarks/smtgps_policy_study.py --seeds 0:4 [--workers 2] [--set sample_on_policy=true ...]
