@@ -30,7 +30,10 @@ BYTE_EQUAL = ("matrix.csv", "grids.csv")
 
 
 def _run_dir(root: Path, method: str, seq: str) -> Path:
-    found = sorted((root / seq.replace(",", "-") / method).glob("seed0-*"))
+    from clbench.registry import expand_sequence
+    from clbench.runs import sequence_slug
+
+    found = sorted((root / sequence_slug(expand_sequence(seq)) / method).glob("seed0-*"))
     if len(found) != 1:
         raise SystemExit(f"expected one run of {method} on {seq} under {root}, found {len(found)}")
     return found[0]
