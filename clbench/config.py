@@ -76,6 +76,9 @@ def parse_overrides(items: Iterable[str]) -> list[Override]:
     return out
 
 
+_PROTOCOL_KEYS = frozenset(f.name for f in dataclasses.fields(ProtocolConfig))
+
+
 def _hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
@@ -84,7 +87,8 @@ def coerce(cls: type, key: str, raw: str, where: str) -> Any:
     """Parse ``raw`` as the type of field ``key`` of dataclass ``cls`` and check its range."""
     fields = {f.name: f for f in dataclasses.fields(cls)}
     if key not in fields:
-        raise ClbenchError(f"unknown {where} key {key!r}{did_you_mean(key, fields)}; known: {', '.join(sorted(fields)) or 'none'}")
+        elsewhere = " (it is a protocol key: protocol." + key + ")" if key in _PROTOCOL_KEYS and cls is not ProtocolConfig else ""
+        raise ClbenchError(f"unknown {where} key {key!r}{elsewhere or did_you_mean(key, fields)}; known: {', '.join(sorted(fields)) or 'none'}")
     typ = _hints(cls)[key]
     try:
         value = _parse(typ, raw)

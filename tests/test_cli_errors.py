@@ -32,6 +32,7 @@ CASES = [
     (["run", "--method", "finetune", "--seq", "pendulum,pendulum@1"], "twice"),
     (BASE + ["--set", "epoch=3"], "unknown method finetune key 'epoch' (did you mean 'epochs'?)"),
     (BASE + ["--set", "epochs=three"], "wants int"),
+    (BASE + ["--set", "curve_every=5"], "it is a protocol key: protocol.curve_every"),
     (BASE + ["--set", "epochs=0"], "must be >= 1"),
     (BASE + ["--set", "lr=0"], "must be > 0.0"),
     (BASE + ["--set", "lr=-1e-3"], "must be > 0.0"),
