@@ -17,7 +17,9 @@ tasks with the loop.  The policy evaluated is by default a behaviour clone of th
 touches it, as the policies of a real evaluation do; ``--policy still`` (tiny random weights,
 the arm hangs and touches nothing) is the case where the rollout bound is the same physics.
 
-    python benchmarks/eval_lower_bound.py [--task peg] [--repeats 5] [--policy cloned|still]
+    python benchmarks/eval_lower_bound.py [--task peg|door|pendulum|pendulum@1] [--repeats 5] [--policy cloned|still]
+
+A family or sequence (``--task pendulum``) measures each of its tasks in turn.
 """
 
 from __future__ import annotations
@@ -35,7 +37,8 @@ from clbench.methods.base import LearnContext, SequenceSpec
 from clbench.methods.finetune import Finetune
 from clbench.methods.learner import LearnerConfig
 from clbench.teachers import teacher_dataset
-from clbench.registry import make_task
+from clbench.errors import ClbenchError
+from clbench.registry import expand_sequence, make_task
 from clbench.tasks.mujoco_sim import set_physical_state
 from clbench.tasks.view import TaskView
 from clbench.seeding import run_streams, task_streams
@@ -51,7 +54,17 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=20, help="behaviour-cloning epochs for --policy cloned")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    task = make_task(args.task)
+    try:  # the names users type: a task, a family or a sequence (every task of it, in turn)
+        names = expand_sequence(args.task)
+    except ClbenchError as exc:
+        raise SystemExit(f"eval_lower_bound: {exc}") from None
+    for name in names:
+        measure(name, args)
+
+
+def measure(task_name: str, args: argparse.Namespace) -> None:
+    """Time one task's test-grid evaluation against its lower bounds and print the ratios."""
+    task = make_task(task_name)
     conds = task.test_conditions()
     n, T, fs = len(conds), task.horizon, task.frame_skip
     spec = SequenceSpec((task.name,), args.state_dim, max(7, task.action_dim), (task.state_dim,), (task.action_dim,))
@@ -145,7 +158,7 @@ def main() -> None:
     gap["lower bound: mujoco.rollout + 1 forward/step"] = state[:, 1 : 1 + nq + nv]
     same = {name: float(np.max(np.abs(x - reference))) for name, x in gap.items()}
 
-    print(f"task {args.task}: {n} test conditions x {T} control steps x {fs} substeps, network {args.state_dim}-64-100-64-32-7, "
+    print(f"task {task_name}: {n} test conditions x {T} control steps x {fs} substeps, network {args.state_dim}-64-100-64-32-7, "
           f"policy {args.policy}, 1 thread; contacts in clbench's rollout: {contacts} row-steps")
     for name, t in best.items():
         note = "" if name not in same else f"  final state vs clbench: max |diff| {same[name]:.1e}"
