@@ -127,10 +127,12 @@ def _resolve_config(req: RunRequest) -> ResolvedRun:
             raise ClbenchError(f"--set teacher.*: task {name!r} has no teacher")
         teacher_configs.append(teacher)
     protocol = cfg.apply(cfg.ProtocolConfig(), overrides, "protocol", None, "protocol")
-    for task in tasks:  # an empty evaluation or probe set must fail here, before anything is written
-        _nonempty(task, protocol.eval_set)
-        if not req.task_aware:
-            _nonempty(task, "test")  # the task-inference probe starts from test conditions
+    # an empty evaluation set, or probe set (the task-inference probe starts from test
+    # conditions), must fail here, before anything is written
+    for which in dict.fromkeys((protocol.eval_set, *(() if req.task_aware else ("test",)))):
+        for task in tasks:
+            if not _conditions(task, which):
+                raise ClbenchError(f"task {task.name} has no {which} conditions")
 
     spec = SequenceSpec(
         tasks=tuple(names),
@@ -159,10 +161,9 @@ def _resolve_config(req: RunRequest) -> ResolvedRun:
     return ResolvedRun(req, names, tasks, method_cls, method_configs, teacher_configs, protocol, spec, config, config_hash, path)
 
 
-def _nonempty(task: Task, which: str) -> None:
-    conditions = task.test_conditions() if which == "test" else task.validation_conditions()
-    if not conditions:
-        raise ClbenchError(f"task {task.name} has no {which} conditions")
+def _conditions(task: Task, which: str) -> list[Any]:
+    """A task's ``test`` or ``validation`` conditions."""
+    return task.test_conditions() if which == "test" else task.validation_conditions()
 
 
 def _check_build_keys(method_cls: type[Method], method: str, names: list[str], configs: list[Any]) -> None:
@@ -220,11 +221,9 @@ def _evaluate_all(run: ResolvedRun, method: Method, after: int, results: _Result
 
 
 def _eval_conditions(run: ResolvedRun, j: int) -> list[Any]:
-    """Task j's evaluation conditions (its test or validation set, ``eval_limit`` applied)."""
-    task = run.tasks[j]
-    conditions = task.test_conditions() if run.protocol.eval_set == "test" else task.validation_conditions()
-    if not conditions:
-        raise ClbenchError(f"task {task.name} has no {run.protocol.eval_set} conditions")
+    """Task j's evaluation conditions (its test or validation set, ``eval_limit`` applied;
+    ``resolve`` has checked that there are some)."""
+    conditions = _conditions(run.tasks[j], run.protocol.eval_set)
     return conditions[: run.protocol.eval_limit] if run.protocol.eval_limit else conditions
 
 
@@ -251,11 +250,7 @@ def _grid_records(after_name: str, task_name: str, ev: Evaluation) -> list[dict[
 
 
 # -- checkpoints --------------------------------------------------------------------------------
-def _checkpoint_path(run: ResolvedRun, index: int) -> Path:
-    return _checkpoint_path_in(run.path, index)
-
-
-def _checkpoint_path_in(run_dir: Path, index: int) -> Path:
+def _checkpoint_path(run_dir: Path, index: int) -> Path:
     return run_dir / runs.CHECKPOINTS / f"after-task-{index}.pt"
 
 
@@ -269,7 +264,7 @@ def save_checkpoint(run: ResolvedRun, index: int, method: Method, results: _Resu
     }
     buf = io.BytesIO()
     torch.save(payload, buf)
-    atomic_write_bytes(_checkpoint_path(run, index), buf.getvalue())
+    atomic_write_bytes(_checkpoint_path(run.path, index), buf.getvalue())
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
@@ -289,7 +284,7 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 
 def _latest_checkpoint(run: ResolvedRun) -> tuple[int, dict[str, Any]] | None:
     for index in range(len(run.tasks) - 1, -1, -1):
-        path = _checkpoint_path(run, index)
+        path = _checkpoint_path(run.path, index)
         if path.exists():
             payload = load_checkpoint(path)
             if payload.get("config_hash") != run.config_hash or payload.get("task_index") != index:
@@ -337,8 +332,8 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
     latest = _latest_checkpoint(run) if req.resume and run.path.exists() else None
     if latest is not None:
         index, payload = latest
-        _load_state(method, payload, _checkpoint_path(run, index))
-        results = _results_from(payload, _checkpoint_path(run, index))
+        _load_state(method, payload, _checkpoint_path(run.path, index))
+        results = _results_from(payload, _checkpoint_path(run.path, index))
         start, resumed_from = index + 1, index
         message(f"resumed after task {index} ({run.task_names[index]})")
     else:
@@ -351,6 +346,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
         _evaluate_all(run, method, -1, results)
         results.timing.append({"phase": "eval", "after_task": "init", "seconds": time.perf_counter() - t0})
 
+    views = tuple(TaskView(t) for t in run.tasks)
     for i in range(start, len(run.tasks)):
         task = run.tasks[i]
         reporter.task_started(i, task.name, len(run.tasks))
@@ -360,7 +356,6 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
         def log(name: str, value: float, step: int, _task: str = task.name) -> None:
             results.curves.append({"task": _task, "name": name, "step": int(step), "value": float(value)})
 
-        views = tuple(TaskView(t) for t in run.tasks)
         ctx = LearnContext(
             task=views[i],
             task_index=i,
@@ -435,13 +430,13 @@ def resolve_run_dir(run_dir: str | Path) -> ResolvedRun:
         config = json.loads((run_dir / runs.CONFIG).read_text())
         req = RunRequest(method=config["method"], seq=",".join(config["sequence"]), seed=int(config["seed"]),
                          out=run_dir, overrides=list(config["overrides"]), task_aware=bool(config["task_aware"]))
-        config["config_hash"] = str(config["config_hash"])
+        stored_hash = str(config["config_hash"])
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
         raise ClbenchError(f"{run_dir / runs.CONFIG} is not a readable clbench run config ({type(exc).__name__}: {exc})") from None
     run = _resolve_config(req)
-    if run.config_hash != config["config_hash"]:
-        raise ClbenchError(f"{run_dir} was made by another version of {config['method']} or its tasks "
-                           f"(config hash {config['config_hash']}, now {run.config_hash})")
+    if run.config_hash != stored_hash:
+        raise ClbenchError(f"{run_dir} was made by another version of {req.method} or its tasks "
+                           f"(config hash {stored_hash}, now {run.config_hash})")
     run.path = run_dir
     return run
 
@@ -449,18 +444,18 @@ def resolve_run_dir(run_dir: str | Path) -> ResolvedRun:
 def load_method(run_dir: str | Path, after_task: int | None = None) -> Method:
     """The method of a run as it was after task ``after_task`` (default: the last checkpoint),
     rebuilt from the run's ``config.json`` and loaded from its checkpoint."""
-    run_dir = Path(run_dir)
     run = resolve_run_dir(run_dir)
     if after_task is None:
-        found = [k for k in range(len(run.tasks)) if _checkpoint_path_in(run_dir, k).exists()]
-        if not found:
-            raise ClbenchError(f"{run_dir} has no checkpoint")
-        after_task = found[-1]
-    path = _checkpoint_path_in(run_dir, after_task)
-    if not path.exists():
-        raise ClbenchError(f"{run_dir} has no checkpoint after task {after_task}")
+        latest = _latest_checkpoint(run)
+        if latest is None:
+            raise ClbenchError(f"{run.path} has no checkpoint")
+        after_task, payload = latest
+    else:
+        if not _checkpoint_path(run.path, after_task).exists():
+            raise ClbenchError(f"{run.path} has no checkpoint after task {after_task}")
+        payload = load_checkpoint(_checkpoint_path(run.path, after_task))
     method = build_method(run)
-    _load_state(method, load_checkpoint(path), path)
+    _load_state(method, payload, _checkpoint_path(run.path, after_task))
     return method
 
 
