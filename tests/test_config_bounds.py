@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 
 from clbench import config as cfg
-from clbench.errors import ClbenchError, MissingExtraError
+from clbench.errors import ClbenchError
 from clbench.registry import METHODS, TASKS, make_task
 
 # identifiers, not quantities: any non-negative value is meaningful
@@ -96,24 +96,12 @@ def _check_bounds(config: Any) -> None:
             assert "each element" in _rejected(cls, f.name, f"{good},{bad}")
 
 
-def _skip_if_missing_extra(kind: str, name: str, exc: ClbenchError) -> None:
-    if isinstance(exc, MissingExtraError) or "ModuleNotFoundError" in str(exc):
-        pytest.skip(f"{kind} {name!r} needs an optional dependency that is not installed: {exc}")
-    raise exc
-
-
 def _method(name: str) -> Any:
-    try:
-        return METHODS.get(name)
-    except ClbenchError as exc:
-        _skip_if_missing_extra("method", name, exc)
+    return METHODS.get(name)  # metaworld and robosuite are real dependencies: a missing one fails here
 
 
 def _task(name: str) -> Any:
-    try:
-        return make_task(name)
-    except ClbenchError as exc:
-        _skip_if_missing_extra("task", name, exc)
+    return make_task(name)
 
 
 TEACHER_TASKS = [e.name for e in TASKS.entries() if e.broken or "teacher_data" in e.value.provides]
