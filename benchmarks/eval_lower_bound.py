@@ -36,6 +36,7 @@ from clbench.evaluation import rollout
 from clbench.methods.base import LearnContext, SequenceSpec
 from clbench.methods.finetune import Finetune
 from clbench.methods.learner import LearnerConfig
+from clbench import teachers
 from clbench.teachers import teacher_dataset
 from clbench.errors import ClbenchError
 from clbench.registry import expand_sequence, make_task
@@ -71,7 +72,7 @@ def measure(task_name: str, args: argparse.Namespace) -> None:
     config = LearnerConfig(epochs=args.epochs)
     method = Finetune(config, spec, run_streams(0))
     if args.policy == "cloned":  # what an evaluation runs: a clone of the teacher, which reaches and touches
-        data = teacher_dataset(task, task.teacher_config())
+        data = teacher_dataset(task, teachers.config_for(task))
         streams = task_streams(0, 0)
         method.learn(LearnContext(task=TaskView(task), task_index=0, config=config, rng=streams.numpy, torch_rng=streams.torch,
                                   spec=spec, teacher_data=lambda: data, log=lambda *a: None, progress=lambda *a: None))

@@ -4,7 +4,7 @@
                                      [--set teacher.KEY=VALUE ...] [--set task.KEY=VALUE ...]
 
 Runs ``clbench.control.teacher.generate`` (no cache) on the task's training conditions with
-the task's default teacher configuration (``task.teacher_config()``), its algorithm replaced by
+the task's default teacher configuration (``teachers.config_for(task)``), its algorithm replaced by
 ``--algo`` when given, and the ``--set`` overrides.  Prints per iteration the mean sample cost
 and noisy sample success per condition, the step multipliers and the seconds per phase; then
 the teacher's success per condition (noisy dataset rollouts and the noise-free controllers),
@@ -25,6 +25,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from clbench import config as cfgmod  # noqa: E402
+from clbench import teachers  # noqa: E402
 from clbench.control.teacher import generate  # noqa: E402
 from clbench.registry import TASKS, make_task  # noqa: E402
 
@@ -39,7 +40,7 @@ def main() -> int:
     overrides = cfgmod.parse_overrides(args.overrides)
     task_cls = TASKS.get(args.task)
     task = make_task(args.task, cfgmod.apply(task_cls.Config(), overrides, "task", None, f"task {args.task}"))
-    teacher = task.teacher_config()
+    teacher = teachers.config_for(task)
     if args.algo is not None:
         teacher = dataclasses.replace(teacher, algo=args.algo)
     teacher = cfgmod.apply(teacher, overrides, "teacher", None, f"teacher of {args.task}")

@@ -24,7 +24,7 @@ from pathlib import Path
 RUNS = (
     ("finetune", "peg,door"), ("ewc", "peg,door"), ("imm", "peg,door"), ("pgpl", "peg,door"),
     ("finetune", "pendulum"), ("ewc", "pendulum"), ("imm", "pendulum"), ("pgpl", "pendulum"),
-    ("ddpg", "pendulum"),
+    ("ddpg", "pendulum"), ("smt_gps", "pendulum"), ("mdgps", "pendulum"), ("smt_gps", "peg4"), ("mdgps", "peg4"),
 )
 BYTE_EQUAL = ("matrix.csv", "grids.csv")
 

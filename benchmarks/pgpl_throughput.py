@@ -14,9 +14,10 @@ import time
 import numpy as np
 import torch
 
+from clbench import teachers
 from clbench.methods.base import LearnContext, SequenceSpec
 from clbench.methods.pgpl import PGPL, VAE, PGPLConfig
-from clbench.methods.nets import mlp
+from clbench.nets import mlp
 from clbench.teachers import teacher_dataset
 from clbench.registry import make_task
 from clbench.seeding import run_streams, task_streams
@@ -52,7 +53,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     task = make_task(args.task)
-    data = teacher_dataset(task, task.teacher_config())
+    data = teacher_dataset(task, teachers.config_for(task))
     states, actions = data.pairs()
     spec = SequenceSpec((task.name,), args.state_dim, max(7, task.action_dim), (task.state_dim,), (task.action_dim,))
     cfg = PGPLConfig(epochs=args.epochs)

@@ -14,6 +14,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from clbench import teachers
 from clbench.teachers import teacher_dataset
 from clbench.registry import make_task
 from clbench.sweep import SweepSpec, sweep
@@ -28,7 +29,7 @@ def main() -> None:
     seq = "pendulum@0,pendulum@1"
     for name in seq.split(","):
         task = make_task(name)
-        teacher_dataset(task, task.teacher_config(), message=lambda _: None)
+        teacher_dataset(task, teachers.config_for(task), message=lambda _: None)
     times = {}
     with tempfile.TemporaryDirectory() as tmp:
         for workers in (1, 2):

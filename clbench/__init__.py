@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__version__ = "0.1.0"
+from clbench.version import __version__ as __version__
 __all__ = ["Method", "MethodConfig", "Task", "MujocoTask", "register_method", "register_task", "register_sequence", "run", "load_method",
            "ClbenchError"]
 

@@ -127,6 +127,9 @@ def main(argv: list[str] | None = None) -> int:
     except ClbenchError as exc:
         sys.stderr.write(f"clbench: error: {exc}\n")
         return EXIT_USER_ERROR
+    except BrokenPipeError:  # the reader went away (``clbench list | head``): nothing left to say
+        sys.stderr = open(os.devnull, "w")  # noqa: SIM115  (Python flushes stderr at exit)
+        return 0
     except OSError as exc:  # a file system that refuses a write or a read part-way (full, read-only, gone)
         where = f"{exc.filename}: " if exc.filename else ""
         sys.stderr.write(f"clbench: error: {where}{exc.strerror or exc}\n")
@@ -144,7 +147,19 @@ def _one_line_warnings() -> None:
     warnings.showwarning = show
 
 
+def _check_names(method: str, seq: str, overrides: list[str]) -> None:
+    """The command line's names and ``--set`` syntax, checked from the registry index before
+    anything heavy is imported (an unknown name costs no torch import)."""
+    from clbench import config as cfg
+    from clbench.registry import METHODS, expand_sequence
+
+    METHODS.require(method)
+    expand_sequence(seq, load=False)
+    cfg.parse_overrides(overrides)
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
+    _check_names(args.method, args.seq, args.overrides)
     from clbench.protocol import RunRequest, execute, resolve
 
     _one_line_warnings()
@@ -175,7 +190,7 @@ def _cmd_list() -> int:
 
     for title, registry in (("tasks", TASKS), ("sequences", SEQUENCES), ("methods", METHODS)):
         print(f"{title}:")
-        for entry in registry.entries():
+        for entry in registry.listing():
             if entry.broken:
                 print(f"  {entry.name:<16} broken: {entry.broken} [{entry.source}]")
             else:
@@ -202,7 +217,7 @@ def _cmd_teacher(args: argparse.Namespace) -> int:
     task = make_task(args.task, cfg.apply(task_cls.Config(), overrides, "task", None, f"task {args.task}"))
     if "teacher_data" not in task.provides:
         raise ClbenchError(f"task {args.task!r} has no teacher")
-    base = task.teacher_config()
+    base = teachers.config_for(task)
     if args.algo is not None:
         if not hasattr(base, "algo"):
             raise ClbenchError(f"the teacher of {args.task!r} has no algorithm choice")

@@ -5,7 +5,10 @@ Keys are namespaced by what they configure: a bare key (``epochs``) belongs to t
 ``KEY@TASK=VALUE`` restricts a value to one task of the sequence (``epochs@door=150``).  Values
 are parsed by the field's type and checked against the field's ``min`` / ``max`` / ``gt``
 metadata (each element of a tuple; ``min_len`` bounds its length), so a typo or a nonsensical
-value is caught before anything is written.
+value is caught before anything is written.  A field that is itself a config dataclass (the
+teacher's ``mdgps`` settings) is reached with a dotted key: ``teacher.mdgps.kl_step=0.5``.
+One set of settings used by several configs is declared once and shared with
+``shared_field`` (the MDGPS settings of the teachers and the GPS methods).
 """
 
 from __future__ import annotations
@@ -83,18 +86,59 @@ def _hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
 
-def coerce(cls: type, key: str, raw: str, where: str) -> Any:
-    """Parse ``raw`` as the type of field ``key`` of dataclass ``cls`` and check its range."""
+def shared_field(cls: type, name: str, *, default: Any = dataclasses.MISSING, help: str | None = None) -> Any:
+    """A dataclass field declared like ``cls``'s field ``name`` (its default, bounds, choices and
+    help), optionally with another default or help text: how a config embeds settings that are
+    defined once elsewhere without repeating their metadata."""
+    source = {f.name: f for f in dataclasses.fields(cls)}[name]
+    metadata = dict(source.metadata)
+    if help is not None:
+        metadata["help"] = help
+    value = source.default if default is dataclasses.MISSING else default
+    if value is dataclasses.MISSING:
+        return field(default_factory=source.default_factory, metadata=metadata)
+    return field(default=value, metadata=metadata)
+
+
+def shared_values(config: Any, cls: type) -> dict[str, Any]:
+    """The values of ``config``'s fields that ``cls`` declares too (for ``cls(**values)``)."""
+    names = {f.name for f in dataclasses.fields(config)}
+    return {f.name: getattr(config, f.name) for f in dataclasses.fields(cls) if f.name in names}
+
+
+def _nested(cls: type, key: str) -> tuple[type, str, str] | None:
+    """(nested config class, field, rest) for a dotted key into a config-dataclass field."""
+    head, dot, rest = key.partition(".")
+    if not dot:
+        return None
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    typ = _hints(cls).get(head) if head in fields else None
+    if typ is None or not dataclasses.is_dataclass(typ):
+        return None
+    return typ, head, rest
+
+
+def coerce(cls: type, key: str, raw: str, where: str, prefix: str = "") -> Any:
+    """Parse ``raw`` as the type of field ``key`` of dataclass ``cls`` and check its range
+    (``prefix``: the dotted path of a nested settings group, for the messages)."""
+    nested = _nested(cls, key)
+    if nested is not None:
+        return coerce(nested[0], nested[2], raw, where, f"{prefix}{nested[1]}.")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     if key not in fields:
         elsewhere = " (it is a protocol key: protocol." + key + ")" if key in _PROTOCOL_KEYS and cls is not ProtocolConfig else ""
-        raise ClbenchError(f"unknown {where} key {key!r}{elsewhere or did_you_mean(key, fields)}; known: {', '.join(sorted(fields)) or 'none'}")
+        known = sorted(prefix + name for name in fields)
+        raise ClbenchError(f"unknown {where} key {prefix + key!r}{elsewhere or did_you_mean(prefix + key, known)}; "
+                           f"known: {', '.join(known) or 'none'}")
     typ = _hints(cls)[key]
+    if dataclasses.is_dataclass(typ):
+        known = ", ".join(f"{prefix}{key}.{f.name}" for f in dataclasses.fields(typ))
+        raise ClbenchError(f"{where} key {prefix + key!r} is a group of settings: set one of them ({known})")
     try:
         value = _parse(typ, raw)
     except (ValueError, TypeError):
-        raise ClbenchError(f"{where} key {key!r} wants {_type_name(typ)}, got {raw!r}") from None
-    check_value(where, key, value, fields[key].metadata, raw)
+        raise ClbenchError(f"{where} key {prefix + key!r} wants {_type_name(typ)}, got {raw!r}") from None
+    check_value(where, prefix + key, value, fields[key].metadata, raw)
     return value
 
 
@@ -126,9 +170,13 @@ def _check_number(where: str, key: str, value: Any, meta: Any, shown: str, each:
 
 
 def validate(config: Any, where: str) -> None:
-    """Check every field of a config dataclass instance against its metadata."""
+    """Check every field of a config dataclass instance against its metadata (nested ones too)."""
     for f in dataclasses.fields(config):
-        check_value(where, f.name, getattr(config, f.name), f.metadata)
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            validate(value, f"{where} {f.name}")
+        else:
+            check_value(where, f.name, value, f.metadata)
 
 
 def _type_name(typ: Any) -> str:
@@ -176,7 +224,20 @@ def apply(config: Any, overrides: list[Override], namespace: str, task: str | No
         for ov in overrides:
             if ov.namespace == namespace and ov.task == scope and (scope is None or task is not None):
                 changes[ov.key] = coerce(type(config), ov.key, ov.raw, where)
-    return dataclasses.replace(config, **changes) if changes else config
+    return with_values(config, changes)
+
+
+def with_values(config: Any, values: dict[str, Any]) -> Any:
+    """``config`` with already-parsed values, dotted keys reaching into nested configs."""
+    flat = {k: v for k, v in values.items() if "." not in k}
+    groups: dict[str, dict[str, Any]] = {}
+    for key, value in values.items():
+        if "." in key:
+            head, _, rest = key.partition(".")
+            groups.setdefault(head, {})[rest] = value
+    for head, inner in groups.items():
+        flat[head] = with_values(getattr(config, head), inner)
+    return dataclasses.replace(config, **flat) if flat else config
 
 
 def check_scopes(overrides: list[Override], tasks: list[str]) -> None:
@@ -188,4 +249,10 @@ def check_scopes(overrides: list[Override], tasks: list[str]) -> None:
 
 
 def to_jsonable(config: Any) -> dict[str, Any]:
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(config).items()}
+    """A config as JSON values (tuples as lists, nested configs as dicts)."""
+    def plain(value: Any) -> Any:
+        if isinstance(value, dict):
+            return {k: plain(v) for k, v in value.items()}
+        return list(value) if isinstance(value, tuple) else value
+
+    return plain(dataclasses.asdict(config))

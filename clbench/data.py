@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from clbench.atomic import atomic_write_bytes, atomic_write_text
+from clbench.atomic import atomic_write_bytes, write_json
 
 FORMAT_VERSION = 1
 _ARRAYS = ("states", "actions", "condition", "success")
@@ -135,7 +135,7 @@ def store(key: str, task_name: str, dataset: TeacherDataset) -> None:
     dataset.metadata["sha256"] = hashlib.sha256(raw).hexdigest()
     dataset.metadata["key"] = key
     atomic_write_bytes(arrays_path, raw)
-    atomic_write_text(meta_path, json.dumps(dataset.metadata, indent=2, sort_keys=True, default=str))
+    write_json(meta_path, dataset.metadata)
 
 
 def get_or_create(

@@ -12,7 +12,6 @@ both with fixed random states so published numbers regenerate exactly.
 
 from __future__ import annotations
 
-import io
 import json
 from collections.abc import Iterable
 from pathlib import Path
@@ -23,7 +22,7 @@ import pandas as pd
 from filelock import FileLock
 
 from clbench import metrics, runs
-from clbench.atomic import atomic_write_bytes
+from clbench.atomic import write_csv
 from clbench.errors import ClbenchError
 
 SCHEMA_VERSION = 3
@@ -184,12 +183,6 @@ def read(path: Path) -> pd.DataFrame:
     return frame
 
 
-def _to_csv(frame: pd.DataFrame) -> bytes:
-    buf = io.StringIO()
-    frame.to_csv(buf, index=False, float_format="%.10g", lineterminator="\n")
-    return buf.getvalue().encode()
-
-
 # the columns that are a run's result: equal seed and config must give equal values
 RESULT_COLUMNS = ("average_success", "forgetting", "max_forgetting", "bwt", "forward_transfer", "task_id_accuracy", "final_success")
 
@@ -254,7 +247,7 @@ def publish(run_dirs: Iterable[Path], path: Path, replace: bool = False) -> int:
             new = pd.DataFrame(added, columns=list(COLUMNS))
             frame = new if frame.empty else pd.concat([frame, new], ignore_index=True)
             frame = frame.sort_values(["sequence", "method", "config_hash", "seed"], kind="stable")
-            atomic_write_bytes(path, _to_csv(frame))
+            write_csv(path, frame)
     return len(added)
 
 

@@ -28,7 +28,7 @@ import torch
 from clbench import config as cfg
 from clbench import data as datamod
 from clbench import metrics, runs, seeding, teachers
-from clbench.atomic import atomic_write_bytes, atomic_write_text
+from clbench.atomic import atomic_write_bytes, atomic_write_text, write_csv, write_json
 from clbench.errors import ClbenchError
 from clbench.evaluation import Evaluation, probe, rollout
 from clbench.methods.base import LearnContext, Method, SequenceSpec
@@ -120,7 +120,7 @@ def _resolve_config(req: RunRequest) -> ResolvedRun:
         if missing:
             raise ClbenchError(f"method {req.method!r} needs {', '.join(missing)}, which task {name!r} does not provide")
         tasks.append(task)
-        teacher = task.teacher_config() if "teacher_data" in task.provides else None
+        teacher = teachers.config_for(task) if "teacher_data" in task.provides else None
         if teacher is not None:
             teacher = cfg.apply(teacher, overrides, "teacher", name, f"teacher of {name}")
         elif any(o.namespace == "teacher" for o in overrides):
@@ -338,9 +338,9 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
         message(f"resumed after task {index} ({run.task_names[index]})")
     else:
         run.path.mkdir(parents=True, exist_ok=True)
-        runs.write_json(run.path / runs.CONFIG, run.config)
-        runs.write_json(run.path / "versions.json", runs.versions())
-        runs.write_json(run.path / runs.TEACHERS, {t.name: (d.record() if d is not None else None) for t, d in zip(run.tasks, datasets)})
+        write_json(run.path / runs.CONFIG, run.config)
+        write_json(run.path / "versions.json", runs.versions())
+        write_json(run.path / runs.TEACHERS, {t.name: (d.record() if d is not None else None) for t, d in zip(run.tasks, datasets)})
         message(f"run {req.method} on {','.join(run.task_names)} seed {req.seed} -> {run.path}")
         t0 = time.perf_counter()
         _evaluate_all(run, method, -1, results)
@@ -514,15 +514,15 @@ def _write_outputs(run: ResolvedRun, results: _Results, resumed_from: int | None
         R=R.tolist(),
         conventions=metrics.conventions(),
     )
-    runs.write_frame(run.path / "matrix.csv", _matrix_frame(R, run.task_names))
-    runs.write_frame(run.path / "grids.csv", pd.DataFrame(results.grid))
-    runs.write_frame(
+    write_csv(run.path / "matrix.csv", _matrix_frame(R, run.task_names))
+    write_csv(run.path / "grids.csv", pd.DataFrame(results.grid))
+    write_csv(
         run.path / "taskid.csv",
         pd.DataFrame(results.taskid, columns=["after_task", "eval_task", "true_id", "inferred_id", "counted"]),
     )
-    runs.write_frame(run.path / "curves.csv", pd.DataFrame(results.curves, columns=["task", "name", "step", "value"]))
-    runs.write_json(run.path / "timing.json", {"phases": results.timing, "resumed_from": resumed_from})
-    runs.write_json(run.path / runs.METRICS, summary)  # last: marks the run finished
+    write_csv(run.path / "curves.csv", pd.DataFrame(results.curves, columns=["task", "name", "step", "value"]))
+    write_json(run.path / "timing.json", {"phases": results.timing, "resumed_from": resumed_from})
+    write_json(run.path / runs.METRICS, summary)  # last: marks the run finished
     return RunResult(run.path, R, summary, run.task_names, resumed_from)
 
 

@@ -141,13 +141,11 @@ def write_recording(run: Any, method: Any, results: Any, path: Path) -> Path:
         rec.log("eval/taskid_confusion", rr.Tensor(C, dim_names=("true", "inferred")), static=True)
 
     rec.reset_time()
-    extras = getattr(method, "recording_extras", None)
-    if callable(extras):
-        for entity, value in extras():
-            rec.log(entity, rr.Tensor(np.asarray(value, float)), static=True)
+    for entity, value in method.recording_extras():
+        rec.log(entity, rr.Tensor(np.asarray(value, float)), static=True)
 
     for j, task in enumerate(run.tasks):
-        if not hasattr(task, "model_for"):
+        if not task.geom_recording:
             continue
         conditions = task.test_conditions()[:ROLLOUT_POINTS]
         loggers: list[_GeomLogger] = []

@@ -1,6 +1,11 @@
 """Registries of tasks, sequences and methods: decorators inside clbench, entry points outside.
 
-Built-in modules are imported on first use and register themselves with the decorators.
+Built-in modules register themselves with the decorators when they are imported; which modules
+those are is read from the package's source (``builtin_modules``), so the list cannot go stale,
+and a built-in module that fails to import is an error, never skipped.  Their names,
+descriptions and sequences are also kept in ``builtins.json`` (``write_index``; a test holds it
+to the live registry), so listing the registries and checking a name cost no import of torch
+or mujoco: a built-in module is imported when one of its entries is used.
 Outside packages declare entry points in the groups ``clbench.methods``, ``clbench.tasks`` and
 ``clbench.sequences``; an entry point is loaded only when it is listed or used, and one that
 fails to load is reported as ``broken: <reason>`` by ``clbench list`` instead of taking the
@@ -9,30 +14,36 @@ whole listing down.  Using a broken or unknown entry is a ``ClbenchError``.
 
 from __future__ import annotations
 
+import ast
 import importlib
+import json
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
+from pathlib import Path
 from typing import Any, Generic, TypeVar
 
 from clbench.errors import ClbenchError, did_you_mean
 
 T = TypeVar("T")
 
-BUILTIN_MODULES = (
-    "clbench.tasks.pendulum",
-    "clbench.tasks.peg",
-    "clbench.tasks.door",
-    "clbench.tasks.sequences",
-    "clbench.tasks.metaworld",
-    "clbench.tasks.robosuite",
-    "clbench.methods.finetune",
-    "clbench.methods.pgpl",
-    "clbench.methods.ewc",
-    "clbench.methods.imm",
-    "clbench.methods.ddpg",
-    "clbench.methods.smt_gps", "clbench.methods.mdgps_batch",
-)
+_PACKAGE = Path(__file__).resolve().parent
+INDEX = _PACKAGE / "builtins.json"
+_REGISTRARS = frozenset({"register_method", "register_task", "register_sequence"})
+
+
+def builtin_modules() -> list[str]:
+    """The modules of ``clbench.tasks`` and ``clbench.methods`` that call a register function
+    (a decorator or a call), found by parsing their source without importing them."""
+    found = []
+    for package in ("tasks", "methods"):
+        for path in sorted((_PACKAGE / package).glob("*.py")):
+            tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
+            if any(isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in _REGISTRARS
+                   for node in ast.walk(tree)):
+                found.append(f"clbench.{package}.{path.stem}")
+    return found
 
 
 @dataclass
@@ -57,13 +68,19 @@ class Registry(Generic[T]):
 
     # -- registration ------------------------------------------------------------------
     def add(self, name: str, value: T, description: str, source: str = "clbench", **options: Any) -> None:
-        if name in self._entries and self._entries[name].source == source == "clbench":
+        old = self._entries.get(name)
+        if old is not None and old.source == source == "clbench" and "_module" not in old.options:
             raise ValueError(f"{self.kind} {name!r} registered twice")
         self._entries[name] = Entry(name, value, description, source, options)
 
+    def add_indexed(self, name: str, module: str, description: str, value: Any = None) -> None:
+        """A built-in entry known from the index, loaded by importing ``module`` when used."""
+        if name not in self._entries:
+            self._entries[name] = Entry(name, value, description, "clbench", {"_module": module})
+
     # -- lookup -------------------------------------------------------------------------
     def _scan(self) -> None:
-        _load_builtins()
+        _load_index()
         if self._plugins_scanned:
             return
         self._plugins_scanned = True
@@ -74,6 +91,14 @@ class Registry(Generic[T]):
             self._entries[ep.name] = Entry(ep.name, None, "", f"plugin {dist}", {"_ep": ep})
 
     def _resolve(self, entry: Entry[T]) -> Entry[T]:
+        module = entry.options.get("_module")
+        if module is not None:
+            importlib.import_module(module)  # registers the real entry over the indexed one
+            real = self._entries[entry.name]
+            if "_module" in real.options:
+                raise ClbenchError(f"built-in {self.kind} {entry.name!r} is not registered by {module}: "
+                                   "regenerate clbench/builtins.json (scripts/registry_index.py)")
+            return real
         ep = entry.options.get("_ep")
         if ep is None or entry.value is not None or entry.broken:
             return entry
@@ -95,6 +120,17 @@ class Registry(Generic[T]):
     def entries(self) -> list[Entry[T]]:
         self._scan()
         return [self._resolve(self._entries[n]) for n in sorted(self._entries)]
+
+    def listing(self) -> list[Entry[T]]:
+        """Every entry with its description, built-ins from the index (nothing imported)."""
+        self._scan()
+        return [e if "_module" in e.options else self._resolve(e) for e in (self._entries[n] for n in sorted(self._entries))]
+
+    def require(self, name: str) -> None:
+        """A ClbenchError unless ``name`` is registered (nothing imported)."""
+        self._scan()
+        if name not in self._entries:
+            raise ClbenchError(f"unknown {self.kind} {name!r}{did_you_mean(name, self._entries)}")
 
     def get_entry(self, name: str) -> Entry[T]:
         self._scan()
@@ -120,20 +156,55 @@ def _first_line(text: str) -> str:
     return lines[0] if lines else ""
 
 
-_builtins_loaded = False
+_index_loaded = False
 
 
-def _load_builtins() -> None:
-    global _builtins_loaded
-    if _builtins_loaded:
+def _load_index() -> None:
+    """Enter the index's built-in entries (once); a missing or damaged index is an error."""
+    global _index_loaded
+    if _index_loaded:
         return
-    _builtins_loaded = True
-    for module in BUILTIN_MODULES:
-        try:
-            importlib.import_module(module)
-        except ModuleNotFoundError as exc:
-            if exc.name != module:  # a real missing dependency, not an unwritten module
-                raise
+    _index_loaded = True
+    try:
+        index = json.loads(INDEX.read_text())
+        for kind, registry in (("methods", METHODS), ("tasks", TASKS), ("sequences", SEQUENCES)):
+            for name, item in index[kind].items():
+                registry.add_indexed(name, item["module"], item["description"], item.get("tasks"))
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ClbenchError(f"the built-in registry index {INDEX} is damaged ({exc}); reinstall clbench") from None
+
+
+def load_builtins() -> None:
+    """Import every built-in module (they register themselves)."""
+    for module in builtin_modules():
+        importlib.import_module(module)
+
+
+def build_index() -> dict[str, dict[str, dict[str, Any]]]:
+    """The built-in entries as ``builtins.json`` holds them, from the imported modules."""
+    load_builtins()
+    modules = set(builtin_modules())
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for kind, registry in (("methods", METHODS), ("tasks", TASKS), ("sequences", SEQUENCES)):
+        out[kind] = {}
+        for name in sorted(registry._entries):
+            entry = registry._entries[name]
+            if entry.source != "clbench" or entry.options.get("_registered_by", entry.options.get("_module")) not in modules:
+                continue
+            if "_module" in entry.options:
+                raise ClbenchError(f"built-in {kind[:-1]} {name!r} is indexed but no built-in module registers it")
+            item: dict[str, Any] = {"module": entry.options.get("_registered_by", ""), "description": entry.description}
+            if kind == "sequences":
+                item["tasks"] = list(entry.value)
+            out[kind][name] = item
+    return out
+
+
+def write_index() -> Path:
+    from clbench.atomic import write_json
+
+    write_json(INDEX, build_index())
+    return INDEX
 
 
 def _check_method(name: str, value: Any) -> None:
@@ -165,7 +236,7 @@ def register_method(name: str, *, description: str | None = None) -> Callable[[t
 
     def deco(cls: type) -> type:
         _check_method(name, cls)
-        METHODS.add(name, cls, description or _first_line(cls.__doc__ or ""))
+        METHODS.add(name, cls, description or _first_line(cls.__doc__ or ""), _registered_by=cls.__module__)
         cls.name = name
         return cls
 
@@ -183,7 +254,7 @@ def register_task(
 
     def deco(task_cls: type) -> type:
         _check_task(name, task_cls)
-        TASKS.add(name, task_cls, description or _first_line(task_cls.__doc__ or ""), **options)
+        TASKS.add(name, task_cls, description or _first_line(task_cls.__doc__ or ""), _registered_by=task_cls.__module__, **options)
         return task_cls
 
     return deco if cls is None else deco(cls)
@@ -191,7 +262,7 @@ def register_task(
 
 def register_sequence(name: str, tasks: list[str], *, description: str) -> None:
     _check_sequence(name, tasks)
-    SEQUENCES.add(name, list(tasks), description)
+    SEQUENCES.add(name, list(tasks), description, _registered_by=sys._getframe(1).f_globals.get("__name__", ""))
 
 
 def make_task(name: str, config: Any = None) -> Any:
@@ -201,8 +272,9 @@ def make_task(name: str, config: Any = None) -> Any:
     return entry.value(name=name, config=config, **options)
 
 
-def expand_sequence(spec: str) -> list[str]:
-    """A sequence name or a comma list of task/sequence names -> the list of task names."""
+def expand_sequence(spec: str, load: bool = True) -> list[str]:
+    """A sequence name or a comma list of task/sequence names -> the list of task names
+    (``load=False``: the names checked against the index, no task module imported)."""
     if not isinstance(spec, str) or not spec.strip():
         raise ClbenchError("--seq is empty: give a sequence name or a comma list of tasks")
     parts = [p.strip() for p in spec.split(",")]
@@ -220,6 +292,6 @@ def expand_sequence(spec: str) -> list[str]:
     dup = sorted({t for t in tasks if tasks.count(t) > 1})
     if dup:
         raise ClbenchError(f"--seq {spec!r} names task {dup[0]!r} twice; each task is learned once")
-    for t in tasks:
+    for t in tasks if load else ():
         TASKS.get_entry(t)
     return tasks

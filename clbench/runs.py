@@ -7,7 +7,6 @@ written into.  ``metrics.json`` is written last, so its presence means the run f
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import tempfile
@@ -17,7 +16,6 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
-from clbench.atomic import atomic_write_bytes, atomic_write_text
 from clbench.errors import ClbenchError
 
 CONFIG = "config.json"
@@ -90,17 +88,6 @@ def clear(path: Path) -> None:
             shutil.rmtree(child)
         else:
             child.unlink()
-
-
-def write_json(path: Path, obj: Any) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
-
-
-def write_frame(path: Path, frame: Any) -> None:
-    """A pandas DataFrame as CSV, atomically, with a fixed float format for byte stability."""
-    buf = io.StringIO()
-    frame.to_csv(buf, index=False, float_format="%.10g", lineterminator="\n")
-    atomic_write_bytes(path, buf.getvalue().encode())
 
 
 def versions() -> dict[str, Any]:

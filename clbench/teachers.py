@@ -29,7 +29,7 @@ import numpy as np
 
 from clbench import config as cfg
 from clbench import data as datamod
-from clbench.atomic import atomic_write_bytes, atomic_write_text
+from clbench.atomic import atomic_write_bytes, write_json
 from clbench.errors import ClbenchError
 from clbench.tasks.base import Task
 
@@ -124,6 +124,31 @@ def load_shipped(task: Task, manifest: dict[str, Any]) -> datamod.TeacherDataset
     return dataset
 
 
+# -- the teacher of a task ------------------------------------------------------------------------
+def config_for(task: Task) -> Any:
+    """The task's default teacher configuration: its own teacher's (``Task.TeacherConfig``) or
+    the trajectory-optimisation teachers' (``clbench.control.teacher``), with the task's
+    ``teacher_defaults``."""
+    if "teacher_data" not in task.provides:
+        raise ClbenchError(f"task {task.name!r} has no teacher")
+    if task.TeacherConfig is not None:
+        base = task.TeacherConfig()
+    else:
+        from clbench.control.teacher import TeacherConfig
+
+        base = TeacherConfig()
+    return cfg.with_values(base, task.teacher_defaults())
+
+
+def generate(task: Task, teacher_config: Any, seed: int) -> datamod.TeacherDataset:
+    """One teacher dataset of ``task`` at this teacher seed, not cached."""
+    if task.TeacherConfig is not None:
+        return task.generate_teacher(teacher_config, seed)
+    from clbench.control import teacher
+
+    return teacher.generate(task, teacher_config, seed)
+
+
 # -- generation behind the gate --------------------------------------------------------------------
 def generate_gated(task: Task, teacher_config: Any, message: Callable[[str], None] = print) -> datamod.TeacherDataset:
     """The task's teacher from its configured seed on, until a dataset passes the task's gate."""
@@ -134,7 +159,7 @@ def generate_gated(task: Task, teacher_config: Any, message: Callable[[str], Non
     attempts = []
     for seed in range(first, first + MAX_ATTEMPTS):
         message(f"generating teacher data for {task.name} (teacher seed {seed})")
-        dataset = task.generate_teacher(teacher_config, seed=seed)
+        dataset = generate(task, teacher_config, seed)
         check_structure(dataset, task)
         success = success_per_condition(dataset)
         attempts.append({"seed": seed, "success_per_condition": success})
@@ -177,7 +202,8 @@ def teacher_dataset(task: Task, teacher_config: Any, message: Callable[[str], No
 
 def ship(task: Task, teacher_config: Any, message: Callable[[str], None] = print) -> Path:
     """Make the task's dataset behind the gate and write it with its manifest into the package."""
-    from clbench import __version__, blas
+    from clbench import blas
+    from clbench.version import __version__
 
     key = key_for(task, teacher_config)
     dataset = generate_gated(task, teacher_config, message)
@@ -190,5 +216,5 @@ def ship(task: Task, teacher_config: Any, message: Callable[[str], None] = print
     )
     arrays_path, manifest_path = _shipped_paths(task.name)
     atomic_write_bytes(arrays_path, raw)
-    atomic_write_text(manifest_path, json.dumps(meta, indent=1, sort_keys=True, default=str) + "\n")
+    write_json(manifest_path, meta)
     return arrays_path

@@ -25,7 +25,7 @@ def main() -> int:
     for name in args.tasks:
         task = make_task(name)
         t0 = time.perf_counter()
-        path = teachers.ship(task, task.teacher_config())
+        path = teachers.ship(task, teachers.config_for(task))
         manifest = teachers.shipped_manifest(name)
         assert manifest is not None
         print(f"{name}: {path.name} {path.stat().st_size / 1e6:.2f} MB, seed {manifest['seed']}, noisy success "

@@ -24,14 +24,14 @@ def main() -> None:
     from clbench.control.lingauss import sample
     from clbench.control.mdgps import GlobalPolicy, MDGPSConfig
     from clbench.registry import make_task
-    from clbench.teachers import resolve
+    from clbench.teachers import config_for, resolve
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0:5")
     args = ap.parse_args()
     a, b = (int(x) for x in args.seeds.split(":"))
     task = make_task("peg")
-    data = resolve(task, task.teacher_config()).dataset
+    data = resolve(task, config_for(task)).dataset
     S, A = np.asarray(data.states, dtype=np.float64), np.asarray(data.actions, dtype=np.float64)
     N, T, d = S.shape
     grid, val = task.test_conditions(), task.validation_conditions()

@@ -14,6 +14,7 @@ from typing import Any
 import pytest
 
 from clbench import config as cfg
+from clbench import teachers
 from clbench.errors import ClbenchError
 from clbench.registry import METHODS, TASKS, make_task
 
@@ -66,8 +67,17 @@ def _beyond(bound: float, scalar: type, direction: int) -> float:
 
 
 def _check_bounds(config: Any) -> None:
-    """Finite bounds on every numeric field of ``config``'s class, its values inside, both ends enforced."""
+    """Finite bounds on every numeric field of ``config``'s class, its values inside, both ends
+    enforced; the same for each nested settings group, reached with a dotted key."""
     cls = type(config)
+    for f in dataclasses.fields(cls):
+        inner = getattr(config, f.name)
+        if dataclasses.is_dataclass(inner):
+            _check_bounds(inner)
+            first, scalar, _ = _fields(type(inner))[0]
+            hi = first.metadata["max"]
+            assert cfg.coerce(cls, f"{f.name}.{first.name}", _raw(hi, scalar), "test") == hi
+            assert f"{f.name}" in _rejected(cls, f"{f.name}.{first.name}", _raw(_beyond(hi, scalar, 1), scalar))
     numeric = _fields(cls)
     assert numeric, f"{cls.__name__} has no numeric field"
     for f, scalar, is_tuple in numeric:
@@ -124,7 +134,7 @@ def test_task_config_bounds(name: str) -> None:
 
 @pytest.mark.parametrize("name", TEACHER_TASKS)
 def test_teacher_config_bounds(name: str) -> None:
-    _check_bounds(_task(name).teacher_config())
+    _check_bounds(teachers.config_for(_task(name)))
 
 
 def test_protocol_config_bounds() -> None:

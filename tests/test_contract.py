@@ -14,7 +14,7 @@ from clbench.errors import ClbenchError
 from clbench.methods.base import LearnContext
 from clbench.methods.finetune import Finetune
 from clbench.methods.learner import TeacherLearner
-from clbench.methods.mdgps_batch import MDGPSBatch
+from clbench.methods.mdgps import MDGPSBatch
 from clbench.protocol import RunRequest, execute, load_method, resolve, run
 from clbench.registry import make_task
 from clbench.tasks.base import Condition, Task

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import random
 import re
@@ -13,10 +12,12 @@ import numpy as np
 import pytest
 import torch
 
+from clbench import config as cfg
 from clbench import leaderboard as lb
+from clbench import teachers
 from clbench.cli import main
 from clbench.errors import ClbenchError
-from clbench.methods.nets import mlp
+from clbench.nets import mlp
 from clbench.protocol import run
 from clbench.registry import make_task
 
@@ -34,8 +35,9 @@ BUDGETS = {
     "ddpg": ["steps=150", "learning_starts=50", "batch_size=32", "net=32,32", "protocol.eval_limit=4"],
 }
 # the headline sequence with a teacher budget small enough to generate in seconds
-SMALL_TEACHERS = ["teacher.gps_iterations@peg=1", "teacher.gps_iterations@door=1", "teacher.gps_samples=2",
-                  "teacher.trajectories_per_condition=2", "teacher.gps_sstep_iterations@peg=20", "teacher.min_success=0"]
+SMALL_TEACHERS = ["teacher.mdgps.iterations@peg=1", "teacher.pilqr.iterations@door=1", "teacher.mdgps.samples=2",
+                  "teacher.pilqr.samples=2", "teacher.trajectories_per_condition=2", "teacher.mdgps.sstep_iterations@peg=20",
+                  "teacher.min_success=0"]
 HEADLINE = ["epochs=2", "protocol.eval_limit=4", *SMALL_TEACHERS]
 
 
@@ -69,10 +71,10 @@ def test_mlp_draws_torch_default_initialisation_from_its_own_generator():
 
 def test_generating_a_gps_teacher_leaves_global_random_state_unchanged():
     task = make_task("peg")  # MDGPS: its global policy once reseeded torch's global generator
-    config = dataclasses.replace(task.teacher_config(), gps_iterations=1, gps_samples=2, trajectories_per_condition=2,
-                                 gps_sstep_iterations=20)
+    config = cfg.with_values(teachers.config_for(task), {"mdgps.iterations": 1, "mdgps.samples": 2, "trajectories_per_condition": 2,
+                                                         "mdgps.sstep_iterations": 20})
     before = _global_states()
-    data = task.generate_teacher(config, seed=0)
+    data = teachers.generate(task, config, 0)
     _assert_unchanged(before)
     assert data.pairs()[0].shape == (4 * 2 * task.horizon, task.state_dim)
 
@@ -108,15 +110,13 @@ def test_pgpl_after_mdgps_in_one_process_equals_pgpl_alone(tmp_path: Path):
 def test_headline_run_with_teachers_generated_equals_the_same_run_warm(tmp_path: Path, monkeypatch):
     monkeypatch.setenv("CLBENCH_CACHE", str(tmp_path / "empty-cache"))
     made: list[str] = []
-    from clbench.tasks.base import MujocoTask
+    generate = teachers.generate
 
-    generate = MujocoTask.generate_teacher
+    def counting(task, config, seed):
+        made.append(task.name)
+        return generate(task, config, seed)
 
-    def counting(self, config, seed):
-        made.append(self.name)
-        return generate(self, config, seed)
-
-    monkeypatch.setattr(MujocoTask, "generate_teacher", counting)
+    monkeypatch.setattr(teachers, "generate", counting)
     cold = run("pgpl", "peg,door", seed=0, out=tmp_path / "cold", overrides=HEADLINE)
     assert made == ["peg", "door"]  # both teachers were made inside the run
     warm = run("pgpl", "peg,door", seed=0, out=tmp_path / "warm", overrides=HEADLINE)

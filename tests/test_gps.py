@@ -9,6 +9,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from clbench import config as cfg_mod
 from clbench.control.dynamics import DynamicsPriorGMM, LinearDynamics, fit_dynamics
 from clbench.control.gmm import GMM
 from clbench.control.lingauss import LinGauss, actuator_joint_map, init_lqr, kl_divergence, sample
@@ -399,18 +400,18 @@ def test_mdgps_on_policy_samples_the_global_policy():
     assert traj is alg.states[0].traj and wins == keep.N >= 1 and np.all(keep.outcome.success)
 
 
-def test_sstep_normalise_first_or_every():
+def test_sstep_inputs_first_or_every():
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=(60, 4)), 5.0 * rng.normal(size=(60, 4)) + 3.0
     mu, prc = np.zeros((60, 2)), np.broadcast_to(np.eye(2), (60, 2, 2))
     for mode, expect in (("first", a), ("every", b)):
-        cfg = dataclasses.replace(SMALL_MDGPS, sstep_iterations=2, sstep_normalise=mode)
+        cfg = dataclasses.replace(SMALL_MDGPS, sstep_iterations=2, sstep_inputs=mode)
         pol = MDGPS(Sliders(), cfg, seed=0).policy
         pol.fit(a, mu, prc, cfg, rng)
         pol.fit(b, mu, prc, cfg, rng)
         assert np.allclose(pol.scale, 1.0 / np.std(expect, axis=0))
-    with pytest.raises(ValueError, match="sstep_normalise"):
-        pol.fit(a, mu, prc, dataclasses.replace(cfg, sstep_normalise="nope"), rng)
+    with pytest.raises(ValueError, match="sstep_inputs"):
+        pol.fit(a, mu, prc, dataclasses.replace(cfg, sstep_inputs="nope"), rng)
 
 
 def test_policy_selection_on_validation_keeps_the_best_iterate_and_changes_no_iterate():
@@ -484,9 +485,9 @@ def test_pilqr_improves_cost():
 @pytest.mark.parametrize("algo", ["mdgps", "pilqr"])
 def test_gps_teacher_dataset_and_metadata(algo):
     task = Sliders()
-    extra = dict(gps_policy_hidden=(16,), gps_sstep_iterations=200) if algo == "mdgps" else {}
-    cfg = TeacherConfig(algo=algo, trajectories_per_condition=3, gps_iterations=3, gps_samples=4,
-                        gps_init_var=0.5, **extra)
+    extra = {"mdgps.policy_hidden": (16,), "mdgps.sstep_iterations": 200} if algo == "mdgps" else {}
+    cfg = cfg_mod.with_values(TeacherConfig(algo=algo, trajectories_per_condition=3),
+                              {f"{algo}.iterations": 3, f"{algo}.samples": 4, f"{algo}.init_var": 0.5, **extra})
     ds = generate(task, cfg, seed=1)
     n, M, T = 3, 2, task.horizon
     assert ds.states.shape == (n * M, T, 4) and ds.actions.shape == (n * M, T, 2)
@@ -516,8 +517,8 @@ def test_gps_teacher_dataset_and_metadata(algo):
 def test_cli_teacher_algo(capsys):
     from clbench.cli import main
 
-    argv = ["teacher", "--task", "pendulum@0", "--algo", "pilqr", "--set", "teacher.gps_iterations=1",
-            "--set", "teacher.gps_samples=3", "--set", "teacher.trajectories_per_condition=2", "--set", "teacher.min_success=0"]
+    argv = ["teacher", "--task", "pendulum@0", "--algo", "pilqr", "--set", "teacher.pilqr.iterations=1",
+            "--set", "teacher.pilqr.samples=3", "--set", "teacher.trajectories_per_condition=2", "--set", "teacher.min_success=0"]
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert "pendulum@0: 200 pairs" in out and "algorithm: pilqr" in out
@@ -531,14 +532,17 @@ def test_cli_teacher_algo(capsys):
     assert "generating" not in again and key_of(again) == key_of(out)
     with pytest.raises(SystemExit):  # argparse rejects an unknown algorithm
         main(["teacher", "--task", "pendulum@0", "--algo", "bogus"])
-    assert main(["teacher", "--task", "pendulum@0", "--algo", "pilqr", "--set", "teacher.gps_policy_hidden=4"]) == 2
-    assert "applies to algo 'mdgps' only" in capsys.readouterr().err
+    # PILQR has no global policy: its settings have no policy_hidden; a group is not a value
+    assert main(["teacher", "--task", "pendulum@0", "--algo", "pilqr", "--set", "teacher.pilqr.policy_hidden=4"]) == 2
+    assert "unknown teacher of pendulum@0 key 'pilqr.policy_hidden'" in capsys.readouterr().err
+    assert main(["teacher", "--task", "pendulum@0", "--set", "teacher.mdgps=4"]) == 2
+    assert "is a group of settings" in capsys.readouterr().err
 
 
 def test_gps_teacher_best_tested_controllers():
     task = Sliders()
-    cfg = TeacherConfig(algo="pilqr", trajectories_per_condition=2, gps_iterations=3, gps_samples=4,
-                        gps_init_var=0.5, gps_dataset_controllers="best")
+    cfg = cfg_mod.with_values(TeacherConfig(algo="pilqr", trajectories_per_condition=2, gps_dataset_controllers="best"),
+                              {"pilqr.iterations": 3, "pilqr.samples": 4, "pilqr.init_var": 0.5})
     md = generate(task, cfg, seed=2).metadata
     for ci, rec in enumerate(md["conditions"]):
         costs = rec["dataset_candidate_costs"]

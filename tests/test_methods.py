@@ -12,7 +12,7 @@ import torch
 
 from clbench.methods.ewc import EWCConfig
 from clbench.methods.fisher import diagonal_fisher
-from clbench.methods.nets import mlp
+from clbench.nets import mlp
 from clbench.protocol import RunRequest, execute, load_method, resolve, run
 from clbench.seeding import run_streams
 

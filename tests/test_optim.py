@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from clbench.methods.nets import mlp
+from clbench.nets import mlp
 from clbench.methods.optim import FusedAdam
 
 

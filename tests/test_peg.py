@@ -123,7 +123,7 @@ def test_moving_a_condition_changes_the_dataset_key_and_the_config_hash(monkeypa
     def identity():
         task = make_task("peg")
         request = RunRequest(method="finetune", seq="peg", out=tmp_path)
-        return teachers.key_for(task, task.teacher_config()), resolve(request).config_hash
+        return teachers.key_for(task, teachers.config_for(task)), resolve(request).config_hash
 
     before = identity()
     moved = (pegmod.SQUARE_OFFSETS[0], pegmod.SQUARE_OFFSETS[1], (0.081, 0.08), pegmod.SQUARE_OFFSETS[3])

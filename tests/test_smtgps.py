@@ -237,14 +237,14 @@ def test_a_declared_input_scale_is_fixed_before_any_data_and_kept():
     assert np.allclose(pol.normalise(np.array([[1.0, -1.0, 0.5]])), 0.0)
     rng = np.random.default_rng(0)
     z = rng.normal(size=(30, 3)) * 7.0
-    pol.fit(z, rng.normal(size=(30, 1)), np.ones((30, 1, 1)), MDGPSConfig(sstep_iterations=20, sstep_normalise="declared"), rng)
+    pol.fit(z, rng.normal(size=(30, 1)), np.ones((30, 1, 1)), MDGPSConfig(sstep_iterations=20, sstep_inputs="declared"), rng)
     assert np.array_equal(pol.scale, before[0]) and np.array_equal(pol.bias, before[1])
     with pytest.raises(ValueError, match="declared"):
-        GlobalPolicy(2, 1, (8,), 0).fit(z[:, :2], z[:, :1], np.ones((30, 1, 1)), MDGPSConfig(sstep_normalise="declared"), rng)
+        GlobalPolicy(2, 1, (8,), 0).fit(z[:, :2], z[:, :1], np.ones((30, 1, 1)), MDGPSConfig(sstep_inputs="declared"), rng)
 
 
 def test_a_timed_policy_survives_the_checkpoint_and_the_evaluation_passes_the_step(tmp_path: Path):
-    from clbench.methods.smt_gps import load_policy, policy_state
+    from clbench.methods.gps import load_policy, policy_state
 
     pol = GlobalPolicy(3, 1, (8,), 0, horizon=50)
     pol.declare_scale(np.zeros(3), np.ones(3))

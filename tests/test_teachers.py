@@ -21,7 +21,6 @@ from clbench.data import TeacherDataset
 from clbench.errors import ClbenchError
 from clbench.protocol import run
 from clbench.registry import make_task
-from clbench.tasks.base import MujocoTask
 
 PAPER_TASKS = ("peg", "door", "pendulum@0", "pendulum@1", "pendulum@2", "pendulum@3", "peg@0", "peg@1", "peg@2", "peg@3")
 TINY = ["epochs=2", "protocol.eval_limit=4"]
@@ -31,7 +30,7 @@ def _refuse_generation(monkeypatch) -> None:
     def refuse(self, config, seed):
         raise AssertionError(f"teacher code ran for {self.name}")
 
-    monkeypatch.setattr(MujocoTask, "generate_teacher", refuse)
+    monkeypatch.setattr(teachers, "generate", refuse)
 
 
 @pytest.mark.parametrize("name", PAPER_TASKS)
@@ -40,8 +39,8 @@ def test_every_paper_task_ships_a_dataset_that_matches_its_manifest(name: str, m
     task = make_task(name)
     manifest = teachers.shipped_manifest(name)
     assert manifest is not None, f"no shipped dataset for {name}"
-    assert manifest["key"] == teachers.key_for(task, task.teacher_config())  # the default teacher's data
-    resolved = teachers.resolve(task, task.teacher_config(), message=lambda _: None)
+    assert manifest["key"] == teachers.key_for(task, teachers.config_for(task))  # the default teacher's data
+    resolved = teachers.resolve(task, teachers.config_for(task), message=lambda _: None)
     assert resolved.source == "shipped"
     assert min(teachers.success_per_condition(resolved.dataset)) >= 0.9  # the gate's threshold
     assert manifest["success_per_condition"] == teachers.success_per_condition(resolved.dataset)
@@ -58,7 +57,7 @@ def test_a_damaged_shipped_dataset_is_an_error(tmp_path: Path, monkeypatch, caps
     (shipped / "pendulum_1.npz").write_bytes(raw[:-20] + bytes(20))
     task = make_task("pendulum@1")
     with pytest.raises(ClbenchError, match="shipped teacher dataset .*pendulum_1.npz is damaged"):
-        teachers.resolve(task, task.teacher_config())
+        teachers.resolve(task, teachers.config_for(task))
     out = tmp_path / "runs"
     assert main(["run", "--method", "finetune", "--seq", "pendulum@1", "--out", str(out), "--quiet", "--no-record",
                  *[a for o in TINY for a in ("--set", o)]]) == 2
@@ -72,7 +71,7 @@ def test_a_damaged_shipped_dataset_is_an_error(tmp_path: Path, monkeypatch, caps
     manifest["sha256"] = teachers.hashlib.sha256(bad).hexdigest()
     (shipped / "pendulum_1.json").write_text(json.dumps(manifest))
     with pytest.raises(ClbenchError, match="dims 4/1"):
-        teachers.resolve(task, task.teacher_config())
+        teachers.resolve(task, teachers.config_for(task))
 
 
 def test_headline_run_from_shipped_data_with_generation_refused(tmp_path: Path, monkeypatch):
@@ -92,7 +91,7 @@ def test_regenerated_teachers_are_used_and_recorded_when_asked(tmp_path: Path, m
     monkeypatch.setenv("CLBENCH_CACHE", str(tmp_path / "cache"))
     messages: list[str] = []
     task = make_task("pendulum@0")
-    resolved = teachers.resolve(task, task.teacher_config(), messages.append, source="regenerated")
+    resolved = teachers.resolve(task, teachers.config_for(task), messages.append, source="regenerated")
     assert resolved.source == "generated" and any("not the shipped dataset" in m for m in messages)
     assert any(m.startswith("teacher pendulum@0 seed 0: noisy success per condition") for m in messages)
     res = run("finetune", "pendulum@0", seed=0, out=tmp_path / "runs", overrides=[*TINY, "protocol.teachers=regenerated"])
@@ -115,16 +114,16 @@ def test_the_gate_retries_the_next_teacher_seed_then_stops_in_one_line(monkeypat
         seeds.append(seed)
         return _fake_dataset(quality.get(seed, [False] * 10))
 
-    monkeypatch.setattr(MujocoTask, "generate_teacher", fake)
+    monkeypatch.setattr(teachers, "generate", fake)
     messages: list[str] = []
-    dataset = teachers.generate_gated(task, task.teacher_config(), messages.append)
+    dataset = teachers.generate_gated(task, teachers.config_for(task), messages.append)
     assert seeds == [0, 1]  # 0.8 < 0.9 at seed 0: retried with seed 1
     assert [a["seed"] for a in dataset.metadata["gate"]["attempts"]] == [0, 1]
     assert "noisy success per condition 0.80" in messages[1]
     quality.clear()
     seeds.clear()
     with pytest.raises(ClbenchError, match=r"pendulum@2: condition 0 .* reached noisy success 0.00 < 0.9 with teacher seeds 0-2"):
-        teachers.generate_gated(task, task.teacher_config(), lambda _: None)
+        teachers.generate_gated(task, teachers.config_for(task), lambda _: None)
     assert seeds == [0, 1, 2]
 
 

@@ -383,10 +383,7 @@ def backward_pass(
 def _cost_fn(task: MujocoTask, condition: Condition, cost: Any = None):
     if cost is not None:
         return lambda xs, us: float(np.sum(cost(xs, us).l))
-    direct = getattr(task, "trajectory_cost", None)
-    if direct is not None:
-        return lambda xs, us: float(direct(condition, xs, us))
-    return lambda xs, us: float(np.sum(task.cost_expansion(condition, xs, us).l))
+    return lambda xs, us: float(task.trajectory_cost(condition, xs, us))
 
 
 def ilqr(

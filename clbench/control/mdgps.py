@@ -24,7 +24,7 @@ Iteration (``MDGPS.iteration``):
 
 Options beyond GPS's defaults (each off by default; measured in ``benchmarks/README.md``):
 ``sample_on_policy`` (GPS's on-policy variant: from iteration 1 the samples are the global
-policy's), ``sstep_normalise="every"``, ``sstep_history``, ``sstep_weighting``,
+policy's), ``sstep_inputs="every"``, ``sstep_history``, ``sstep_weighting``,
 ``policy_selection="validation"`` (end with the iterate that does best on validation
 conditions disjoint from the test sets, instead of the last) and ``cstep_anchor="controller"``
 (trajectory optimisation: the KL bound to the previous controller, no per-iteration S-step).
@@ -44,94 +44,67 @@ conditions: new_mult = (prev - pred) / (2 max(1e-4, (prev - pred) - (prev - cur)
 [0.1, 5]; every condition's step_mult <- clip(new_mult * step_mult, min_step_mult,
 max_step_mult).
 
-Initial controllers: ``init_lqr`` holding the initial pose, with guessed gains
-``task.gps_init_gains(condition)`` if the task has that hook, else 1 / ``task.teacher_noise_scale``
-if it has that, else 1.
+The local controllers' set-up, sampling and evaluation are ``clbench.control.local``'s
+(``LocalControllers``, shared with PILQR).
 """
 
 from __future__ import annotations
 
 import copy
-import dataclasses
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, ClassVar
 
 import numpy as np
 import torch
 
-from clbench.control.dynamics import DynamicsPriorGMM, LinearDynamics, fit_dynamics, gauss_fit_joint_prior
-from clbench.control.gmm import GMM, single_threaded_blas
+from clbench.control.dynamics import DynamicsPriorGMM, LinearDynamics, gauss_fit_joint_prior
+from clbench.control.gmm import GMM
 from clbench.control.laplace import EWCTerm, diagonal_fisher, eigen_kronecker_bases, kronecker_factors
-from clbench.control.lingauss import LinGauss, Samples, actuator_joint_map, init_lqr, sample, unit_noise
-from clbench.control.lqr import QuadCost, average_cost, estimate_cost, kl_update, quad_from_expansion
-from clbench.methods.nets import mlp
+from clbench.control.lingauss import LinGauss, Samples, sample
+from clbench.control.local import LocalCondition, LocalConfig, LocalControllers, LocalRecord, sample_costs
+from clbench.control.lqr import QuadCost, estimate_cost, kl_update
+from clbench.nets import mlp
 from clbench.seeding import torch_generator
 from clbench.tasks.base import Condition, MujocoTask
 
 
 @dataclass(frozen=True)
-class MDGPSConfig:
-    iterations: int = 12
-    samples: int = 5  # per condition and iteration
-    kl_step: float = 1.0
-    min_step_mult: float = 0.5
-    max_step_mult: float = 3.0
-    noise_smoothing: float = 2.0  # Gaussian filter sigma (steps); 0 = white
-    # init_lqr
-    init_var: float = 1.0
-    init_stiffness: float = 1.0
-    init_stiffness_vel: float = 0.5
-    init_final_weight: float = 50.0
-    # dynamics and policy GMM priors
-    prior_max_clusters: int = 20
-    prior_min_samples_per_cluster: int = 40
-    prior_max_samples: int = 20
-    prior_strength: float = 1.0
-    dynamics_regularization: float = 1e-6
-    # global policy and S-step
-    policy_hidden: tuple[int, ...] = (100, 100)
-    policy_obs: str = "obs"  # "obs" (the task's observation) or "state" (qpos, qvel)
-    # the global policy also reads its phase t / T: the peg's GPS cost follows a timed path
-    # that holds 0.2 m above the hole until 45 % of the horizon, so at that point the state
-    # alone cannot say whether to hold or to descend (``GlobalPolicy``)
-    policy_time: bool = False
-    sstep_iterations: int = 4000
-    sstep_batch: int = 25
-    sstep_lr: float = 1e-3
-    sstep_weight_decay: float = 0.005
-    sstep_history: int = 1  # S-step on the samples of the last k iterations (GPS: 1, the current ones)
-    # S-step loss weights (the policy variance always comes from the controllers' precisions):
-    # "precision": each pair by its controller's precision at that step (GPS); "uniform": every
-    # pair by the data's mean precision; "standardised": by 1 / the targets' variance per action
-    # dim, scaled to the mean precision's trace (behaviour cloning's MSE on standardised targets)
-    sstep_weighting: str = "precision"
-    # from iteration 1 on, sample the global policy (mean + sqrt(var) x the smoothed noise)
-    # instead of the local controllers: GPS's ``sample_on_policy`` (its mjc_mdgps_example
-    # on_policy variant); dynamics, policy linearisation and S-step then use the policy's states
-    sample_on_policy: bool = False
-    # observation normalisation of the global policy: "first" = computed at the first S-step and
-    # frozen (GPS; needed when the policy continues across conditions, as in SMT-GPS), "every" =
-    # recomputed from each S-step's data (batch MDGPS: the first S-step sees only the initial
-    # controllers' near-still states, whose tiny joint spreads later blow the inputs up ~10x),
-    # "declared" = the task's ``observation_scale()``, fixed before any data
-    sstep_normalise: str = "first"
-    # the network's output: "raw" torques (GPS), or standardised targets mapped back by a fixed
-    # affine map, from the first S-step's targets ("first", then frozen) or the task's
-    # ``action_scale()`` ("declared"); the loss and the Fisher stay those of the raw torques
-    sstep_output: str = "raw"
-    # which global policy the run ends with: "last" (GPS: the last S-step's) or "validation":
-    # after every iteration the noise-free policy is rolled out on the validation conditions
-    # (``MDGPS(validation=...)``, by default the task's, disjoint from every test set) and the
-    # iterate with the most successes there (ties: lower mean score, then the later) is kept;
-    # the rollouts draw no random numbers, so the iterates are the same either way
-    policy_selection: str = "last"
-    # what the C-step's KL bound is measured against: "policy" (MDGPS: the linearised global
-    # policy, with an S-step every iteration) or "controller" (trajectory optimisation, GPS's
-    # ``AlgorithmTrajOpt``: the controller that was just sampled; no per-iteration S-step and
-    # no policy linearisation, so the global policy is fit only by ``fit_successful`` — the
-    # inner loop of SMT-GPS's Algorithm 2 read literally: "iLQR ... to optimize local policies")
-    cstep_anchor: str = "policy"
+class MDGPSConfig(LocalConfig):
+    """MDGPS's settings, declared once: the teachers embed them (``teacher.mdgps.KEY``) and the
+    GPS methods share theirs by name (``clbench.methods.gps``).  Defaults are GPS's."""
+
+    kl_step: float = field(default=1.0, metadata={"gt": 0.0, "max": 100.0, "help": "MDGPS KL step (per time step)"})
+    min_step_mult: float = field(default=0.5, metadata={"gt": 0.0, "max": 100.0, "help": "least step multiplier of the KL bound"})
+    max_step_mult: float = field(default=3.0, metadata={"gt": 0.0, "max": 1000.0, "help": "largest step multiplier of the KL bound"})
+    policy_hidden: tuple[int, ...] = field(default=(100, 100), metadata={"min": 1, "max": 4096, "min_len": 1, "help": "global policy hidden sizes (paper: 100-100)"})
+    policy_obs: str = field(default="obs", metadata={"choices": ("obs", "state"), "help": "global policy input: the task's observation or the physical state (qpos, qvel)"})
+    # the peg's GPS cost follows a timed path that holds 0.2 m above the hole until 45 % of the
+    # horizon, so at that point the state alone cannot say whether to hold or to descend
+    policy_time: bool = field(default=False, metadata={"help": "the global policy also reads t / T (the peg's GPS cost follows a timed path; paper: observation only)"})
+    sstep_iterations: int = field(default=4000, metadata={"min": 1, "max": 1_000_000, "help": "Adam steps per S-step"})
+    sstep_batch: int = field(default=25, metadata={"min": 1, "max": 100_000, "help": "S-step minibatch size"})
+    sstep_lr: float = field(default=1e-3, metadata={"gt": 0.0, "max": 1.0, "help": "S-step Adam learning rate"})
+    sstep_weight_decay: float = field(default=0.005, metadata={"min": 0.0, "max": 1.0, "help": "S-step L2 weight decay (GPS default)"})
+    sstep_history: int = field(default=1, metadata={"min": 1, "max": 1000, "help": "S-steps use the samples of the last k iterations (GPS: 1)"})
+    # "standardised" weights by 1 / the targets' variance per action dim, scaled to the mean
+    # precision's trace (behaviour cloning's MSE on standardised targets); the policy variance
+    # always comes from the controllers' precisions
+    sstep_weighting: str = field(default="precision", metadata={"choices": ("precision", "uniform", "standardised"), "help": "S-step loss weights: the controllers' precisions (GPS), their mean, or 1 / the targets' variance (cloning's MSE on standardised targets)"})
+    # GPS's ``sample_on_policy`` (its on-policy variant): dynamics, policy linearisation and
+    # S-step then use the policy's states
+    sample_on_policy: bool = field(default=False, metadata={"help": "from the second iteration on, sample the global policy instead of the local controllers (GPS's on-policy variant)"})
+    # "first" is needed when the policy continues across conditions (SMT-GPS); "every" suits
+    # batch MDGPS, whose first S-step sees only the initial controllers' near-still states
+    sstep_inputs: str = field(default="first", metadata={"choices": ("first", "every", "declared"), "help": "global-policy input scale: the first S-step's data statistics, frozen (GPS), recomputed at every S-step, or the task's declared observation scale, fixed before any condition"})
+    # the loss and the Fisher stay those of the raw torques
+    sstep_output: str = field(default="raw", metadata={"choices": ("raw", "first", "declared"), "help": "global-policy output: raw torques (GPS), or standardised by the first S-step's targets (frozen) or by the task's declared action scale"})
+    # the validation rollouts draw no random numbers, so the iterates are the same either way
+    policy_selection: str = field(default="last", metadata={"choices": ("last", "validation"), "help": "end with the last global policy (GPS) or with the iterate that succeeds most on validation conditions (ties: lower mean score, then the later)"})
+    # "controller" is GPS's ``AlgorithmTrajOpt``: no per-iteration S-step and no policy
+    # linearisation, the global policy fit only by ``fit_successful`` (SMT-GPS's Algorithm 2
+    # read literally: "iLQR ... to optimize local policies")
+    cstep_anchor: str = field(default="policy", metadata={"choices": ("policy", "controller"), "help": "the C-step's KL bound against the linearised global policy (MDGPS) or the controller just sampled (trajectory optimisation)"})
 
 
 # -- global policy -------------------------------------------------------------------------
@@ -258,11 +231,11 @@ class GlobalPolicy:
         permutation of the data, redrawn every epoch.
         """
         M = obs.shape[0]
-        if config.sstep_normalise not in ("first", "every", "declared"):
-            raise ValueError(f"sstep_normalise must be 'first', 'every' or 'declared', got {config.sstep_normalise!r}")
-        if config.sstep_normalise == "declared" and self.scale is None:
-            raise ValueError("sstep_normalise='declared': set the policy's scale first (GlobalPolicy.declare_scale)")
-        if self.scale is None or config.sstep_normalise == "every":  # GPS: once, at the first S-step
+        if config.sstep_inputs not in ("first", "every", "declared"):
+            raise ValueError(f"sstep_inputs must be 'first', 'every' or 'declared', got {config.sstep_inputs!r}")
+        if config.sstep_inputs == "declared" and self.scale is None:
+            raise ValueError("sstep_inputs='declared': set the policy's scale first (GlobalPolicy.declare_scale)")
+        if self.scale is None or config.sstep_inputs == "every":  # GPS: once, at the first S-step
             self.scale = 1.0 / np.maximum(np.std(obs, axis=0), 1e-3)
             self.bias = -np.mean(obs, axis=0) * self.scale
         if config.sstep_output not in ("raw", "first", "declared"):
@@ -377,37 +350,6 @@ class GlobalPolicy:
 
 
 # -- helpers -------------------------------------------------------------------------------
-def init_gains(task: MujocoTask, condition: Condition, nu: int) -> np.ndarray:
-    hook = getattr(task, "gps_init_gains", None)
-    if hook is not None:
-        return np.asarray(hook(condition), dtype=np.float64)
-    scale = getattr(task, "teacher_noise_scale", None)
-    if scale is not None:
-        return 1.0 / np.asarray(scale(condition), dtype=np.float64)
-    return np.ones(nu)
-
-
-def initial_controller(task: MujocoTask, condition: Condition, init_var: float, stiffness: float,
-                       stiffness_vel: float, final_weight: float) -> LinGauss:
-    model = task.model_for(condition)
-    amap = actuator_joint_map(model)
-    return init_lqr(
-        task.initial_state(condition), task.horizon, float(model.opt.timestep) * task.frame_skip, amap,
-        init_gains=init_gains(task, condition, model.nu), init_var=init_var, stiffness=stiffness,
-        stiffness_vel=stiffness_vel, final_weight=final_weight,
-    )
-
-
-def sample_costs(task: MujocoTask, condition: Condition, s: Samples) -> tuple[QuadCost, np.ndarray]:
-    """Averaged quadratic cost around the samples and each sample's cost per step (N, T+1)."""
-    quads, terms = [], []
-    for n in range(s.N):
-        ce = task.cost_expansion(condition, s.X[n], s.U[n])
-        quads.append(quad_from_expansion(ce, s.X[n], s.U[n]))
-        terms.append(np.asarray(ce.l, dtype=np.float64))
-    return average_cost(quads), np.stack(terms)
-
-
 def policy_obs(s: Samples, mode: str) -> np.ndarray:
     """Inputs of the global policy at t < T: (N, T, d)."""
     T = s.U.shape[1]
@@ -448,31 +390,22 @@ def linearize_policy(
 
 
 @dataclass
-class ConditionState:
-    condition: Condition
-    traj: LinGauss
-    prior: DynamicsPriorGMM
+class ConditionState(LocalCondition):
     pol_gmm: GMM
     eta: float = 1.0
     step_mult: float = 1.0
     dyn: LinearDynamics | None = None
     cost: QuadCost | None = None
     pol_lin: LinGauss | None = None
-    samples: Samples | None = None
     # previous iteration (for the step-size rule)
     prev_dyn: LinearDynamics | None = None
     prev_cost: QuadCost | None = None
     prev_pol_lin: LinGauss | None = None
-    # controllers that were sampled, with the mean cost of their samples (inf after a fault)
-    tested: list[tuple[float, LinGauss]] = field(default_factory=list)
     history: list[Samples] = field(default_factory=list)  # recent sample sets (S-step replay)
 
 
 @dataclass
-class IterationRecord:
-    iteration: int
-    sample_cost: list[float]  # mean sample cost per condition
-    sample_success: list[float]  # success rate of the noisy samples per condition
+class IterationRecord(LocalRecord):
     step_mult: list[float]
     eta: list[float]
     kl: list[float]  # sum_t KL to the policy linearisation after the C-step
@@ -483,8 +416,12 @@ class IterationRecord:
     validation: tuple[int, float] | None = None  # with policy_selection="validation": successes, mean score
 
 
-class MDGPS:
+class MDGPS(LocalControllers[ConditionState, IterationRecord]):
     """MDGPS state: local controllers per training condition and the global policy."""
+
+    config: MDGPSConfig
+    streams: ClassVar[int] = 4  # noise, GMM, policy, S-step
+    gmm_seeds: ClassVar[int] = 2  # dynamics prior, policy prior
 
     def __init__(self, task: MujocoTask, config: MDGPSConfig, seed: int = 0,
                  conditions: list[Condition] | None = None, policy: GlobalPolicy | None = None,
@@ -499,34 +436,22 @@ class MDGPS:
             raise ValueError(f"cstep_anchor must be 'policy' or 'controller', got {config.cstep_anchor!r}")
         if config.cstep_anchor == "controller" and config.sample_on_policy:
             raise ValueError("cstep_anchor='controller' optimises the local controllers alone; it cannot sample the global policy")
-        self.task = task
-        self.config = config
-        self.conditions = list(conditions) if conditions is not None else task.train_conditions()
-        ss = np.random.SeedSequence(seed)
-        noise_ss, gmm_ss, policy_ss, sstep_ss = ss.spawn(4)
-        self.noise_rng = np.random.default_rng(noise_ss)
+        super().__init__(task, config, seed, conditions)
+        policy_ss, sstep_ss = self.seed_streams
         self.sstep_rng = np.random.default_rng(sstep_ss)
-        gmm_seeds = gmm_ss.spawn(2 * len(self.conditions))
-        self.states = []
-        for i, cond in enumerate(self.conditions):
-            traj = initial_controller(task, cond, config.init_var, config.init_stiffness,
-                                      config.init_stiffness_vel, config.init_final_weight)
-            prior = DynamicsPriorGMM(config.prior_max_clusters, config.prior_min_samples_per_cluster,
-                                     config.prior_max_samples, config.prior_strength,
-                                     seed=np.random.default_rng(gmm_seeds[2 * i]))
-            pol_gmm = GMM(seed=np.random.default_rng(gmm_seeds[2 * i + 1]))
-            self.states.append(ConditionState(cond, traj, prior, pol_gmm))
         obs_dim = task.state_dim if config.policy_obs == "obs" else self.states[0].traj.nx
         if policy is None:
             policy = GlobalPolicy(obs_dim, self.states[0].traj.nu, tuple(config.policy_hidden),
                                   int(policy_ss.generate_state(1)[0] % (2**31)), task.horizon if config.policy_time else 0)
         self.initial_sstep = policy is None  # a continued policy is not refit to the initial controllers
-        for key, unset, hook, declare in (
-            ("sstep_normalise", policy.scale is None, "observation_scale", policy.declare_scale),
-            ("sstep_output", policy.out_scale is None, "action_scale", policy.declare_action_scale),
+        for key, mode, unset, hook, declared_by, declare in (
+            ("sstep_inputs", config.sstep_inputs, policy.scale is None, "observation_scale",
+             task.observation_scale if config.policy_obs == "obs" else (lambda: None), policy.declare_scale),
+            ("sstep_output", config.sstep_output, policy.out_scale is None, "action_scale", task.action_scale,
+             policy.declare_action_scale),
         ):
-            if unset and getattr(config, key) == "declared":
-                declared = getattr(task, hook)() if key == "sstep_output" or config.policy_obs == "obs" else None
+            if unset and mode == "declared":
+                declared = declared_by()
                 if declared is None:
                     raise ValueError(f"{key}='declared': task {task.name!r} declares no {hook}()")
                 declare(*declared)
@@ -538,8 +463,10 @@ class MDGPS:
             if not self.validation:
                 raise ValueError(f"policy_selection='validation' needs validation conditions; task {task.name!r} has none")
         self.best: tuple[tuple[int, float, int], GlobalPolicy] | None = None  # (key, policy copy)
-        self.itr = 0
-        self.history: list[IterationRecord] = []
+
+    def _new_state(self, condition: Condition, traj: LinGauss, prior: DynamicsPriorGMM,
+                   seeds: list[np.random.SeedSequence]) -> ConditionState:
+        return ConditionState(condition, traj, prior, GMM(seed=np.random.default_rng(seeds[0])))
 
     # -- pieces ------------------------------------------------------------------------------
     def on_policy(self) -> bool:
@@ -550,14 +477,7 @@ class MDGPS:
     def draw(self, n: int, on_policy: bool = False) -> list[Samples]:
         """n samples per condition (one batch for all) from the local controllers, or with
         ``on_policy`` from the global policy with noise std sqrt(policy var)."""
-        T, nu = self.task.horizon, self.states[0].traj.nu
-        eps = unit_noise(self.noise_rng, n * len(self.states), T, nu, self.config.noise_smoothing)
-        rows = [st.condition for st in self.states for _ in range(n)]
-        if on_policy:
-            alls = self._sample_policy(rows, eps)
-        else:
-            alls = sample(self.task, rows, [st.traj for st in self.states for _ in range(n)], eps)
-        return [alls.subset(np.arange(i * n, (i + 1) * n)) for i in range(len(self.states))]
+        return self._draw(n, self._sample_policy if on_policy else None)
 
     def _sample_policy(self, rows: list[Condition], eps: np.ndarray) -> Samples:
         """Rollouts of the global policy's mean plus sqrt(var) x the unit noise ``eps``."""
@@ -609,13 +529,12 @@ class MDGPS:
         whose actions label them.  If no rollout of any candidate
         succeeded, all rollouts of the lowest-cost candidate are returned (count 0)."""
         st = self.states[index]
-        T, nu = self.task.horizon, st.traj.nu
         best: tuple[int, float, LinGauss, Samples] | None = None
         # on-policy: the samples are the global policy's own noisy rollouts, labelled (in
         # ``_targets``) by the current controller, as every on-policy S-step is
         candidates = [st.traj] if self.config.sample_on_policy else [st.traj] + [t for _, t in reversed(st.tested)]
         for traj in candidates:
-            eps = unit_noise(self.noise_rng, n, T, nu, self.config.noise_smoothing)
+            eps = self._noise(n)
             if self.config.sample_on_policy:
                 s = self._sample_policy([st.condition] * n, eps)
             else:
@@ -646,10 +565,9 @@ class MDGPS:
         pairs = [(traj, s) for traj, s, _ in picked]
         o, mu, prc = self._targets(pairs)
         info = self._fit(o, mu, prc)
-        T, nu = self.task.horizon, self.states[0].traj.nu
         for _ in range(dagger_rounds):
             for st, (traj, _, _) in zip(self.states, picked):
-                eps = unit_noise(self.noise_rng, dagger_samples, T, nu, self.config.noise_smoothing)
+                eps = self._noise(dagger_samples)
                 s = self._sample_policy([st.condition] * dagger_samples, eps)
                 if np.any(s.ok):
                     pairs.append((traj, s.subset(np.flatnonzero(s.ok))))
@@ -688,12 +606,8 @@ class MDGPS:
                 "prev_per_condition": prev, "pred_per_condition": pred, "cur_per_condition": cur}
 
     # -- one iteration ---------------------------------------------------------------------------
-    def iteration(self) -> IterationRecord:
-        with single_threaded_blas():
-            return self._iteration()
-
     def _iteration(self) -> IterationRecord:
-        cfg, task = self.config, self.task
+        cfg = self.config
         tm: dict[str, float] = {}
         t0 = time.perf_counter()
         on_policy = self.on_policy()
@@ -702,22 +616,15 @@ class MDGPS:
         costs, succ = [], []
         t0 = time.perf_counter()
         for st, s in zip(self.states, per_cond):
-            succ.append(float(np.mean(s.outcome.success)))
-            faulted = not bool(np.all(s.ok))
-            if int(np.sum(s.ok)) >= 2:  # faulted rollouts (unstable simulation) are dropped
-                s = s.subset(np.flatnonzero(s.ok))
-            st.samples = s
-            st.history = (st.history + [s])[-max(cfg.sstep_history, 1):]
-            st.cost, terms = sample_costs(task, st.condition, s)
-            costs.append(float(np.mean(terms.sum(axis=1))))
-            if not on_policy:  # the controllers that were sampled, for ``successful_samples``
-                st.tested = (st.tested + [(np.inf if faulted else costs[-1], st.traj)])[-3:]
+            # on-policy samples are the policy's: no local controller was tested
+            success, cost, st.cost, _ = self._take_samples(st, s, tested=not on_policy)
+            succ.append(success)
+            costs.append(cost)
+            st.history = (st.history + [st.samples])[-max(cfg.sstep_history, 1):]
         tm["cost"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         for st in self.states:
-            s = st.samples
-            st.prior.update(s.X, s.U)
-            st.dyn = fit_dynamics(s.X, s.U, st.prior, cfg.dynamics_regularization)
+            st.dyn = self._fit_dynamics(st)
         tm["dynamics"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         loss0 = float("nan")
@@ -784,13 +691,6 @@ class MDGPS:
         self.policy = self.best[1].copy()
         return self.best[0][2]
 
-    def run(self, callback: Callable[[IterationRecord], None] | None = None) -> list[IterationRecord]:
-        for _ in range(self.config.iterations - self.itr):
-            rec = self.iteration()
-            if callback is not None:
-                callback(rec)
-        return self.history
-
     # -- evaluation --------------------------------------------------------------------------
     def policy_fn(self) -> Callable[[int, np.ndarray, np.ndarray], np.ndarray]:
         mode = self.config.policy_obs
@@ -800,17 +700,3 @@ class MDGPS:
         """The global policy's mean action closed loop (no noise) on these conditions."""
         T, nu = self.task.horizon, self.states[0].traj.nu
         return sample(self.task, list(conditions), self.policy_fn(), np.zeros((len(conditions), T, nu)))
-
-    def evaluate_local(self, n: int = 1, noise: bool = False) -> list[Samples]:
-        """Local controllers per condition: n rollouts, noise-free (nominal) or noisy."""
-        if noise:
-            return self.draw(n)
-        T, nu = self.task.horizon, self.states[0].traj.nu
-        rows = [st.condition for st in self.states for _ in range(n)]
-        pols = [st.traj for st in self.states for _ in range(n)]
-        s = sample(self.task, rows, pols, np.zeros((len(rows), T, nu)))
-        return [s.subset(np.arange(i * n, (i + 1) * n)) for i in range(len(self.states))]
-
-
-def config_dict(config: Any) -> dict[str, Any]:
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(config).items()}

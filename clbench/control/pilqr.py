@@ -25,48 +25,44 @@ condition, no global policy).  One update of the controller of a condition:
 4. **Step rule**: 'const' keeps step_mult; 'res_percent' halves it when mean |residual| /
    mean |cost| > 0.2 and doubles it below 0.05, clipped to linspace(min_mult_start,
    min_mult_end, T) and linspace(max_mult_start, max_mult_end, T) per step.
+
+Sampling, the samples' cost and dynamics fit and the initial controllers are
+``clbench.control.local``'s (``LocalControllers``, shared with MDGPS).
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
-from clbench.control.dynamics import DynamicsPriorGMM, LinearDynamics, fit_dynamics
-from clbench.control.gmm import single_threaded_blas
-from clbench.control.lingauss import LinGauss, Samples, sample, unit_noise
+from clbench.config import shared_field
+from clbench.control.dynamics import DynamicsPriorGMM, LinearDynamics
+from clbench.control.lingauss import LinGauss
+from clbench.control.local import LocalCondition, LocalConfig, LocalControllers, LocalRecord
 from clbench.control.lqr import QuadCost, kl_update
-from clbench.control.mdgps import initial_controller, sample_costs
-from clbench.tasks.base import Condition, MujocoTask
+from clbench.tasks.base import Condition
 
 
 @dataclass(frozen=True)
-class PILQRConfig:
-    iterations: int = 20
-    samples: int = 20  # per condition and iteration
-    kl_start: float = 0.4  # per-step KL bound at t = 0 ...
-    kl_end: float = 0.2  # ... and at t = T - 1
-    step_rule: str = "const"  # or "res_percent"
-    min_mult_start: float = 0.01
-    min_mult_end: float = 0.5
-    max_mult_start: float = 10.0
-    max_mult_end: float = 5.0
-    covariance_damping: float = 10.0
-    kl_threshold: float = 0.5  # REPS bound of the PI^2 temperature
-    min_temperature: float = 0.001
-    noise_smoothing: float = 0.0  # door example: smooth_noise False
-    init_var: float = 10.0
-    init_stiffness: float = 1.0
-    init_stiffness_vel: float = 0.5
-    init_final_weight: float = 50.0
-    prior_max_clusters: int = 20
-    prior_min_samples_per_cluster: int = 40
-    prior_max_samples: int = 20
-    prior_strength: float = 1.0
-    dynamics_regularization: float = 1e-6
+class PILQRConfig(LocalConfig):
+    """PILQR's settings (the GPS door example's values as defaults)."""
+
+    iterations: int = shared_field(LocalConfig, "iterations", default=20)
+    samples: int = shared_field(LocalConfig, "samples", default=20)
+    kl_start: float = field(default=0.4, metadata={"gt": 0.0, "max": 100.0, "help": "per-step KL bound at t = 0 ..."})
+    kl_end: float = field(default=0.2, metadata={"gt": 0.0, "max": 100.0, "help": "... and at t = T - 1"})
+    step_rule: str = field(default="const", metadata={"choices": ("const", "res_percent"), "help": "step-size rule of the KL bound"})
+    min_mult_start: float = field(default=0.01, metadata={"gt": 0.0, "max": 1e3, "help": "least step multiplier at t = 0"})
+    min_mult_end: float = field(default=0.5, metadata={"gt": 0.0, "max": 1e3, "help": "least step multiplier at t = T - 1"})
+    max_mult_start: float = field(default=10.0, metadata={"gt": 0.0, "max": 1e3, "help": "largest step multiplier at t = 0"})
+    max_mult_end: float = field(default=5.0, metadata={"gt": 0.0, "max": 1e3, "help": "largest step multiplier at t = T - 1"})
+    covariance_damping: float = field(default=10.0, metadata={"min": 0.0, "max": 1e6, "help": "PI2 covariance damping"})
+    kl_threshold: float = field(default=0.5, metadata={"gt": 0.0, "max": 100.0, "help": "REPS bound of the PI2 temperature"})
+    min_temperature: float = field(default=0.001, metadata={"gt": 0.0, "max": 1e3, "help": "least PI2 temperature"})
+    noise_smoothing: float = shared_field(LocalConfig, "noise_smoothing", default=0.0)  # door example: smooth_noise False
+    init_var: float = shared_field(LocalConfig, "init_var", default=10.0)
 
 
 # -- pieces --------------------------------------------------------------------------------------
@@ -142,22 +138,13 @@ def pi2_feedforward(
 
 
 @dataclass
-class PILQRCondition:
-    condition: Condition
-    traj: LinGauss
-    prior: DynamicsPriorGMM
+class PILQRCondition(LocalCondition):
     eta: np.ndarray  # (T,) LQR multipliers
     step_mult: np.ndarray  # (T,)
-    samples: Samples | None = None
-    # controllers that were sampled, with the mean cost of their samples (inf after a fault)
-    tested: list[tuple[float, LinGauss]] = field(default_factory=list)
 
 
 @dataclass
-class PILQRRecord:
-    iteration: int
-    sample_cost: list[float]
-    sample_success: list[float]
+class PILQRRecord(LocalRecord):
     residual_ratio: list[float]
     kl: list[float]  # sum_t KL of the LQR step
     kl_converged: list[bool]
@@ -165,42 +152,20 @@ class PILQRRecord:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-class PILQR:
-    def __init__(self, task: MujocoTask, config: PILQRConfig, seed: int = 0,
-                 conditions: list[Condition] | None = None) -> None:
-        self.task = task
-        self.config = config
-        self.conditions = list(conditions) if conditions is not None else task.train_conditions()
-        ss = np.random.SeedSequence(seed)
-        noise_ss, gmm_ss = ss.spawn(2)
-        self.noise_rng = np.random.default_rng(noise_ss)
-        T = task.horizon
-        self.states: list[PILQRCondition] = []
-        for cond, gs in zip(self.conditions, gmm_ss.spawn(len(self.conditions))):
-            traj = initial_controller(task, cond, config.init_var, config.init_stiffness,
-                                      config.init_stiffness_vel, config.init_final_weight)
-            prior = DynamicsPriorGMM(config.prior_max_clusters, config.prior_min_samples_per_cluster,
-                                     config.prior_max_samples, config.prior_strength,
-                                     seed=np.random.default_rng(gs))
-            self.states.append(PILQRCondition(cond, traj, prior, np.ones(T), np.ones(T)))
-        self.itr = 0
-        self.history: list[PILQRRecord] = []
+class PILQR(LocalControllers[PILQRCondition, PILQRRecord]):
+    """PILQR state: the local controllers (the base's seed streams: noise, GMM; one GMM seed per
+    condition) and their per-step LQR multipliers and step multipliers."""
+
+    config: PILQRConfig
+
+    def _new_state(self, condition: Condition, traj: LinGauss, prior: DynamicsPriorGMM,
+                   seeds: list[np.random.SeedSequence]) -> PILQRCondition:
+        T = self.task.horizon
+        return PILQRCondition(condition, traj, prior, np.ones(T), np.ones(T))
 
     @property
     def kl_targets(self) -> np.ndarray:
         return np.linspace(self.config.kl_start, self.config.kl_end, self.task.horizon)
-
-    def draw(self, n: int) -> list[Samples]:
-        T, nu = self.task.horizon, self.states[0].traj.nu
-        eps = unit_noise(self.noise_rng, n * len(self.states), T, nu, self.config.noise_smoothing)
-        rows = [st.condition for st in self.states for _ in range(n)]
-        pols = [st.traj for st in self.states for _ in range(n)]
-        s = sample(self.task, rows, pols, eps)
-        return [s.subset(np.arange(i * n, (i + 1) * n)) for i in range(len(self.states))]
-
-    def iteration(self) -> PILQRRecord:
-        with single_threaded_blas():
-            return self._iteration()
 
     def _iteration(self) -> PILQRRecord:
         cfg, task = self.config, self.task
@@ -212,19 +177,15 @@ class PILQR:
         tm.update({"cost": 0.0, "dynamics": 0.0, "lqr": 0.0, "pi2": 0.0})
         T = task.horizon
         for st, s in zip(self.states, per_cond):
-            rec.sample_success.append(float(np.mean(s.outcome.success)))
-            faulted = not bool(np.all(s.ok))
-            if int(np.sum(s.ok)) >= 2:
-                s = s.subset(np.flatnonzero(s.ok))
-            st.samples = s
             t0 = time.perf_counter()
-            quad, full = sample_costs(task, st.condition, s)
-            rec.sample_cost.append(float(np.mean(full.sum(axis=1))))
-            st.tested = (st.tested + [(np.inf if faulted else rec.sample_cost[-1], st.traj)])[-3:]
+            success, cost, quad, full = self._take_samples(st, s)
+            s = st.samples  # without the faulted rollouts
+            assert s is not None
+            rec.sample_success.append(success)
+            rec.sample_cost.append(cost)
             tm["cost"] += time.perf_counter() - t0
             t0 = time.perf_counter()
-            st.prior.update(s.X, s.U)
-            dyn = fit_dynamics(s.X, s.U, st.prior, cfg.dynamics_regularization)
+            dyn = self._fit_dynamics(st)
             tm["dynamics"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             prev = st.traj
@@ -257,20 +218,3 @@ class PILQR:
         self.history.append(rec)
         self.itr += 1
         return rec
-
-    def run(self, callback: Callable[[PILQRRecord], None] | None = None) -> list[PILQRRecord]:
-        for _ in range(self.config.iterations - self.itr):
-            rec = self.iteration()
-            if callback is not None:
-                callback(rec)
-        return self.history
-
-    def evaluate_local(self, n: int = 1, noise: bool = False) -> list[Samples]:
-        if noise:
-            return self.draw(n)
-        T, nu = self.task.horizon, self.states[0].traj.nu
-        rows = [st.condition for st in self.states for _ in range(n)]
-        pols = [st.traj for st in self.states for _ in range(n)]
-        s = sample(self.task, rows, pols, np.zeros((len(rows), T, nu)))
-        return [s.subset(np.arange(i * n, (i + 1) * n)) for i in range(len(self.states))]
-

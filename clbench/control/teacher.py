@@ -27,20 +27,9 @@ Determinism: everything random comes from ``np.random.SeedSequence(seed)``, spaw
 condition and split into the initial-guess and the noise streams; MuJoCo is deterministic, so
 one seed gives identical arrays.
 
-Optional task hooks (looked up with ``getattr``; a task defines only what it needs):
-- ``teacher_noise_scale(condition) -> np.ndarray (nu,)``: absolute noise std per control for
-  noise_std = 1 (e.g. per-joint torque scales for an arm).
-- ``teacher_initial_controls(condition, rng) -> list[np.ndarray (T, nu)]``: initial guesses,
-  replacing the default list.
-- ``teacher_stages(condition) -> list[dict]``: a staged solve, run in order, each stage warm
-  started from the previous stage's controls.  Keys (all optional): ``cost`` (callable
-  ``(states, controls) -> CostExpansion``; None = the task's own ``cost_expansion``),
-  ``model`` (an ``MjModel`` variant, e.g. contact-free; None = ``task.model_for``),
-  ``max_iter`` (int), ``ilqr`` (dict of ``ILQRConfig`` overrides), ``name`` (str).  The last
-  stage must be the task's own cost and model (the reported cost history is the stages'
-  histories concatenated); restarts run the whole chain.
-- ``teacher_gain_model(condition) -> MjModel``: the model linearised for the feedback gains
-  (e.g. contact-free, so contact stiffness does not blow the gains up); default: the task's.
+The task's teacher hooks (declared with defaults on ``MujocoTask``): ``teacher_noise_scale``,
+``teacher_initial_controls``, ``teacher_stages`` (a staged solve; restarts run the whole chain,
+and the reported cost history is the stages' histories concatenated) and ``teacher_gain_model``.
 
 ``TeacherDataset.metadata`` holds: algorithm, seed, config, task fingerprint, and per condition
 (list ``conditions``) the iLQR iterations, cost per iteration, restart costs, nominal success
@@ -48,8 +37,8 @@ and score, noisy success rate and scores, wall time, ms per iteration; plus the 
 ``teacher_success`` / ``nominal_success`` (means over conditions) and their per-condition lists.
 
 GPS teachers (``algo`` "mdgps" or "pilqr").  The algorithm runs on all training conditions at
-once with its own configuration (``MDGPSConfig`` / ``PILQRConfig``); the ``gps_*`` fields of
-``TeacherConfig`` override its defaults where they are not None.  After the last iteration the
+once with its own configuration, the ``mdgps`` / ``pilqr`` settings of ``TeacherConfig``
+(``--set teacher.pilqr.iterations=30``).  After the last iteration the
 dataset is ``trajectories_per_condition`` rollouts per condition of the *final* local
 controllers p(u|x) = N(K_t x + k_t, S_t), sampled as the algorithm samples (unit noise smoothed
 by the algorithm's ``noise_smoothing`` or ``gps_dataset_noise_smoothing``, times chol(S_t), times
@@ -78,13 +67,17 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import mujoco
 import numpy as np
+import torch
 
+from clbench.atomic import jsonable
+from clbench.control.gmm import single_threaded_blas
 from clbench.control.ilqr import (
     Dynamics,
     ILQRConfig,
@@ -94,6 +87,10 @@ from clbench.control.ilqr import (
     initial_guesses,
     smooth_noise,
 )
+from clbench.control.lingauss import sample, unit_noise
+from clbench.control.local import sample_costs
+from clbench.control.mdgps import MDGPS, MDGPSConfig
+from clbench.control.pilqr import PILQR, PILQRConfig
 from clbench.data import TeacherDataset
 from clbench.errors import ClbenchError
 from clbench.tasks.base import Condition, MujocoTask
@@ -122,16 +119,9 @@ class TeacherConfig:
     control_margin: float = field(
         default=0.0, metadata={"min": 0.0, "max": 0.9, "help": "plan within (1 - margin) of each half-range; feedback uses all"}
     )
-    # GPS teachers (mdgps, pilqr): None = the algorithm's default (MDGPSConfig / PILQRConfig)
-    gps_iterations: int | None = field(default=None, metadata={"min": 1, "max": 1000, "help": "GPS iterations"})
-    gps_samples: int | None = field(default=None, metadata={"min": 2, "max": 1000, "help": "samples per condition and iteration"})
-    gps_kl_step: float | None = field(
-        default=None, metadata={"gt": 0.0, "max": 100.0, "help": "MDGPS kl_step; PILQR: multiplier of its per-step KL bounds"}
-    )
-    gps_init_var: float | None = field(default=None, metadata={"gt": 0.0, "max": 1e4, "help": "init_lqr variance"})
-    gps_noise_smoothing: float | None = field(default=None, metadata={"min": 0.0, "max": 1000.0, "help": "noise filter sigma (steps)"})
-    gps_policy_hidden: tuple[int, ...] | None = field(default=None, metadata={"min": 1, "max": 4096, "min_len": 1, "help": "MDGPS policy hidden sizes"})
-    gps_sstep_iterations: int | None = field(default=None, metadata={"min": 1, "max": 1_000_000, "help": "MDGPS Adam steps per S-step"})
+    # GPS teachers: the algorithm's own settings, declared once by its config
+    mdgps: MDGPSConfig = field(default_factory=MDGPSConfig, metadata={"help": "settings of the MDGPS teacher (algo mdgps)"})
+    pilqr: PILQRConfig = field(default_factory=PILQRConfig, metadata={"help": "settings of the PILQR teacher (algo pilqr)"})
     gps_sample_noise: float = field(
         default=1.0, metadata={"min": 0.0, "max": 100.0, "help": "dataset rollouts: multiplier of the controllers' noise std"}
     )
@@ -196,13 +186,12 @@ def solve_condition(
     """iLQR on one condition from every initial guess; the best solution and its record."""
     model = task.model_for(condition)
     dyn = Dynamics(model, task.frame_skip)
-    hook = getattr(task, "teacher_initial_controls", None)
-    if hook is not None:
-        guesses = [np.asarray(g, dtype=np.float64) for g in hook(condition, rng)]
+    declared = task.teacher_initial_controls(condition, rng)
+    if declared is not None:
+        guesses = [np.asarray(g, dtype=np.float64) for g in declared]
     else:
         guesses = initial_guesses(task.horizon, dyn.lo, dyn.hi, rng, config.ilqr_random_restarts)
-    stages_hook = getattr(task, "teacher_stages", None)
-    stages = list(stages_hook(condition)) if stages_hook is not None else [{}]
+    stages = list(task.teacher_stages(condition))
     if config.control_margin > 0.0:
         stages = [
             dict(st, model=_shrunk(st["model"] if st.get("model") is not None else model, config.control_margin))
@@ -212,11 +201,11 @@ def solve_condition(
     best_i = int(np.argmin([r[0].cost for r in runs]))
     best, history, iterations, ilqr_time = runs[best_i]
     K = best.K
-    gain_hook = getattr(task, "teacher_gain_model", None)
-    if gain_hook is not None or config.control_margin > 0.0:
+    gain_model = task.teacher_gain_model(condition)
+    if gain_model is not None or config.control_margin > 0.0:
         K, _ = feedback_gains(
             task, condition, best.states, best.controls,
-            model=gain_hook(condition) if gain_hook is not None else model,
+            model=gain_model if gain_model is not None else model,
             cost=stages[-1].get("cost"), constrained=config.constrained_gains, config=config.ilqr_config(),
         )
     total_iters = sum(r[2] for r in runs)
@@ -243,9 +232,9 @@ def solve_condition(
 
 
 def noise_scale(task: MujocoTask, condition: Condition, model: mujoco.MjModel) -> np.ndarray:
-    hook = getattr(task, "teacher_noise_scale", None)
-    if hook is not None:
-        return np.asarray(hook(condition), dtype=np.float64).reshape(model.nu)
+    declared = task.teacher_noise_scale(condition)
+    if declared is not None:
+        return np.asarray(declared, dtype=np.float64).reshape(model.nu)
     lo, hi = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
     return np.where(model.actuator_ctrllimited.astype(bool), 0.5 * (hi - lo), 1.0)
 
@@ -357,46 +346,13 @@ def generate(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherDatas
 
 
 # -- GPS teachers ------------------------------------------------------------------------------
-def gps_config(config: TeacherConfig) -> Any:
-    """The ``MDGPSConfig`` / ``PILQRConfig`` of a GPS teacher: defaults, then the gps_* fields."""
-    from clbench.control.mdgps import MDGPSConfig
-    from clbench.control.pilqr import PILQRConfig
-
+def gps_config(config: TeacherConfig) -> MDGPSConfig | PILQRConfig:
+    """The settings of a GPS teacher's algorithm."""
     if config.algo == "mdgps":
-        base: Any = MDGPSConfig()
-        names = {"gps_iterations": "iterations", "gps_samples": "samples", "gps_kl_step": "kl_step",
-                 "gps_init_var": "init_var", "gps_noise_smoothing": "noise_smoothing",
-                 "gps_policy_hidden": "policy_hidden", "gps_sstep_iterations": "sstep_iterations"}
-    elif config.algo == "pilqr":
-        base = PILQRConfig()
-        names = {"gps_iterations": "iterations", "gps_samples": "samples", "gps_init_var": "init_var",
-                 "gps_noise_smoothing": "noise_smoothing"}
-    else:
-        raise ClbenchError(f"teacher algo {config.algo!r} is not a GPS algorithm")
-    changes = {dst: getattr(config, src) for src, dst in names.items() if getattr(config, src) is not None}
-    if config.algo == "pilqr" and config.gps_kl_step is not None:
-        changes["kl_start"] = base.kl_start * config.gps_kl_step
-        changes["kl_end"] = base.kl_end * config.gps_kl_step
-    for key in ("gps_policy_hidden", "gps_sstep_iterations"):
-        if config.algo != "mdgps" and getattr(config, key) is not None:
-            raise ClbenchError(f"teacher.{key} applies to algo 'mdgps' only")
-    return dataclasses.replace(base, **changes)
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        return float(obj)
-    if isinstance(obj, (np.integer, int)) and not isinstance(obj, bool):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    return obj
+        return config.mdgps
+    if config.algo == "pilqr":
+        return config.pilqr
+    raise ClbenchError(f"teacher algo {config.algo!r} is not a GPS algorithm")
 
 
 def most_successful(success: list[float], cost: list[float]) -> int:
@@ -408,15 +364,6 @@ def most_successful(success: list[float], cost: list[float]) -> int:
 def generate_gps(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherDataset:
     """MDGPS or PILQR on the task's training conditions, then the dataset of the final
     controllers (see "GPS teachers" in the module docstring)."""
-    import sys
-
-    import torch
-
-    from clbench.control.gmm import single_threaded_blas
-    from clbench.control.lingauss import sample, unit_noise
-    from clbench.control.mdgps import MDGPS
-    from clbench.control.pilqr import PILQR
-
     t_all = time.perf_counter()
     alg_config = gps_config(config)
     conditions = task.train_conditions()
@@ -428,7 +375,7 @@ def generate_gps(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherD
     sampled: list[list[tuple[float, float, Any]]] = [[] for _ in conditions]
     for _ in range(alg_config.iterations):
         rec = alg.iteration()
-        iter_records.append(_jsonable(dataclasses.asdict(rec)))
+        iter_records.append(jsonable(dataclasses.asdict(rec)))
         for ci, st in enumerate(alg.states):
             cost, traj = st.tested[-1]  # the controller this iteration sampled (cost inf if a rollout faulted)
             sampled[ci].append((float(rec.sample_success[ci]), float(cost), traj))
@@ -444,8 +391,6 @@ def generate_gps(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherD
         if config.gps_dataset_controllers == "success":
             # the final controllers are sampled once more, as the algorithm samples; then per
             # condition the candidate with the most noisy successes (ties: the lower mean cost)
-            from clbench.control.mdgps import sample_costs
-
             check = alg.draw(alg_config.samples)
             for ci, (st, s) in enumerate(zip(alg.states, check)):
                 ok = s.subset(np.flatnonzero(s.ok)) if int(np.sum(s.ok)) >= 1 else s
@@ -459,8 +404,6 @@ def generate_gps(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherD
         elif config.gps_dataset_controllers == "best":
             # one more round of samples of the final controllers, then per condition the
             # candidate (final, or one of the last sampled ones) with the lowest mean sample cost
-            from clbench.control.mdgps import sample_costs
-
             check = alg.draw(alg_config.samples)
             for ci, (st, s) in enumerate(zip(alg.states, check)):
                 ok = s.subset(np.flatnonzero(s.ok)) if int(np.sum(s.ok)) >= 1 else s
@@ -522,7 +465,7 @@ def generate_gps(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherD
         "teacher_version": TEACHER_VERSION,
         "seed": int(seed),
         "config": dataclasses.asdict(config),
-        "algorithm_config": _jsonable(dataclasses.asdict(alg_config)),
+        "algorithm_config": jsonable(dataclasses.asdict(alg_config)),
         "task": task.fingerprint(),
         "conditions": records,
         "iterations": [r["iterations"] for r in records],

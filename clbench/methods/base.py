@@ -133,6 +133,11 @@ class Method(ABC):
         """Task id from a probe (rollouts, steps, state_dim), or None if the method can't tell."""
         return None
 
+    def recording_extras(self) -> list[tuple[str, Any]]:
+        """(entity path, array) pairs the run's rerun recording logs besides the evaluation
+        (PGPL: its per-task reconstruction losses); none by default."""
+        return []
+
     @abstractmethod
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to restore the method after a task (tensors, numbers, lists)."""

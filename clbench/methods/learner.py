@@ -25,7 +25,7 @@ import torch
 from torch import nn
 
 from clbench.methods.base import LearnContext, Method, MethodConfig, SequenceSpec
-from clbench.methods.nets import mlp
+from clbench.nets import mlp
 from clbench.methods.optim import FusedAdam
 from clbench.seeding import Streams
 

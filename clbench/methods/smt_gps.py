@@ -67,84 +67,27 @@ expansion (Meta-World, robosuite) are refused by the protocol with a one-line er
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import torch
 
 from clbench.control.gmm import single_threaded_blas
-from clbench.control.lingauss import LinGauss
 from clbench.control.laplace import KINDS, Anchor, EigenKroneckerAnchor, EWCTerm, KroneckerAnchor, term_from_state
 from clbench.control.mdgps import MDGPS, GlobalPolicy, MDGPSConfig
 from clbench.errors import ClbenchError
-from clbench.methods.base import LearnContext, Method, MethodConfig, SequenceSpec, pad_to
+from clbench.methods.base import LearnContext, Method, SequenceSpec
+from clbench.methods.gps import (
+    GPSMethodConfig,
+    check_declared_scales,
+    check_uniform_dims,
+    load_policy,
+    policy_act,
+    policy_state,
+    start_mdgps,
+)
 from clbench.registry import register_method
 from clbench.seeding import Streams
-
-
-@dataclass(frozen=True)
-class GPSMethodConfig(MethodConfig):
-    """What ``smt_gps`` and ``mdgps`` share: the MDGPS settings they pass on."""
-
-    samples: int = field(default=5, metadata={"min": 2, "max": 1000, "help": "rollouts per condition and iteration (paper: 5 peg, 10 pendulum)"})
-    success_samples: int = field(default=20, metadata={"min": 1, "max": 10_000, "help": "rollouts of the final controllers; their successful ones train the final S-step"})
-    kl_step: float = field(default=1.0, metadata={"gt": 0.0, "max": 100.0, "help": "MDGPS KL step (per time step)"})
-    init_var: float = field(default=1.0, metadata={"gt": 0.0, "max": 1e4, "help": "variance of the initial controllers"})
-    policy_hidden: tuple[int, ...] = field(default=(100, 100), metadata={"min": 1, "max": 4096, "min_len": 1, "help": "global policy hidden sizes (paper: 100-100)"})
-    policy_time: bool = field(default=False, metadata={"help": "the global policy also reads t / T (the peg's GPS cost follows a timed path; paper: observation only)"})
-    sstep_iterations: int = field(default=4000, metadata={"min": 1, "max": 1_000_000, "help": "Adam steps per S-step"})
-    sstep_weight_decay: float = field(default=0.005, metadata={"min": 0.0, "max": 1.0, "help": "S-step L2 weight decay (GPS default)"})
-    sstep_inputs: str = field(default="first", metadata={"choices": ("first", "declared"), "help": "global-policy input scale: the first S-step's data statistics, frozen (GPS), or the task's declared observation scale, fixed before any condition"})
-    sstep_weighting: str = field(default="precision", metadata={"choices": ("precision", "uniform", "standardised"), "help": "S-step loss weights: the controllers' precisions (GPS), their mean, or 1 / the targets' variance (cloning's MSE on standardised targets)"})
-    sstep_output: str = field(default="raw", metadata={"choices": ("raw", "first", "declared"), "help": "global-policy output: raw torques (GPS), or standardised by the first S-step's targets (frozen) or by the task's declared action scale"})
-    sstep_history: int = field(default=1, metadata={"min": 1, "max": 1000, "help": "S-steps use the samples of the last k iterations"})
-    dagger_rounds: int = field(default=0, metadata={"min": 0, "max": 1000, "help": "after the successful-sample S-step: rounds of global-policy rollouts labelled by the local controllers (0 = the paper)"})
-    sample_on_policy: bool = field(default=False, metadata={"help": "from the second MDGPS iteration on, sample the global policy instead of the local controllers (GPS's on-policy variant)"})
-    policy_selection: str = field(default="last", metadata={"choices": ("last", "validation"), "help": "per condition, end with the last global policy (GPS) or with the iterate (or the successful-sample fit) that succeeds most on the task's validation conditions"})
-    local_init: str = field(default="lqr", metadata={"choices": ("lqr", "ilqr"), "help": "initial local controllers: GPS init_lqr holding the pose, or iLQR on the simulator (pendulum default)"})
-
-    def mdgps_config(self, iterations: int) -> MDGPSConfig:
-        return dataclasses.replace(
-            MDGPSConfig(), iterations=iterations, samples=self.samples, kl_step=self.kl_step, init_var=self.init_var,
-            policy_hidden=tuple(self.policy_hidden), policy_time=self.policy_time, sstep_iterations=self.sstep_iterations,
-            sstep_weight_decay=self.sstep_weight_decay, sstep_history=self.sstep_history,
-            sstep_normalise=self.sstep_inputs, sstep_weighting=self.sstep_weighting, sstep_output=self.sstep_output,
-            sample_on_policy=self.sample_on_policy, policy_selection=self.policy_selection,
-        )
-
-
-def ilqr_controller(task: Any, condition: Any, init_var: float, seed: int) -> LinGauss:
-    """A local controller from the teacher's iLQR solve on the task's own simulator and cost
-    derivatives: u = u_t + K_t (x - x_t) + N(0, init_var I).  GPS's init_lqr only holds the
-    start pose, and from there the KL-bounded MDGPS steps never find the pendulum's pumping
-    swing-up (measured: 0 of 10 samples after 12 iterations from the hanging start), which the
-    paper's "iLQR ... to optimize local policies" does."""
-    from clbench.control.teacher import TeacherConfig, solve_condition
-
-    sol = solve_condition(task, condition, TeacherConfig(), np.random.default_rng(seed))
-    res, K = sol["result"], np.asarray(sol["K"], dtype=np.float64)
-    T = K.shape[0]
-    k = res.controls - np.einsum("tux,tx->tu", K, res.states[:T])
-    return LinGauss(K, k, np.broadcast_to(init_var * np.eye(K.shape[1]), (T, K.shape[1], K.shape[1])).copy())
-
-
-def start_mdgps(task: Any, cfg: GPSMethodConfig, iterations: int, conditions: list[Any], seed: int,
-                validation_tasks: Sequence[Any] = (), **kw: Any) -> MDGPS:
-    """An MDGPS instance on these conditions, its local controllers from ``cfg.local_init``;
-    with ``policy_selection="validation"`` it chooses on ``validation_tasks``' validation
-    conditions (a one-line error if they have none)."""
-    if cfg.policy_selection == "validation":
-        kw["validation"] = [c for t in validation_tasks for c in t.validation_conditions()]
-        if not kw["validation"]:
-            raise ClbenchError("policy_selection=validation needs validation conditions; "
-                               f"{', '.join(t.name for t in validation_tasks)} define none")
-    alg = MDGPS(task, cfg.mdgps_config(iterations), seed=seed, conditions=conditions, **kw)
-    if cfg.local_init == "ilqr":
-        for i, st in enumerate(alg.states):
-            st.traj = ilqr_controller(task, st.condition, cfg.init_var, seed + i)
-    return alg
 
 
 @dataclass(frozen=True)
@@ -170,58 +113,6 @@ def ewc_term(policy: GlobalPolicy, cfg: SMTGPSConfig, obs: np.ndarray, prc: np.n
     if cfg.fisher == "ekfac":
         return EigenKroneckerAnchor(float(cfg.ewc_weight), theta, policy.eigen_kronecker_fisher(obs, prc))
     return Anchor(float(cfg.ewc_weight), theta, policy.fisher(obs, prc))
-
-
-def check_declared_scales(config: GPSMethodConfig, method: str, task: str) -> None:
-    """``declared`` input or output scales need the task to declare them: a one-line error
-    before the run starts, not a failure inside the first S-step."""
-    from clbench.registry import make_task
-
-    wanted = [(key, hook) for key, hook in (("sstep_inputs", "observation_scale"), ("sstep_output", "action_scale"))
-              if getattr(config, key) == "declared"]
-    if not wanted:
-        return
-    t = make_task(task)
-    for key, hook in wanted:
-        if getattr(t, hook)() is None:
-            raise ClbenchError(f"method {method} ({task}): {key}=declared needs the task's {hook}(), which {task!r} does not declare")
-
-
-def check_uniform_dims(spec: SequenceSpec, name: str) -> None:
-    """The GPS methods fit one global policy to the tasks' own observations and torques."""
-    if len(set(spec.state_dims)) > 1 or len(set(spec.action_dims)) > 1:
-        raise ClbenchError(f"method {name!r} needs one state and action dim across the sequence, got {spec.state_dims} / {spec.action_dims}")
-
-
-def policy_state(policy: GlobalPolicy | None) -> dict[str, Any] | None:
-    """A global policy as tensors (checkpoints load with weights_only=True)."""
-    if policy is None:
-        return None
-    st = policy.state_dict()
-    return {
-        "net": st["net"], "obs_dim": policy.obs_dim, "act_dim": policy.act_dim, "hidden": list(policy.hidden),
-        "scale": None if st["scale"] is None else torch.from_numpy(st["scale"]),
-        "bias": None if st["bias"] is None else torch.from_numpy(st["bias"]),
-        "var": torch.from_numpy(st["var"]), "horizon": policy.horizon,
-        "out_centre": None if st["out_centre"] is None else torch.from_numpy(st["out_centre"]),
-        "out_scale": None if st["out_scale"] is None else torch.from_numpy(st["out_scale"]),
-    }
-
-
-def load_policy(state: dict[str, Any] | None) -> GlobalPolicy | None:
-    if state is None:
-        return None
-    hidden = tuple(int(h) for h in state["hidden"])
-    policy = GlobalPolicy(int(state["obs_dim"]), int(state["act_dim"]), hidden, 0, int(state.get("horizon", 0)))
-    policy.load_state_dict({k: (v.numpy() if isinstance(v, torch.Tensor) and k != "net" else v) for k, v in state.items()})
-    return policy
-
-
-def policy_act(policy: GlobalPolicy | None, obs: np.ndarray, spec: SequenceSpec, t: int | None) -> np.ndarray:
-    """The global policy's mean action at step t on padded observations, padded to the sequence's dims."""
-    if policy is None:
-        return np.zeros((obs.shape[0], spec.action_dim))
-    return pad_to(policy.act(np.asarray(obs, dtype=np.float64)[:, : policy.obs_dim], t), spec.action_dim)
 
 
 @register_method("smt_gps", description="SMT-GPS: conditions one at a time; local controllers until success, global policy with per-condition EWC penalties")

@@ -127,6 +127,8 @@ class Task(ABC):
     provides: ClassVar[frozenset[str]] = frozenset({"env"})
     # Members that make test conditions: hidden from learning methods (``tasks.view``)
     test_only: ClassVar[frozenset[str]] = frozenset({"test_conditions"})
+    # Whether the batch exposes MuJoCo ``models`` and ``datas`` whose geom poses a recording logs
+    geom_recording: ClassVar[bool] = False
 
     def __init__(self, name: str, config: TaskConfig | None = None) -> None:
         self.name = name
@@ -164,15 +166,22 @@ class Task(ABC):
     def make_env(self, condition: Condition | None = None) -> Any:
         """A Gymnasium env for one condition (the first training condition by default)."""
 
-    # -- teachers --------------------------------------------------------------------------
-    def teacher_config(self) -> Any:
-        """The configuration (a frozen dataclass) of this task's teacher; tasks with
-        ``teacher_data`` in ``provides`` override it and ``generate_teacher``."""
-        raise NotImplementedError(f"task {self.name} has no teacher")
+    # -- teachers (built by ``clbench.teachers``) -------------------------------------------
+    # A teacher of the task's own (a scripted expert): its configuration dataclass, and
+    # ``generate_teacher`` makes the data.  None: the trajectory-optimisation teachers of
+    # ``clbench.control.teacher`` (tasks with ``cost`` in ``provides``).
+    TeacherConfig: ClassVar[type | None] = None
+
+    def teacher_defaults(self) -> dict[str, Any]:
+        """The task's teacher settings where they differ from the teacher's defaults, as plain
+        values keyed like ``--set teacher.KEY`` (``"pilqr.iterations": 30``); the user's
+        ``--set teacher.*`` values apply on top."""
+        return {}
 
     def generate_teacher(self, config: Any, seed: int) -> Any:
-        """Make the teacher dataset (a ``clbench.data.TeacherDataset``); cached by the caller."""
-        raise NotImplementedError(f"task {self.name} has no teacher")
+        """Make the teacher dataset (a ``clbench.data.TeacherDataset``) with the task's own
+        teacher (``TeacherConfig`` set); cached by the caller."""
+        raise NotImplementedError(f"task {self.name} has no teacher of its own")
 
     def teacher_gate(self) -> tuple[float, str]:
         """The quality a generated dataset must reach, (threshold, per): ``per`` is
@@ -190,7 +199,8 @@ class Task(ABC):
     def conditions_fingerprint(self) -> str:
         """A hash of the training, validation and test conditions: moving a condition changes
         the teacher cache key, the config hash and so the run ids."""
-        sets = {name: [c.params for c in getattr(self, f"{name}_conditions")()] for name in ("train", "validation", "test")}
+        sets = {name: [c.params for c in conditions()] for name, conditions in
+                (("train", self.train_conditions), ("validation", self.validation_conditions), ("test", self.test_conditions))}
         text = json.dumps(sets, sort_keys=True, default=float, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -199,24 +209,23 @@ class MujocoTask(Task):
     """A task simulated by MuJoCo, which trajectory optimisers (iLQR, GPS) can work on.
 
     The physical state is (qpos, qvel) of the model; the observation may add site positions
-    and their finite-difference velocities.  Controllers in ``clbench.control`` need only the
-    methods below.
+    and their finite-difference velocities.  The simulation (``clbench.tasks.mujoco_sim``), the
+    controllers and teachers of ``clbench.control`` and the recording use only the members
+    declared here: the abstract ones every task writes, and the hooks below them, whose
+    defaults a task overrides where it knows better (``HOOKS`` lists them).
     """
 
     frame_skip: ClassVar[int] = 5
     provides: ClassVar[frozenset[str]] = frozenset({"env", "cost", "teacher_data"})
-
-    def teacher_config(self) -> Any:
-        """The teacher configuration this task's data is made with (override per family)."""
-        from clbench.control.teacher import TeacherConfig
-
-        return TeacherConfig()
-
-    def generate_teacher(self, config: Any, seed: int) -> Any:
-        """Trajectory-optimisation teachers of ``clbench.control`` (dispatching on config.algo)."""
-        from clbench.control.teacher import generate
-
-        return generate(self, config, seed)
+    geom_recording: ClassVar[bool] = True
+    # The defaulted hooks (tests check that the code calls no other task member by name)
+    HOOKS: ClassVar[tuple[str, ...]] = (
+        "obs_sites", "observe_arrays", "step_cost_batch", "trajectory_cost", "observation_scale", "action_scale",
+        "teacher_noise_scale", "teacher_initial_controls", "teacher_stages", "teacher_gain_model", "gps_init_gains",
+    )
+    # Sites whose world positions ``observe_arrays`` reads (in this order); None: no vectorised
+    # observation, the batch calls ``observe`` row by row (correct, slower)
+    obs_sites: ClassVar[tuple[str, ...] | None] = None
 
     @abstractmethod
     def model_for(self, condition: Condition) -> Any:
@@ -257,3 +266,52 @@ class MujocoTask(Task):
         Returns are minus its sum, so every method is scored by the same number.
         """
         return 0.5 * float(np.sum(action**2))
+
+    # -- hooks with defaults -------------------------------------------------------------------
+    def observe_arrays(
+        self, qpos: np.ndarray, qvel: np.ndarray, sites: np.ndarray, prev_obs: np.ndarray | None
+    ) -> np.ndarray:
+        """All rows' observations at once (n, state_dim), equal to ``observe`` row by row:
+        ``sites`` (n, 3 k) are the world positions of ``obs_sites``, ``prev_obs`` is None at
+        reset.  The inputs are views of the batch's buffers: never modify them in place.
+        Needed when ``obs_sites`` is set."""
+        raise NotImplementedError(f"task {self.name} sets obs_sites but does not override observe_arrays")
+
+    def step_cost_batch(self, conditions: list[Condition], obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """``step_cost`` of n rows at once, shape (n,); override with a vectorised version."""
+        return np.array([self.step_cost(c, o, a) for c, o, a in zip(conditions, obs, actions)])
+
+    def trajectory_cost(self, condition: Condition, states: np.ndarray, controls: np.ndarray) -> float:
+        """Total cost of a (T+1, nx) / (T, nu) trajectory, what iLQR's line search compares;
+        the sum of ``cost_expansion``'s l, which a task may compute without the derivatives."""
+        return float(np.sum(self.cost_expansion(condition, states, controls).l))
+
+    def teacher_noise_scale(self, condition: Condition) -> np.ndarray | None:
+        """Absolute noise std per control (nu,) at teacher noise level 1 (e.g. per-joint torque
+        scales of an arm); None: half the ctrlrange width.  Also the default inverse of
+        ``gps_init_gains``."""
+        return None
+
+    def teacher_initial_controls(self, condition: Condition, rng: np.random.Generator) -> list[np.ndarray] | None:
+        """The iLQR teacher's initial guesses, each (T, nu); None: zero, +-10 % of the control
+        range and ``ilqr_random_restarts`` smooth random ones."""
+        return None
+
+    def teacher_stages(self, condition: Condition) -> list[dict[str, Any]]:
+        """A staged iLQR solve, run in order, each stage warm started from the previous one's
+        controls.  Keys (all optional): ``cost`` (callable ``(states, controls) ->
+        CostExpansion``; None = ``cost_expansion``), ``model`` (an ``MjModel`` variant, e.g.
+        contact-free; None = ``model_for``), ``max_iter`` (int), ``ilqr`` (dict of
+        ``ILQRConfig`` overrides), ``name`` (str).  The last stage must be the task's own cost
+        and model.  Default: one stage, the task's own."""
+        return [{}]
+
+    def teacher_gain_model(self, condition: Condition) -> Any:
+        """The ``MjModel`` linearised for the teacher's feedback gains (e.g. contact-free, so
+        contact stiffness does not blow the gains up); None: the condition's own model."""
+        return None
+
+    def gps_init_gains(self, condition: Condition) -> np.ndarray | None:
+        """Guessed gains per control (nu,) of GPS's pose-holding initial controllers; None:
+        1 / ``teacher_noise_scale``, or 1 where that is undeclared too."""
+        return None

@@ -66,15 +66,13 @@ Hooks for ``clbench.control.teacher`` (looked up with ``getattr``):
   ``teacher_noise_scale(cond)``  per-motor noise std (N m) at noise level 1: 5 x the PR2 gains
         (15.5 N m on the shoulder pan ... 0.5 N m on the wrist roll).
 ``trajectory_cost`` (no Jacobians) serves the line search; ``site_positions`` gives the sites and
-their Jacobians; ``obs_sites`` / ``observe_arrays`` / ``step_cost_batch`` feed MujocoBatch.
+their Jacobians; ``obs_sites`` / ``observe_arrays`` (``clbench.tasks.arm``) / ``step_cost_batch``
+feed MujocoBatch.
 """
 
 from __future__ import annotations
 
-import copy
-import hashlib
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -83,8 +81,8 @@ import mujoco
 import numpy as np
 
 from clbench.registry import register_task
-from clbench.tasks.base import Condition, CostExpansion, MujocoTask, TaskConfig
-from clbench.tasks.mujoco_sim import MujocoBatch
+from clbench.tasks.arm import ArmTask
+from clbench.tasks.base import Condition, CostExpansion, TaskConfig
 from clbench.tasks.mujoco_sim import MujocoConditionEnv
 
 ASSET = Path(__file__).parent / "assets" / "door.xml"
@@ -119,40 +117,26 @@ class DoorConfig(TaskConfig):
     hinge_damping: float = _opt(5.0, 0.0, 100.0, "door hinge damping (N m s / rad)")
 
 
-@lru_cache(maxsize=1)
-def _base_model() -> mujoco.MjModel:
-    return mujoco.MjModel.from_xml_path(str(ASSET))
-
-
-class DoorTask(MujocoTask):
+class DoorTask(ArmTask):
     """Door opening: hook the handle and pull the door past -0.8 rad (6 motors, 38-D state)."""
 
     family: ClassVar[str] = "door"
     description: ClassVar[str] = "6-motor arm hooks a handle and pulls a hinged door open"
     Config: ClassVar[type[TaskConfig]] = DoorConfig
-    frame_skip: ClassVar[int] = 5
+    asset: ClassVar[Path] = ASSET
+    base_body_name: ClassVar[str] = "base"
+    obs_sites: ClassVar[tuple[str, ...]] = SITES
+    initial_qpos: ClassVar[np.ndarray] = X0_QPOS
 
     def __init__(self, name: str = "door", config: DoorConfig | None = None) -> None:
         super().__init__(name, config)
         self.config: DoorConfig
-        base = _base_model()
-        self._base_body = base.body("base").id
+        base = self.base_model()
         self._hinge_dof = int(base.joint("door_hinge").dofadr[0])
-        self._site_ids = [base.site(s).id for s in SITES]
         self._cost_site_ids = self._site_ids + [base.site("handle_gap").id]
-        self._kin: dict[tuple[float, float], tuple[mujoco.MjModel, mujoco.MjData]] = {}
-        self.dt = float(base.opt.timestep) * self.frame_skip
         self.wu = self.config.torque_weight * 5e-5 / PR2_GAINS
 
     # -- dimensions and conditions -------------------------------------------------------
-    @property
-    def state_dim(self) -> int:
-        return 38
-
-    @property
-    def action_dim(self) -> int:
-        return 6
-
     @property
     def horizon(self) -> int:
         return 100
@@ -170,42 +154,10 @@ class DoorTask(MujocoTask):
 
     # -- models and simulation -----------------------------------------------------------
     def model_for(self, condition: Condition, *, contacts: bool = True) -> mujoco.MjModel:
-        """A fresh model with the arm base moved by the condition's (x, y)."""
-        model = copy.copy(_base_model())
-        model.body_pos[self._base_body, 0] += float(condition.params["x"])
-        model.body_pos[self._base_body, 1] += float(condition.params["y"])
+        """The arm's moved model with the configured hinge damping."""
+        model = super().model_for(condition, contacts=contacts)
         model.dof_damping[self._hinge_dof] = self.config.hinge_damping
-        if not contacts:
-            model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
         return model
-
-    def initial_state(self, condition: Condition) -> np.ndarray:
-        return np.concatenate([X0_QPOS, np.zeros(7)])
-
-    obs_sites: ClassVar[tuple[str, ...]] = SITES  # for MujocoBatch's vectorised path
-
-    def observe(self, model: Any, data: Any, prev_obs: np.ndarray | None) -> np.ndarray:
-        mujoco.mj_kinematics(model, data)  # after mj_step, site_xpos lags qpos by one substep
-        sites = data.site_xpos[self._site_ids].reshape(1, 12)
-        prev = None if prev_obs is None else np.asarray(prev_obs)[None]
-        return self.observe_arrays(data.qpos[None], data.qvel[None], sites, prev)[0]
-
-    def observe_arrays(
-        self, qpos: np.ndarray, qvel: np.ndarray, sites: np.ndarray, prev_obs: np.ndarray | None
-    ) -> np.ndarray:
-        """Observations (n, 38) from qpos (n, 7), qvel (n, 7) and the 4 sites (n, 12)."""
-        out = np.empty((qpos.shape[0], 38))
-        out[:, :7] = qpos
-        out[:, 7:14] = qvel
-        out[:, 14:26] = sites
-        out[:, 26:] = 0.0 if prev_obs is None else (sites - prev_obs[:, 14:26]) / self.dt
-        return out
-
-    def batch(self, conditions: list[Condition]) -> MujocoBatch:
-        return MujocoBatch(self, conditions)
-
-    def make_env(self, condition: Condition | None = None) -> MujocoConditionEnv:
-        return MujocoConditionEnv(self, condition if condition is not None else self.train_conditions()[0])
 
     # -- success -------------------------------------------------------------------------
     def judge(self, condition: Condition, obs: np.ndarray) -> tuple[bool, float, dict[str, float]]:
@@ -218,15 +170,11 @@ class DoorTask(MujocoTask):
         return success, score, {"max_open": float(np.min(angle)), "final_angle": float(angle[-1])}
 
     # -- cost ----------------------------------------------------------------------------
-    def step_cost(self, condition: Condition, obs: np.ndarray, action: np.ndarray) -> float:
-        """Torque + velocity + unramped door + second-phase waypoint cost of the step to ``obs``."""
-        o, a = np.asarray(obs, float)[None], np.asarray(action, float)[None]
-        return float(self.step_cost_batch([condition], o, a)[0])
-
     def step_cost_batch(
         self, conditions: list[Condition], obs: np.ndarray, actions: np.ndarray
     ) -> np.ndarray:
-        """``step_cost`` for rows of obs (n, 38) and actions (n, 6) -> (n,)."""
+        """Torque + velocity + unramped door + second-phase waypoint cost for rows of obs (n, 38)
+        and actions (n, 6) -> (n,)."""
         cfg = self.config
         torque = 0.5 * np.sum(self.wu * actions * actions, axis=1)
         door = cfg.door_weight * 0.5 * (obs[:, HINGE] - cfg.target_angle) ** 2
@@ -236,48 +184,29 @@ class DoorTask(MujocoTask):
         dd = np.sum(d * d, axis=1)
         return torque + velocity + door + cfg.waypoint_weight * (0.5 * dd + _L1 * np.sqrt(_ALPHA + dd))
 
-    def cost_expansion(
-        self, condition: Condition, states: np.ndarray, controls: np.ndarray
-    ) -> CostExpansion:
-        return self._expand(condition, states, controls, door_on=True, derivs=True)
-
-    def trajectory_cost(self, condition: Condition, states: np.ndarray, controls: np.ndarray) -> float:
-        """Total cost of a trajectory, ``sum(cost_expansion(...).l)`` (the iLQR line search)."""
-        return float(np.sum(self._expand(condition, states, controls, door_on=True, derivs=False).l))
-
     def reach_cost_expansion(
         self, condition: Condition, states: np.ndarray, controls: np.ndarray
     ) -> CostExpansion:
         """The contact-free reach stage's cost: no door term, and ``handle_gap`` (in the gap
         behind the bar) instead of ``handle`` as the target of ``link_bottom``."""
-        return self._expand(condition, states, controls, door_on=False, derivs=True, reach=True)
+        states, controls = np.asarray(states, dtype=np.float64), np.asarray(controls, dtype=np.float64)
+        return self._expand(condition, states, controls, derivs=True, door_on=False, reach=True)
 
     def _expand(
         self,
         condition: Condition,
         states: np.ndarray,
         controls: np.ndarray,
-        *,
-        door_on: bool,
         derivs: bool,
+        *,
+        door_on: bool = True,
         reach: bool = False,
     ) -> CostExpansion:
         cfg = self.config
         low = 4 if reach else 3  # target of link_bottom after reach_steps: handle_gap or handle
-        states = np.asarray(states, dtype=np.float64)
-        controls = np.asarray(controls, dtype=np.float64)
-        n_t, nx = states.shape
-        horizon, nu = controls.shape
-        if n_t != horizon + 1:
-            raise ValueError(f"states must have one more row than controls, got {n_t} and {horizon}")
-        l = np.zeros(n_t)
-        lx = np.zeros((n_t, nx))
-        lxx = np.zeros((n_t, nx, nx))
-        # torque
-        l[:-1] = 0.5 * np.sum(self.wu * controls**2, axis=1)
-        lu = self.wu * controls
-        luu = np.tile(np.diag(self.wu), (horizon, 1, 1))
-        lux = np.zeros((horizon, nu, nx))
+        n_t, horizon = states.shape[0], controls.shape[0]
+        out = self._torque_expansion(states, controls, self.wu)
+        l, lx, lxx = out.l, out.lx, out.lxx
         # arm joint velocities (keeps contact gentle)
         if cfg.velocity_weight > 0:
             qd = states[:, 7:13]
@@ -311,36 +240,14 @@ class DoorTask(MujocoTask):
                     dj = np.concatenate([jt[0] - jt[2], jt[1] - jt[low]])
                 lx[t, :nq] += w * (dj.T @ grad)
                 lxx[t, :nq, :nq] += w * (dj.T @ hess @ dj)
-        return CostExpansion(l=l, lx=lx, lxx=lxx, lu=lu, luu=luu, lux=lux)
+        return out
 
     def site_positions(
         self, condition: Condition, states: np.ndarray, jacobians: bool = False
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """World positions (n, 5, 3) of the 4 observed sites and ``handle_gap`` for physical
         states (n, 14+) and, if asked, their position Jacobians in qpos (n, 5, 3, 7)."""
-        model, data = self._kinematics(condition)
-        n = states.shape[0]
-        ns = len(self._cost_site_ids)
-        pos = np.empty((n, ns, 3))
-        jac = np.zeros((n, ns, 3, model.nv)) if jacobians else None
-        for t in range(n):
-            data.qpos[:] = states[t, : model.nq]
-            mujoco.mj_kinematics(model, data)
-            pos[t] = data.site_xpos[self._cost_site_ids]
-            if jacobians:
-                mujoco.mj_comPos(model, data)
-                for k, sid in enumerate(self._cost_site_ids):
-                    mujoco.mj_jacSite(model, data, jac[t, k], None, sid)
-        return pos, jac
-
-    def _kinematics(self, condition: Condition) -> tuple[mujoco.MjModel, mujoco.MjData]:
-        key = (float(condition.params["x"]), float(condition.params["y"]))
-        if key not in self._kin:
-            if len(self._kin) > 256:
-                self._kin.clear()
-            model = self.model_for(condition)
-            self._kin[key] = (model, mujoco.MjData(model))
-        return self._kin[key]
+        return self._site_kinematics(condition, states, self._cost_site_ids, jacobians)
 
     # -- teacher hooks (clbench.control.teacher looks these up) ------------------------------
     def teacher_stages(self, condition: Condition) -> list[dict[str, Any]]:
@@ -367,11 +274,7 @@ class DoorTask(MujocoTask):
             guesses.append(PR2_GAINS * _smooth_noise(rng, self.horizon, self.action_dim, 5.0))
         return guesses
 
-    def teacher_gain_model(self, condition: Condition) -> mujoco.MjModel:
-        """Feedback gains from a contact-free linearisation (contact gains reach 1e5-1e6)."""
-        return self.model_for(condition, contacts=False)
-
-    def teacher_config(self) -> Any:
+    def teacher_defaults(self) -> dict[str, Any]:
         """PILQR (the PGPL paper's door teacher), 30 iterations; the dataset rollouts sample the
         controllers at 3 x their noise std (chosen on the validation offsets with finetune over 5
         seeds among 0.5 / 1 / 2 / 3 and smoothed noise, ``docs/results/2026-12-17-teacher-data.md``:
@@ -384,19 +287,11 @@ class DoorTask(MujocoTask):
         depends on the seed, so the quality gate (``clbench.teachers``) moves on to the next
         teacher seed when a condition stays below 0.9.
         """
-        from clbench.control.teacher import TeacherConfig
-
-        return TeacherConfig(algo="pilqr", gps_iterations=30, gps_sample_noise=3.0)
+        return {"algo": "pilqr", "pilqr.iterations": 30, "gps_sample_noise": 3.0}
 
     def teacher_noise_scale(self, condition: Condition | None = None) -> np.ndarray:
         """Noise std per motor (N m) at noise level 1: 5 x the PR2 gains, shoulder pan first."""
         return NOISE_GAIN * PR2_GAINS
-
-    # -- identity ------------------------------------------------------------------------
-    def fingerprint(self) -> dict[str, Any]:
-        out = super().fingerprint()
-        out["model_sha256"] = hashlib.sha256(ASSET.read_bytes()).hexdigest()
-        return out
 
 
 def _cond(x: float, y: float) -> Condition:

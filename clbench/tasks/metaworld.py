@@ -311,6 +311,7 @@ class MetaWorldTeacherConfig(ScriptedTeacherConfig):
 
 
 class MetaWorldTask(SeededVariationTask):
+    TeacherConfig = MetaWorldTeacherConfig
     """A Meta-World v3 task; conditions are fixed variation seeds (see the module doc)."""
 
     family: ClassVar[str] = "metaworld"
@@ -366,9 +367,6 @@ class MetaWorldTask(SeededVariationTask):
         return success, float(max(place)) if place else 0.0, extras
 
     # -- teacher ---------------------------------------------------------------------------
-    def teacher_config(self) -> MetaWorldTeacherConfig:
-        return MetaWorldTeacherConfig()
-
     def expert(self) -> Any:
         from metaworld.policies import ENV_POLICY_MAP
 

@@ -105,16 +105,10 @@ class MujocoBatch:
       observation and earns no more reward;
     - rewards are minus the task's step cost of the clipped action.
 
-    Optional vectorised hooks on the task (used when present, otherwise the per-row ``observe`` /
-    ``step_cost`` are called, which is correct but slower):
-
-    - ``obs_sites`` (site names) and ``observe_arrays(qpos, qvel, sites, prev_obs)`` -> (n, d):
-      the batch runs ``mj_kinematics`` per row (so site positions belong to the new qpos), gathers
-      the sites' world positions as ``sites`` (n, 3 k) and builds all observations in one call;
-      ``prev_obs`` is None at reset.  The task's ``observe`` must compute the same thing.  The
-      hooks get views of the batch's buffers and of its stored history, so they must not modify
-      their inputs in place.
-    - ``step_cost_batch(conditions, obs, actions)`` -> (n,), equal to ``step_cost`` row by row.
+    The task's vectorised hooks (``MujocoTask``): with ``obs_sites`` set, the batch runs
+    ``mj_kinematics`` per row (so site positions belong to the new qpos), gathers the sites'
+    world positions and builds all observations with one ``observe_arrays`` call; otherwise it
+    calls ``observe`` row by row.  Rewards come from one ``step_cost_batch`` call per step.
 
     ``backend="rollout"`` steps the live rows with one ``mujoco.rollout`` call per control step
     (C loop, optional threads).  Warm starts are then reset at every control step, so results
@@ -141,8 +135,8 @@ class MujocoBatch:
         self.nq, self.nv, self.nu = m0.nq, m0.nv, m0.nu
         self._lo = np.stack([m.actuator_ctrlrange[:, 0] for m in self.models])
         self._hi = np.stack([m.actuator_ctrlrange[:, 1] for m in self.models])
-        sites = getattr(task, "obs_sites", None)
-        self._vector_obs = sites is not None and hasattr(task, "observe_arrays")
+        sites = task.obs_sites
+        self._vector_obs = sites is not None
         self._site_ids = (
             np.array([mujoco.mj_name2id(m0, mujoco.mjtObj.mjOBJ_SITE, s) for s in sites], dtype=int)
             if self._vector_obs
@@ -150,7 +144,6 @@ class MujocoBatch:
         )
         if np.any(self._site_ids < 0):
             raise ValueError(f"task {task.name!r}: unknown site in obs_sites {sites}")
-        self._cost_batch = getattr(task, "step_cost_batch", None)
         # per row: time, qpos, qvel (the mjSTATE_TIME | QPOS | QVEL layout) and all site positions
         self._phys = np.zeros((self.n, 1 + self.nq + self.nv))
         self._all_sites = np.zeros((self.n, m0.nsite, 3))
@@ -348,9 +341,7 @@ class MujocoBatch:
 
     def _step_costs(self, rows: np.ndarray, obs: np.ndarray, u: np.ndarray) -> np.ndarray:
         conds = self.conditions if rows.size == self.n else [self.conditions[i] for i in rows]
-        if self._cost_batch is not None:
-            return np.asarray(self._cost_batch(conds, obs, u), dtype=np.float64)
-        return np.array([self.task.step_cost(c, o, a) for c, o, a in zip(conds, obs, u)])
+        return np.asarray(self.task.step_cost_batch(conds, obs, u), dtype=np.float64)
 
     def mark_failure(self, rows: np.ndarray, reason: str) -> None:
         for i in np.atleast_1d(rows):

@@ -5,9 +5,8 @@ only the peg collides).  A control step holds 7 torques (clipped to +-100) for 5
 (0.05 s); an episode is 100 control steps.
 
 Observation (26) = 7 qpos, 7 qvel, world positions of the peg tip (``leg_bottom``) and top
-(``leg_top``), and their finite-difference velocities (cur - prev) / 0.05 (0 at t = 0).  The
-site positions are recomputed from qpos (``mj_kinematics``) so they belong to the same state
-as qpos; after ``mj_step`` MuJoCo's own ``site_xpos`` is one substep old.
+(``leg_top``), and their finite-difference velocities (cur - prev) / 0.05 (0 at t = 0), as
+``clbench.tasks.arm`` builds them.
 
 Conditions move the arm base (``body_pos`` of ``r_shoulder_pan_link`` += (x, y, 0)); the target
 is fixed in the world: peg tip at the hole bottom (0, 0.3, -0.5), peg top 0.3 above it.
@@ -64,19 +63,16 @@ solve, then with contacts) and ``teacher_initial_controls`` (zero torques only).
 
 from __future__ import annotations
 
-import copy
-import hashlib
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
 from typing import Any, ClassVar
 
 import gymnasium
-import mujoco
 import numpy as np
 
 from clbench.registry import register_sequence, register_task
-from clbench.tasks.base import Condition, CostExpansion, MujocoTask, TaskConfig
+from clbench.tasks.arm import ArmTask
+from clbench.tasks.base import Condition, CostExpansion, TaskConfig
 
 ASSET = Path(__file__).parent / "assets" / "peg.xml"
 BASE_BODY = "r_shoulder_pan_link"
@@ -143,28 +139,6 @@ class PegConfig(TaskConfig):
     )
 
 
-@lru_cache(maxsize=1)
-def _asset_bytes() -> bytes:
-    return ASSET.read_bytes()
-
-
-@lru_cache(maxsize=1)
-def base_model() -> mujoco.MjModel:
-    """The peg model at zero offset, loaded once per process (never hand it out: copy it)."""
-    return mujoco.MjModel.from_xml_string(_asset_bytes().decode())
-
-
-def _ids(model: mujoco.MjModel) -> tuple[int, list[int]]:
-    body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, BASE_BODY)
-    sites = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, s) for s in SITES]
-    return body, sites
-
-
-def _offset(condition: Condition) -> np.ndarray:
-    p = condition.params
-    return np.array([float(p["x"]), float(p["y"]), 0.0])
-
-
 def _cond(x: float, y: float) -> Condition:
     return Condition({"x": float(x), "y": float(y)})
 
@@ -206,14 +180,17 @@ def logl2(
     return val, grad, hess
 
 
-class PegTask(MujocoTask):
+class PegTask(ArmTask):
     """Peg insertion: a PR2-like 7-DoF arm puts a peg in a hole; the arm base moves."""
 
     family: ClassVar[str] = "peg"
     test_only: ClassVar[frozenset[str]] = frozenset({"test_conditions", "grid_conditions", "quarter_test_conditions"})
     description: ClassVar[str] = "PR2-like 7-DoF arm peg insertion; conditions move the arm base"
     Config: ClassVar[type[TaskConfig]] = PegConfig
-    frame_skip: ClassVar[int] = 5
+    asset: ClassVar[Path] = ASSET
+    base_body_name: ClassVar[str] = BASE_BODY
+    obs_sites: ClassVar[tuple[str, ...]] = SITES
+    initial_qpos: ClassVar[np.ndarray] = INITIAL_QPOS
 
     def __init__(
         self, name: str = "peg", config: PegConfig | None = None, condition_index: int | None = None
@@ -223,28 +200,11 @@ class PegTask(MujocoTask):
             raise ValueError(f"condition_index must be in 0..{len(TRAIN_OFFSETS) - 1}")
         self.condition_index = condition_index
         self.config: PegConfig
-        self._fk_models: dict[tuple[float, float], tuple[mujoco.MjModel, mujoco.MjData]] = {}
         self._joint_paths: dict[tuple[float, float], np.ndarray] = {}
-        body, sites = _ids(base_model())
-        self._base_body = body
-        self._site_ids = sites
-
-    # -- dimensions ------------------------------------------------------------------------
-    @property
-    def state_dim(self) -> int:
-        return 26
-
-    @property
-    def action_dim(self) -> int:
-        return 7
 
     @property
     def horizon(self) -> int:
         return int(self.config.horizon)
-
-    @property
-    def dt(self) -> float:
-        return float(base_model().opt.timestep) * self.frame_skip
 
     # -- conditions ------------------------------------------------------------------------
     @property
@@ -308,49 +268,7 @@ class PegTask(MujocoTask):
                     picked += 1
         return out
 
-    # -- models and simulation -------------------------------------------------------------
-    def model_for(self, condition: Condition) -> mujoco.MjModel:
-        """A fresh copy of the base model with the arm base shifted by the condition's offset."""
-        model = copy.copy(base_model())
-        model.body_pos[self._base_body] += _offset(condition)
-        return model
-
-    def initial_state(self, condition: Condition) -> np.ndarray:
-        return np.concatenate([INITIAL_QPOS, np.zeros(7)])
-
-    obs_sites: ClassVar[tuple[str, ...]] = SITES  # for MujocoBatch's vectorised path
-
-    def observe(self, model: Any, data: Any, prev_obs: np.ndarray | None) -> np.ndarray:
-        mujoco.mj_kinematics(model, data)  # after mj_step, site_xpos lags qpos by one substep
-        sites = data.site_xpos[self._site_ids].reshape(1, 6)
-        prev = None if prev_obs is None else np.asarray(prev_obs)[None]
-        return self.observe_arrays(data.qpos[None], data.qvel[None], sites, prev)[0]
-
-    def observe_arrays(
-        self, qpos: np.ndarray, qvel: np.ndarray, sites: np.ndarray, prev_obs: np.ndarray | None
-    ) -> np.ndarray:
-        """Observations (n, 26) from qpos (n, 7), qvel (n, 7), peg tip and top (n, 6)."""
-        n = qpos.shape[0]
-        out = np.empty((n, 26))
-        out[:, :7] = qpos
-        out[:, 7:14] = qvel
-        out[:, 14:20] = sites
-        if prev_obs is None:
-            out[:, 20:] = 0.0
-        else:
-            out[:, 20:] = (sites - prev_obs[:, 14:20]) / self.dt
-        return out
-
-    def batch(self, conditions: list[Condition]):
-        from clbench.tasks.mujoco_sim import MujocoBatch
-
-        return MujocoBatch(self, conditions)
-
-    def make_env(self, condition: Condition | None = None):
-        from clbench.tasks.mujoco_sim import MujocoConditionEnv
-
-        return MujocoConditionEnv(self, condition if condition is not None else self.train_conditions()[0])
-
+    # -- scales ----------------------------------------------------------------------------
     def observation_scale(self) -> tuple[np.ndarray, np.ndarray]:
         """Centred on the start pose at rest with the peg in the hole; joints in units of 0.25 rad
         and 0.25 rad/s (about how far and fast a joint moves between the start pose and the hole
@@ -370,7 +288,7 @@ class PegTask(MujocoTask):
         return self.config.torque_weight / PR2_GAINS
 
     # -- teacher hooks (clbench.control.teacher looks these up) -------------------------------
-    def teacher_config(self) -> Any:
+    def teacher_defaults(self) -> dict[str, Any]:
         """MDGPS (the PGPL paper's peg teacher); per condition the dataset comes from the
         controller with the best measured noisy success over all iterations (the GPS default).
 
@@ -382,25 +300,17 @@ class PegTask(MujocoTask):
         (100 % noisy success) gave clones that succeeded nowhere: its deterministic plans leave
         no data off the nominal path.
         """
-        from clbench.control.teacher import TeacherConfig
-
-        return TeacherConfig(algo="mdgps", gps_sample_noise=0.5 if self.condition_index is None else 1.0)
+        return {"algo": "mdgps", "gps_sample_noise": 0.5 if self.condition_index is None else 1.0}
 
     def teacher_noise_scale(self, condition: Condition | None = None) -> np.ndarray:
         """Per-joint noise std for noise_std = 1: the PR2 gains (the wrist roll gets 1/31 of the
         shoulder pan), as GPS scales its exploration noise."""
         return PR2_GAINS.copy()
 
-    def teacher_gain_model(self, condition: Condition) -> mujoco.MjModel:
-        """Contact-free variant for linearising the feedback gains: gains linearised through
-        contact are huge and make noisy rollouts fail (``reference/peg-feasibility.md``)."""
-        model = self.model_for(condition)
-        model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
-        return model
-
     def teacher_stages(self, condition: Condition) -> list[dict[str, Any]]:
         """Solve contact-free first (the peg tracks the path exactly, no wall-top jams), then
-        refine with contacts from those controls."""
+        refine with contacts from those controls; ``teacher_gain_model`` is that contact-free
+        model too (``reference/peg-feasibility.md``)."""
         return [
             {"name": "contact_free", "model": self.teacher_gain_model(condition), "max_iter": 100},
             {"name": "contact"},
@@ -439,7 +349,7 @@ class PegTask(MujocoTask):
     ) -> tuple[np.ndarray, float]:
         """qpos (7,) putting the peg tip and top at ``points`` (6,) by damped least squares from
         ``q0`` (default the initial pose) within the joint ranges; (qpos, residual norm)."""
-        model = base_model()
+        model = self.base_model()
         lo, hi = model.jnt_range[:, 0].copy(), model.jnt_range[:, 1].copy()
         free = ~model.jnt_limited.astype(bool)
         lo[free], hi[free] = -np.inf, np.inf
@@ -477,62 +387,25 @@ class PegTask(MujocoTask):
             self._joint_paths[key] = out
         return self._joint_paths[key]
 
-    def _fk(self, condition: Condition) -> tuple[mujoco.MjModel, mujoco.MjData]:
-        key = (float(condition.params["x"]), float(condition.params["y"]))
-        if key not in self._fk_models:
-            if len(self._fk_models) > 256:
-                self._fk_models.clear()
-            model = self.model_for(condition)
-            self._fk_models[key] = (model, mujoco.MjData(model))
-        return self._fk_models[key]
-
     def ee_points(self, condition: Condition, states: np.ndarray, jacobians: bool = False):
         """Peg tip and top world positions (n, 6) for physical states (n, 14+) and, if asked,
         their position Jacobians in qpos (n, 6, 7)."""
-        model, data = self._fk(condition)
         n = states.shape[0]
-        ee = np.empty((n, 6))
-        jac = np.zeros((n, 6, model.nv)) if jacobians else None
-        jp = np.empty((3, model.nv))
-        for t in range(n):
-            data.qpos[:] = states[t, : model.nq]
-            mujoco.mj_kinematics(model, data)
-            ee[t] = data.site_xpos[self._site_ids].reshape(6)
-            if jacobians:
-                mujoco.mj_comPos(model, data)
-                for j, sid in enumerate(self._site_ids):
-                    mujoco.mj_jacSite(model, data, jp, None, sid)
-                    jac[t, 3 * j : 3 * j + 3] = jp
-        return ee, jac
-
-    def cost_expansion(self, condition: Condition, states: np.ndarray, controls: np.ndarray) -> CostExpansion:
-        return self._expand(condition, np.asarray(states, float), np.asarray(controls, float), derivs=True)
+        pos, jac = self._site_kinematics(condition, states, self._site_ids, jacobians)
+        return pos.reshape(n, 6), None if jac is None else jac.reshape(n, 6, jac.shape[-1])
 
     def cost_terms(self, condition: Condition, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
         """Per-step cost l (T+1,) of a (T+1, 14) / (T, 7) trajectory: ``cost_expansion(...).l``."""
         return self._expand(condition, np.asarray(states, float), np.asarray(controls, float), derivs=False).l
 
-    def trajectory_cost(self, condition: Condition, states: np.ndarray, controls: np.ndarray) -> float:
-        """Total cost of a trajectory (the iLQR line search uses this)."""
-        return float(np.sum(self.cost_terms(condition, states, controls)))
-
     def _expand(
         self, condition: Condition, states: np.ndarray, controls: np.ndarray, derivs: bool
     ) -> CostExpansion:
         cfg = self.config
-        T1, nx = states.shape
-        T, nu = controls.shape
-        if T1 != T + 1:
-            raise ValueError(f"states must have one more row than controls, got {T1} and {T}")
+        T1 = states.shape[0]
         nq = 7
-        wu = self.torque_weights
-        l = np.zeros(T1)
-        lx = np.zeros((T1, nx))
-        lxx = np.zeros((T1, nx, nx))
-        lu = wu * controls
-        luu = np.tile(np.diag(wu), (T, 1, 1))
-        lux = np.zeros((T, nu, nx))
-        l[:T] += 0.5 * np.sum(wu * controls**2, axis=1)
+        out = self._torque_expansion(states, controls, self.torque_weights)
+        l, lx, lxx = out.l, out.lx, out.lxx
         run_targets, final_target = self.targets(condition)
         if T1 - 1 != self.horizon:  # other lengths: hold the path's last target
             run_targets = run_targets[np.minimum(np.arange(T1), self.horizon)]
@@ -557,17 +430,13 @@ class PegTask(MujocoTask):
             J = jac[1:]  # (T, 6, 7)
             lx[1:, :nq] += np.einsum("tdq,td->tq", J, g)
             lxx[1:, :nq, :nq] += np.einsum("tdq,tde,tep->tqp", J, h, J, optimize=True)
-        return CostExpansion(l=l, lx=lx, lxx=lxx, lu=lu, luu=luu, lux=lux)
-
-    def step_cost(self, condition: Condition, obs: np.ndarray, action: np.ndarray) -> float:
-        """Torque + running FK cost (fixed target, no path) of the step that led to ``obs``."""
-        obs_row, act_row = np.asarray(obs, float)[None], np.asarray(action, float)[None]
-        return float(self.step_cost_batch([condition], obs_row, act_row)[0])
+        return out
 
     def step_cost_batch(
         self, conditions: list[Condition], obs: np.ndarray, actions: np.ndarray
     ) -> np.ndarray:
-        """``step_cost`` for rows of obs (n, 26) and actions (n, 7) -> (n,)."""
+        """Torque + running FK cost (fixed target, no path) for rows of obs (n, 26) and actions
+        (n, 7) -> (n,)."""
         fk, _, _ = logl2(obs[:, 14:20] - TARGET, FK_WP, 0.1, 10.0, 1e-5, derivs=False)
         return 0.5 * np.sum(self.torque_weights * actions * actions, axis=1) + fk
 
@@ -583,11 +452,8 @@ class PegTask(MujocoTask):
         return dist < self.config.success_threshold, dist, {"in_hole": float(in_hole)}
 
     # -- identity --------------------------------------------------------------------------
-    def fingerprint(self) -> dict[str, Any]:
-        fp = super().fingerprint()
-        fp["condition_index"] = self.condition_index
-        fp["model_sha256"] = hashlib.sha256(_asset_bytes()).hexdigest()
-        return fp
+    def _identity(self) -> dict[str, Any]:
+        return {"condition_index": self.condition_index}
 
 
 # -- registration ---------------------------------------------------------------------------

@@ -266,7 +266,7 @@ class PendulumTask(MujocoTask):
         c = self._state_cost(states[1:, 0], states[1:, 1])
         return float(0.5 * cfg.w_u * np.sum(controls**2) + np.sum(c) + cfg.final_weight * c[-1])
 
-    def teacher_config(self) -> Any:
+    def teacher_defaults(self) -> dict[str, Any]:
         """iLQR teacher with exploration noise 0.2 x the torque limit.
 
         Measured (finetune, 100 epochs, one task at a time, 50 test starts each): noise 0.1
@@ -275,9 +275,7 @@ class PendulumTask(MujocoTask):
         / 92 % at 0.2 (50 rollouts).  Too little noise leaves the clone no data off the
         nominal path; too much and the data is mostly recovery from failure.
         """
-        from clbench.control.teacher import TeacherConfig
-
-        return TeacherConfig(noise_std=0.2)
+        return {"noise_std": 0.2}
 
     def judge(self, condition: Condition, obs: np.ndarray) -> tuple[bool, float, dict[str, float]]:
         obs = np.asarray(obs)

@@ -385,6 +385,7 @@ SCRIPTS = {"Lift": LiftScript, "Door": DoorScript}
 
 # -- the task ----------------------------------------------------------------------------------
 class RobosuiteTask(SeededVariationTask):
+    TeacherConfig = RobosuiteTeacherConfig
     """A robosuite Panda task; conditions are seeded variations (see the module doc)."""
 
     family: ClassVar[str] = "robosuite"
@@ -441,9 +442,6 @@ class RobosuiteTask(SeededVariationTask):
         return success, float(max(record.rewards)) if record.rewards else 0.0, extras
 
     # -- teacher ---------------------------------------------------------------------------
-    def teacher_config(self) -> RobosuiteTeacherConfig:
-        return RobosuiteTeacherConfig()
-
     def run_teacher(
         self, conditions: list[Condition], noise_std: float = 0.0, rng: np.random.Generator | None = None
     ) -> tuple[np.ndarray, np.ndarray, Any]:

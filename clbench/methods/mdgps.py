@@ -27,32 +27,32 @@ metrics.json and the leaderboard.
 from __future__ import annotations
 
 import dataclasses
-
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from clbench.config import shared_field
 from clbench.control.gmm import single_threaded_blas
-from clbench.control.mdgps import GlobalPolicy
+from clbench.control.mdgps import GlobalPolicy, MDGPSConfig
 from clbench.errors import ClbenchError
 from clbench.methods.base import LearnContext, Method, SequenceSpec
-from clbench.methods.smt_gps import GPSMethodConfig, check_declared_scales, check_uniform_dims, load_policy, policy_act, policy_state, start_mdgps
+from clbench.methods.gps import GPSMethodConfig, check_declared_scales, check_uniform_dims, load_policy, policy_act, policy_state, start_mdgps
 from clbench.registry import register_method
 from clbench.seeding import Streams
 
 
 @dataclass(frozen=True)
 class MDGPSMethodConfig(GPSMethodConfig):
-    iterations: int = field(default=12, metadata={"min": 1, "max": 1000, "help": "MDGPS iterations over all conditions (paper budget: 12)"})
+    iterations: int = shared_field(MDGPSConfig, "iterations", help="MDGPS iterations over all conditions (paper budget: 12)")
     # the upper bound's defaults are the strongest MDGPS we measured (benchmarks/README.md), not
     # GPS's off-policy last iterate (sample_on_policy=false policy_selection=last kl_step=1
     # sstep_weight_decay=0.005 gives that one); kl_step and weight decay were chosen by the
     # validation success of the chosen iterates over seeds 0-7, then checked on seeds 8-15
-    kl_step: float = field(default=0.25, metadata={"gt": 0.0, "max": 100.0, "help": "MDGPS KL step (per time step; GPS: 1.0)"})
-    sstep_weight_decay: float = field(default=0.05, metadata={"min": 0.0, "max": 1.0, "help": "S-step L2 weight decay (GPS: 0.005)"})
-    sample_on_policy: bool = field(default=True, metadata={"help": "from the second iteration on, sample the global policy (GPS's on-policy MDGPS; false: the local controllers)"})
-    policy_selection: str = field(default="validation", metadata={"choices": ("last", "validation"), "help": "end with the iterate (or the final successful-sample fit) that succeeds most on the tasks' validation conditions, or with the last global policy (GPS)"})
+    kl_step: float = shared_field(MDGPSConfig, "kl_step", default=0.25, help="MDGPS KL step (per time step; GPS: 1.0)")
+    sstep_weight_decay: float = shared_field(MDGPSConfig, "sstep_weight_decay", default=0.05, help="S-step L2 weight decay (GPS: 0.005)")
+    sample_on_policy: bool = shared_field(MDGPSConfig, "sample_on_policy", default=True, help="from the second iteration on, sample the global policy (GPS's on-policy MDGPS; false: the local controllers)")
+    policy_selection: str = shared_field(MDGPSConfig, "policy_selection", default="validation", help="end with the iterate (or the final successful-sample fit) that succeeds most on the tasks' validation conditions, or with the last global policy (GPS)")
 
 
 @register_method("mdgps", description="batch MDGPS on all conditions of the sequence at once (upper bound, not continual)")
