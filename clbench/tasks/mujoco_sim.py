@@ -147,10 +147,7 @@ class MujocoBatch:
         # per row: time, qpos, qvel (the mjSTATE_TIME | QPOS | QVEL layout) and all site positions
         self._phys = np.zeros((self.n, 1 + self.nq + self.nv))
         self._all_sites = np.zeros((self.n, m0.nsite, 3))
-        self._views = [
-            (m, d, d.ctrl, d.site_xpos, self._phys[i], self._all_sites[i])
-            for i, (m, d) in enumerate(zip(self.models, self._datas))
-        ]
+        self._no_sites = np.zeros((self.n, 0))
         self._warn = np.zeros((self.n, len(self._datas[0].warning.number)), dtype=np.int64)
         self._warn0 = np.zeros_like(self._warn)
         autoreset_off = int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
@@ -160,6 +157,7 @@ class MujocoBatch:
         self._returns = np.zeros(self.n)
         self._failure = [""] * self.n
         self._alive = np.ones(self.n, dtype=bool)
+        self._all_alive = True
         self._every = np.arange(self.n)
         self._pool: Any = None
         if backend == "rollout":
@@ -170,11 +168,17 @@ class MujocoBatch:
             self._rdatas = [mujoco.MjData(m0) for _ in range(max(1, self._nthread))]
             self._nstate = mujoco.mj_stateSize(m0, _FULL)
             self._full = np.zeros((self.n, self._nstate))
+            # the full physics state begins with (time, qpos, qvel): a view, not a second copy
+            self._phys = self._full[:, : 1 + self.nq + self.nv]
             fs = task.frame_skip
             self._rollout_buffers = (
                 np.zeros((self.n, fs, self.nu)), np.empty((self.n, fs, self._nstate)),
                 np.empty((self.n, fs, m0.nsensordata)),
             )
+        self._views = [
+            (m, d, d.ctrl, d.site_xpos, self._phys[i], self._all_sites[i])
+            for i, (m, d) in enumerate(zip(self.models, self._datas))
+        ]
 
     @property
     def datas(self) -> list[mujoco.MjData]:
@@ -206,7 +210,7 @@ class MujocoBatch:
             if self._site_ids.size:
                 sites = self._take(self._all_sites, rows)[:, self._site_ids].reshape(rows.size, 3 * self._site_ids.size)
             else:
-                sites = np.zeros((rows.size, 0))
+                sites = self._no_sites if rows.size == self.n else np.zeros((rows.size, 0))
             obs = np.asarray(self.task.observe_arrays(q, v, sites, None if prev is None else self._take(prev, rows)), dtype=np.float64)
             # q and v may be views of the batch's own buffers now: the history must not alias them
             if np.may_share_memory(obs, self._phys) or np.may_share_memory(obs, self._all_sites):
@@ -224,6 +228,7 @@ class MujocoBatch:
         self._returns[:] = 0.0
         self._failure = [""] * self.n
         self._alive[:] = True
+        self._all_alive = True
         self._t = 0
         self._datas_stale = False
         for i, (cond, model, data) in enumerate(zip(self.conditions, self.models, self._datas)):
@@ -241,7 +246,7 @@ class MujocoBatch:
         if action.shape != (self.n, self.nu):
             raise ValueError(f"action must have shape {(self.n, self.nu)}, got {action.shape}")
         prev = self._obs[-1]
-        if np.isfinite(action).all() and self._alive.all():  # the common case, without row bookkeeping
+        if self._all_alive and np.isfinite(action).all():  # the common case, without row bookkeeping
             rows = self._every
         else:
             bad = np.flatnonzero(self._alive & ~np.isfinite(action).all(axis=1))
@@ -316,12 +321,10 @@ class MujocoBatch:
         final = state[:, -1]
         dt = self.models[0].opt.timestep
         rewound = np.abs(final[:, 0] - (start[:, 0] + fs * dt)) > 0.5 * dt
-        if everyone:
+        if everyone:  # self._phys is a view of the first columns
             np.copyto(self._full, final)
-            np.copyto(self._phys, final[:, : 1 + self.nq + self.nv])
         else:
             self._full[rows] = final
-            self._phys[rows] = final[:, : 1 + self.nq + self.nv]
         if self._vector_obs and self._site_ids.size == 0:  # observations come from _phys alone
             self._datas_stale = True
             return self._state_ok(rows) & ~rewound
@@ -348,6 +351,7 @@ class MujocoBatch:
             if not self._failure[int(i)]:
                 self._failure[int(i)] = reason
             self._alive[int(i)] = False
+            self._all_alive = False
 
     def outcome(self) -> Outcome:
         obs = self.observations()
