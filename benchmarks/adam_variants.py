@@ -38,8 +38,8 @@ import torch
 from torch import nn
 
 from clbench.control.gmm import single_threaded_blas
-from clbench.control.laplace import Anchor
 from clbench.control.mdgps import GlobalPolicy, MDGPSConfig
+from clbench.fisher import Anchor
 from clbench.methods.learner import LearnerConfig
 from clbench.methods.optim import FusedAdam
 from clbench.methods.pgpl import VAE, PGPLConfig

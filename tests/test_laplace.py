@@ -10,8 +10,8 @@ import numpy as np
 import torch
 from torch.func import functional_call, jacrev, vmap
 
-from clbench.control.laplace import Anchor, EigenKroneckerAnchor, KroneckerAnchor, term_from_state
 from clbench.control.mdgps import GlobalPolicy, MDGPSConfig
+from clbench.fisher import Anchor, EigenKroneckerAnchor, KroneckerAnchor, term_from_state
 from clbench.protocol import load_method, run
 
 FIT = MDGPSConfig(sstep_iterations=300, sstep_batch=20, sstep_lr=3e-3, sstep_weight_decay=0.0)

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
+from clbench.fisher import diagonal_fisher
 from clbench.methods.ewc import EWCConfig
-from clbench.methods.fisher import diagonal_fisher
 from clbench.nets import mlp
 from clbench.protocol import RunRequest, execute, load_method, resolve, run
 from clbench.seeding import run_streams

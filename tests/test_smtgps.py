@@ -13,8 +13,8 @@ from torch.func import functional_call, jacrev, vmap
 
 from clbench import leaderboard as lb
 from clbench.cli import main
-from clbench.control.laplace import Anchor
 from clbench.control.mdgps import GlobalPolicy, MDGPSConfig
+from clbench.fisher import Anchor
 from clbench.protocol import RunRequest, load_method, resolve, run
 
 SEQ2 = "pendulum@0,pendulum@1"

@@ -30,7 +30,7 @@ conditions disjoint from the test sets, instead of the last) and ``cstep_anchor=
 (trajectory optimisation: the KL bound to the previous controller, no per-iteration S-step).
 
 For SMT-GPS (``clbench.methods.smt_gps``) an instance can continue a given ``GlobalPolicy``
-(warm start from the previous condition) and add EWC terms (``clbench.control.laplace``:
+(warm start from the previous condition) and add EWC terms (``clbench.fisher``:
 theta*, a diagonal or Kronecker-factored Fisher, weight) to every S-step; ``fit_successful``
 is the extra S-step on the successful rollouts of each condition's best recent controller (optionally with
 DAgger rounds of global-policy rollouts).  A C-step whose LQR backward pass fails for every
@@ -60,10 +60,10 @@ import torch
 
 from clbench.control.dynamics import DynamicsPriorGMM, LinearDynamics, gauss_fit_joint_prior
 from clbench.control.gmm import GMM
-from clbench.control.laplace import EWCTerm, diagonal_fisher, eigen_kronecker_bases, kronecker_factors
 from clbench.control.lingauss import LinGauss, Samples, sample
 from clbench.control.local import LocalCondition, LocalConfig, LocalControllers, LocalRecord, sample_costs
 from clbench.control.lqr import QuadCost, estimate_cost, kl_update
+from clbench.fisher import EWCTerm, eigen_kronecker_bases, kronecker_factors, mlp_diagonal_fisher
 from clbench.nets import mlp
 from clbench.seeding import torch_generator
 from clbench.tasks.base import Condition, MujocoTask
@@ -224,7 +224,7 @@ class GlobalPolicy:
 
         Loss per minibatch: mean_b 0.5 (mu_b - pi(o_b))^T P_b (mu_b - pi(o_b)) + 0.5 wd |theta|^2
         (all weights and biases), plus each EWC term of an earlier condition (SMT-GPS's; its
-        quadratic model ``clbench.control.laplace``).  Adam (beta 0.9 / 0.999, eps 1e-8) exactly as
+        quadratic model ``clbench.fisher``).  Adam (beta 0.9 / 0.999, eps 1e-8) exactly as
         ``torch.optim.Adam`` with L2 in the gradient, but stepped by numpy on the network's own
         parameter storage (``Tensor.numpy()`` views): the torch autograd per-step overhead is
         several times the arithmetic of this small network.  Minibatches walk through a
@@ -312,10 +312,10 @@ class GlobalPolicy:
         precision-weighted S-step loss, so an EWC term 0.5 (theta - theta*)^T F (theta - theta*)
         is that loss's quadratic model on the earlier condition's data.  With P = L L^T,
         J^T P J = sum_c (L_c^T J)^2: one per-sample backward pass per action dimension c."""
-        return diagonal_fisher(*self._layers_and_inputs(obs), self._output_precision(prc), chunk)
+        return mlp_diagonal_fisher(*self._layers_and_inputs(obs), self._output_precision(prc), chunk)
 
     def kronecker_fisher(self, obs: np.ndarray, prc: np.ndarray, chunk: int = 500) -> list[tuple[np.ndarray, np.ndarray]]:
-        """The same Fisher as per-layer Kronecker factors (A, G) (``clbench.control.laplace``)."""
+        """The same Fisher as per-layer Kronecker factors (A, G) (``clbench.fisher``)."""
         return kronecker_factors(*self._layers_and_inputs(obs), self._output_precision(prc), chunk)
 
     def eigen_kronecker_fisher(self, obs: np.ndarray, prc: np.ndarray, chunk: int = 500) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:

@@ -14,8 +14,8 @@ from typing import Any
 
 import torch
 
+from clbench.fisher import Anchor, diagonal_fisher, ewc_penalty
 from clbench.methods.base import LearnContext
-from clbench.methods.fisher import diagonal_fisher
 from clbench.methods.learner import LearnerConfig, TeacherLearner
 from clbench.registry import register_method
 from clbench.seeding import Streams
@@ -37,6 +37,7 @@ class EWC(TeacherLearner):
 
     def __init__(self, config: EWCConfig, spec: Any, streams: Streams) -> None:
         super().__init__(config, spec, streams)
+        # one diagonal term per earlier task (online: one), kept as the checkpoint's two lists
         self.anchors: list[dict[str, torch.Tensor]] = []
         self.fishers: list[dict[str, torch.Tensor]] = []
 
@@ -44,12 +45,8 @@ class EWC(TeacherLearner):
         strength = ctx.config.ewc_lambda
         if not self.anchors or strength == 0:
             return None
-        total = torch.zeros(())
-        params = dict(self.net.named_parameters())
-        for anchor, fisher in zip(self.anchors, self.fishers):
-            for name, p in params.items():
-                total = total + (fisher[name] * (p - anchor[name]) ** 2).sum()
-        return 0.5 * strength * total
+        terms = [Anchor(1.0, anchor, fisher) for anchor, fisher in zip(self.anchors, self.fishers)]
+        return ewc_penalty(terms, dict(self.net.named_parameters()), strength)
 
     def end_task(self, ctx: LearnContext, x: torch.Tensor, y: torch.Tensor) -> None:
         cfg: EWCConfig = ctx.config

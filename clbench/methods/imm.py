@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from clbench.fisher import diagonal_fisher
 from clbench.methods.base import LearnContext
-from clbench.methods.fisher import diagonal_fisher
 from clbench.methods.learner import LearnerConfig, TeacherLearner
 from clbench.registry import register_method
 from clbench.seeding import Streams

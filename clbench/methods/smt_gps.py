@@ -24,7 +24,7 @@ For every training condition of every task, in turn:
    stored with theta* and lambda = ``ewc_weight`` (the value for the task being learned, so
    ``ewc_weight@peg@1=...`` gives conditions their own weights).  ``fisher`` says which model
    of F: its per-layer Kronecker factors (``kronecker``, K-FAC, the default;
-   ``clbench.control.laplace``) or its diagonal (``diagonal``, EWC's, as the paper's Fisher
+   ``clbench.fisher``) or its diagonal (``diagonal``, EWC's, as the paper's Fisher
    plots are per weight).  Nothing else of the condition is kept: its samples, controllers
    and dynamics are dropped.
 
@@ -73,9 +73,9 @@ from typing import Any
 import numpy as np
 
 from clbench.control.gmm import single_threaded_blas
-from clbench.control.laplace import KINDS, Anchor, EigenKroneckerAnchor, EWCTerm, KroneckerAnchor, term_from_state
 from clbench.control.mdgps import MDGPS, GlobalPolicy, MDGPSConfig
 from clbench.errors import ClbenchError
+from clbench.fisher import KINDS, Anchor, EigenKroneckerAnchor, EWCTerm, KroneckerAnchor, term_from_state
 from clbench.methods.base import LearnContext, Method, SequenceSpec
 from clbench.methods.gps import (
     GPSMethodConfig,
