@@ -7,7 +7,9 @@ kernel: about 0.3 ms of a 2.2 ms PGPL step, measured.  This class keeps the same
 calls the same ATen kernel, ``torch._fused_adam_``, the way ``torch.optim.adam._fused_adam``
 does, so the parameters it produces are bit-identical to torch's (``tests/test_optim.py``
 checks that against ``torch.optim.Adam``, so a torch upgrade that changes the kernel's
-contract fails there, not silently in a table).
+contract fails there, not silently in a table).  Measured whole training steps are 11-26 %
+faster than with ``torch.optim.Adam(fused=True)`` (``benchmarks/adam_variants.py``), which
+would give the same parameters should the private op go away.
 """
 
 from __future__ import annotations
