@@ -299,8 +299,15 @@ class PegTask(ArmTask):
         demonstrations.  ``peg@k`` keep the algorithm's own noise.  The iLQR teacher's data
         (100 % noisy success) gave clones that succeeded nowhere: its deterministic plans leave
         no data off the nominal path.
+
+        ``peg`` records 40 rollouts per condition where the papers record 10: chosen on the
+        validation offsets with finetune over 5 seeds among 10 / 20 / 40 (0.817 / 0.850 / 0.983);
+        with 10, the same bytes of data gave clones from 0.15 to 1.00 on the grid over seeds.
+        ``peg@k`` keep 10.
         """
-        return {"algo": "mdgps", "gps_sample_noise": 0.5 if self.condition_index is None else 1.0}
+        if self.condition_index is not None:
+            return {"algo": "mdgps"}
+        return {"algo": "mdgps", "gps_sample_noise": 0.5, "trajectories_per_condition": 40}
 
     def teacher_noise_scale(self, condition: Condition | None = None) -> np.ndarray:
         """Per-joint noise std for noise_std = 1: the PR2 gains (the wrist roll gets 1/31 of the
