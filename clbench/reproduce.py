@@ -133,7 +133,7 @@ def _pgpl_table1(target: Target, runs: dict[str, list[Path]], info: dict[str, An
 # it changes no result), which lets Tables I and II share their PGPL runs.
 PGPL_FIG7 = ("protocol.curve_every=10",)
 # The baselines' settings in pgpl-table2: the pgpl-sweep target's selections (see its report).
-PGPL_BASELINES: dict[str, tuple[str, ...]] = {"ewc": ("ewc_lambda=100",), "imm": ("merge=mean", "alpha=0.25")}
+PGPL_BASELINES: dict[str, tuple[str, ...]] = {"ewc": ("ewc_lambda=10",), "imm": ("merge=mode", "alpha=0.75")}
 EWC_LAMBDAS = (10.0, 100.0, 1000.0, 10000.0)
 IMM_ALPHAS = (0.25, 0.5, 0.75)
 
