@@ -5,7 +5,7 @@ clipping, fault checks, observations and returns, plus one ``method.act`` per co
 the whole grid) is timed against the lower bound of the same work: raw stepping of the same models with the same controls — the faster of a Python loop of
 ``mj_step(m, d, frame_skip)`` and one ``mujoco.rollout`` call per control step (all rows in C)
 — plus one batched forward of the same network per step on the same-shaped observations,
-nothing else.  Target: ratio <= 1.3.
+nothing else.  Target: ratio <= 1.2.
 
 A bound counts as the lower bound only if it steps the same physics: the script compares each
 bound's final (qpos, qvel) with clbench's.  ``mujoco.rollout`` called once per control step
@@ -167,7 +167,7 @@ def measure(task_name: str, args: argparse.Namespace) -> None:
     exact = [name for name in bounds if same[name] == 0.0]
     if exact:  # the lower bound is the fastest stepping that reproduces clbench's trajectories
         ratio = best["clbench evaluation"] / min(best[name] for name in exact)
-        print(f"ratio clbench / fastest bound with identical states: {ratio:.2f} (target <= 1.3)")
+        print(f"ratio clbench / fastest bound with identical states: {ratio:.2f} (target <= 1.2)")
     ratio = best["clbench evaluation"] / min(best[name] for name in bounds)
     print(f"ratio clbench / fastest bound of all: {ratio:.2f}")
 
