@@ -13,6 +13,7 @@ both with fixed random states so published numbers regenerate exactly.
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -270,10 +271,12 @@ def aggregate(frame: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
             rec.update({col: mean, f"{col}_lo": lo, f"{col}_hi": hi})
             if col == "average_success":
                 per_task = np.array([list(json.loads(s).values()) for s in rows["final_success"]], float)
-                point, ci = rly.get_interval_estimates(
-                    {"m": per_task}, lambda x: np.array([rmetrics.aggregate_iqm(x)]),
-                    reps=2000, confidence_interval_size=0.90, random_state=np.random.RandomState(seed),  # rliable 1.2's API
-                )
+                with warnings.catch_warnings():  # rliable 1.2 hands arch the RandomState arch now deprecates
+                    warnings.filterwarnings("ignore", category=FutureWarning, module="arch")
+                    point, ci = rly.get_interval_estimates(
+                        {"m": per_task}, lambda x: np.array([rmetrics.aggregate_iqm(x)]),
+                        reps=2000, confidence_interval_size=0.90, random_state=np.random.RandomState(seed),  # rliable 1.2's API
+                    )
                 rec.update(iqm=float(point["m"][0]), iqm_lo=float(ci["m"][0][0]), iqm_hi=float(ci["m"][1][0]))
         rec.update(_pooled_wilson(rows))
         out.append(rec)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 import multiprocessing as mp
 import shutil
 import subprocess
@@ -116,7 +117,9 @@ def board(recorded_run, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_show_and_render_aggregate_across_seeds(board: Path):
-    agg = lb.aggregate(lb.read(board / lb.leaderboard_name(SEQ.split(","))))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no library warning reaches the user
+        agg = lb.aggregate(lb.read(board / lb.leaderboard_name(SEQ.split(","))))
     assert agg.loc[0, "seeds"] == 5
     assert agg.loc[0, "average_success"] == pytest.approx(0.6)
     assert agg.loc[0, "average_success_lo"] < 0.6 < agg.loc[0, "average_success_hi"]
