@@ -4,7 +4,8 @@
 one directory; ``compare`` holds two such directories against each other: ``matrix.csv`` and
 ``grids.csv`` must be byte-identical, and ``metrics.json`` equal apart from ``config_hash``
 (a refactor may add a config key).  Run the code before the change by putting its checkout
-first on ``PYTHONPATH``:
+first on ``PYTHONPATH`` (the runs start in the output directory, so ``python -m clbench`` never
+picks up the checkout it was launched from; each ``run`` prints which clbench it used):
 
     git worktree add /tmp/before <commit>
     PYTHONPATH=/tmp/before taskset -c 0,1 python benchmarks/outputs_unchanged.py run --out /tmp/out-before
@@ -40,13 +41,19 @@ def _run_dir(root: Path, method: str, seq: str) -> Path:
 
 
 def run_all(out: Path, only: list[str]) -> None:
+    out = out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    # ``python -m`` puts the working directory first on sys.path: start every run where no clbench is
+    which = subprocess.run([sys.executable, "-c", "import clbench; print(clbench.__file__)"], cwd=out,
+                           capture_output=True, text=True, check=True).stdout.strip()
+    print(f"clbench used: {which}", flush=True)
     for method, seq in RUNS:
         if only and method not in only:
             continue
         cmd = [sys.executable, "-m", "clbench", "run", "--method", method, "--seq", seq, "--seed", "0",
                "--out", str(out), "--quiet", "--force", "--no-record"]
         t0 = time.perf_counter()
-        res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        res = subprocess.run(cmd, capture_output=True, text=True, check=False, cwd=out)
         if res.returncode != 0:
             raise SystemExit(f"{' '.join(cmd)} failed:\n{res.stderr[-2000:]}")
         print(f"{method:9s} {seq:9s} {time.perf_counter() - t0:7.1f} s", flush=True)
