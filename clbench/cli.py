@@ -215,8 +215,6 @@ def _cmd_teacher(args: argparse.Namespace) -> int:
             raise ClbenchError(f"clbench teacher takes task.KEY=VALUE and teacher.KEY=VALUE, got {ov.key!r}")
     task_cls = TASKS.get(args.task)
     task = make_task(args.task, cfg.apply(task_cls.Config(), overrides, "task", None, f"task {args.task}"))
-    if "teacher_data" not in task.provides:
-        raise ClbenchError(f"task {args.task!r} has no teacher")
     base = teachers.config_for(task)
     if args.algo is not None:
         if not hasattr(base, "algo"):

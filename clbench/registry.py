@@ -174,26 +174,29 @@ def _load_index() -> None:
         raise ClbenchError(f"the built-in registry index {INDEX} is damaged ({exc}); reinstall clbench") from None
 
 
-def load_builtins() -> None:
-    """Import every built-in module (they register themselves)."""
-    for module in builtin_modules():
+def load_builtins() -> list[str]:
+    """Import every built-in module (they register themselves); their names."""
+    modules = builtin_modules()
+    for module in modules:
         importlib.import_module(module)
+    return modules
 
 
 def build_index() -> dict[str, dict[str, dict[str, Any]]]:
     """The built-in entries as ``builtins.json`` holds them, from the imported modules."""
-    load_builtins()
-    modules = set(builtin_modules())
+    modules = set(load_builtins())
     out: dict[str, dict[str, dict[str, Any]]] = {}
     for kind, registry in (("methods", METHODS), ("tasks", TASKS), ("sequences", SEQUENCES)):
         out[kind] = {}
         for name in sorted(registry._entries):
             entry = registry._entries[name]
-            if entry.source != "clbench" or entry.options.get("_registered_by", entry.options.get("_module")) not in modules:
+            if entry.source != "clbench":
                 continue
             if "_module" in entry.options:
                 raise ClbenchError(f"built-in {kind[:-1]} {name!r} is indexed but no built-in module registers it")
-            item: dict[str, Any] = {"module": entry.options.get("_registered_by", ""), "description": entry.description}
+            if entry.options["_registered_by"] not in modules:  # a plugin that uses the decorators
+                continue
+            item: dict[str, Any] = {"module": entry.options["_registered_by"], "description": entry.description}
             if kind == "sequences":
                 item["tasks"] = list(entry.value)
             out[kind][name] = item

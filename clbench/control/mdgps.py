@@ -444,17 +444,16 @@ class MDGPS(LocalControllers[ConditionState, IterationRecord]):
             policy = GlobalPolicy(obs_dim, self.states[0].traj.nu, tuple(config.policy_hidden),
                                   int(policy_ss.generate_state(1)[0] % (2**31)), task.horizon if config.policy_time else 0)
         self.initial_sstep = policy is None  # a continued policy is not refit to the initial controllers
-        for key, mode, unset, hook, declared_by, declare in (
-            ("sstep_inputs", config.sstep_inputs, policy.scale is None, "observation_scale",
-             task.observation_scale if config.policy_obs == "obs" else (lambda: None), policy.declare_scale),
-            ("sstep_output", config.sstep_output, policy.out_scale is None, "action_scale", task.action_scale,
-             policy.declare_action_scale),
-        ):
-            if unset and mode == "declared":
-                declared = declared_by()
-                if declared is None:
-                    raise ValueError(f"{key}='declared': task {task.name!r} declares no {hook}()")
-                declare(*declared)
+        if policy.scale is None and config.sstep_inputs == "declared":
+            inputs = task.observation_scale() if config.policy_obs == "obs" else None
+            if inputs is None:
+                raise ValueError(f"sstep_inputs='declared': task {task.name!r} declares no observation_scale()")
+            policy.declare_scale(*inputs)
+        if policy.out_scale is None and config.sstep_output == "declared":
+            outputs = task.action_scale()
+            if outputs is None:
+                raise ValueError(f"sstep_output='declared': task {task.name!r} declares no action_scale()")
+            policy.declare_action_scale(*outputs)
         self.policy = policy
         self.penalty = list(penalty or [])
         self.validation: list[Condition] = []

@@ -10,11 +10,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from clbench.config import shared_field, shared_values
 from clbench.control.lingauss import LinGauss
 from clbench.control.mdgps import MDGPS, GlobalPolicy, MDGPSConfig
-from clbench.config import shared_field, shared_values
 from clbench.errors import ClbenchError
 from clbench.methods.base import MethodConfig, SequenceSpec, pad_to
+
 
 @dataclass(frozen=True)
 class GPSMethodConfig(MethodConfig):
@@ -80,15 +81,12 @@ def check_declared_scales(config: GPSMethodConfig, method: str, task: str) -> No
     before the run starts, not a failure inside the first S-step."""
     from clbench.registry import make_task
 
-    wanted = [(key, hook) for key, mode, hook in (("sstep_inputs", config.sstep_inputs, "observation_scale"),
-                                                  ("sstep_output", config.sstep_output, "action_scale"))
-              if mode == "declared"]
-    if not wanted:
+    if "declared" not in (config.sstep_inputs, config.sstep_output):
         return
     t = make_task(task)
-    declared = {"observation_scale": t.observation_scale, "action_scale": t.action_scale}
-    for key, hook in wanted:
-        if declared[hook]() is None:
+    for key, mode, hook, declared in (("sstep_inputs", config.sstep_inputs, "observation_scale", t.observation_scale),
+                                      ("sstep_output", config.sstep_output, "action_scale", t.action_scale)):
+        if mode == "declared" and declared() is None:
             raise ClbenchError(f"method {method} ({task}): {key}=declared needs the task's {hook}(), which {task!r} does not declare")
 
 
