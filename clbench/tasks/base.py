@@ -19,6 +19,12 @@ from typing import Any, ClassVar, Protocol
 import numpy as np
 
 
+def all_finite(x: np.ndarray) -> bool:
+    """Whether every entry of ``x`` is finite: ``np.isfinite(x).all()`` without the method's
+    Python-level dispatch (a per-control-step check)."""
+    return bool(np.logical_and.reduce(np.isfinite(x), axis=None))
+
+
 @dataclass(frozen=True)
 class Condition:
     """One variant of a task: named parameters (base offset, start angle, ...)."""

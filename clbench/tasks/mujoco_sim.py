@@ -16,9 +16,11 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from clbench.tasks.base import Condition, MujocoTask, Outcome
+from clbench.tasks.base import Condition, MujocoTask, Outcome, all_finite
 
 _STATE_LIMIT = 1e6  # |qpos|, |qvel| beyond this is a blown-up simulation
+_ALL_OK = object()  # MujocoBatch's checks: every stepped row is sound
+_MAX = np.maximum.reduce
 _log = logging.getLogger("clbench.mujoco")
 
 
@@ -103,12 +105,17 @@ class MujocoBatch:
       step, where a rewind can go unseen, the warning counters are read), when (qpos, qvel) is
       not finite or |qvel| >= 1e6, or when the observation is not finite; it keeps its last
       observation and earns no more reward;
-    - rewards are minus the task's step cost of the clipped action.
+    - rewards are minus the task's step cost of the clipped action.  The costs of an episode are
+      computed together, one ``step_cost_batch`` call over every step not yet paid, when the
+      returns are read (``returns``, ``outcome``): the same per-row costs, subtracted in the same
+      order, without a call per control step;
+    - the common case (every row alive and within limits) is checked with one reduction per
+      test over the whole batch; only when one fails are the rows told apart.
 
     The task's vectorised hooks (``MujocoTask``): with ``obs_sites`` set, the batch runs
     ``mj_kinematics`` per row (so site positions belong to the new qpos), gathers the sites'
     world positions and builds all observations with one ``observe_arrays`` call; otherwise it
-    calls ``observe`` row by row.  Rewards come from one ``step_cost_batch`` call per step.
+    calls ``observe`` row by row.
 
     ``backend="rollout"`` steps the live rows with one ``mujoco.rollout`` call per control step
     (C loop, optional threads).  Warm starts are then reset at every control step, so results
@@ -133,10 +140,12 @@ class MujocoBatch:
         self._datas_stale = False  # rollout backend without sites: MjData synced only when read
         m0 = self.models[0]
         self.nq, self.nv, self.nu = m0.nq, m0.nv, m0.nu
+        self._dt = m0.opt.timestep  # read once: each access through the binding builds an object
         self._lo = np.stack([m.actuator_ctrlrange[:, 0] for m in self.models])
         self._hi = np.stack([m.actuator_ctrlrange[:, 1] for m in self.models])
         sites = task.obs_sites
         self._vector_obs = sites is not None
+        self._needs_sites = bool(sites)  # site positions to gather after each step
         self._site_ids = (
             np.array([mujoco.mj_name2id(m0, mujoco.mjtObj.mjOBJ_SITE, s) for s in sites], dtype=int)
             if self._vector_obs
@@ -155,6 +164,9 @@ class MujocoBatch:
         self._t = 0
         self._obs: list[np.ndarray] = []  # one (n, state_dim) array per time step
         self._returns = np.zeros(self.n)
+        # steps whose costs are not yet in _returns: (observations, clipped actions, paying rows
+        # or None for all)
+        self._unpaid: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]] = []
         self._failure = [""] * self.n
         self._alive = np.ones(self.n, dtype=bool)
         self._all_alive = True
@@ -194,7 +206,7 @@ class MujocoBatch:
     def _read_row(self, i: int) -> None:
         m, d, _, site_src, phys_row, site_dst = self._views[i]
         mujoco.mj_getState(m, d, phys_row, _TIME_QPOS_QVEL)
-        if self._vector_obs:
+        if self._needs_sites:
             mujoco.mj_kinematics(m, d)
             np.copyto(site_dst, site_src)
 
@@ -226,6 +238,7 @@ class MujocoBatch:
     # -- BatchSim --------------------------------------------------------------------------
     def reset(self) -> np.ndarray:
         self._returns[:] = 0.0
+        self._unpaid = []
         self._failure = [""] * self.n
         self._alive[:] = True
         self._all_alive = True
@@ -234,9 +247,12 @@ class MujocoBatch:
         for i, (cond, model, data) in enumerate(zip(self.conditions, self.models, self._datas)):
             set_physical_state(model, data, self.task.initial_state(cond))
             self._warn0[i] = data.warning.number
-            self._read_row(i)
-            if self.backend == "rollout":
+            if self.backend == "rollout":  # _phys is a view of the full state's first columns
                 mujoco.mj_getState(model, data, self._full[i], _FULL)
+                if self._needs_sites:
+                    np.copyto(self._all_sites[i], data.site_xpos)  # mj_forward computed them
+            else:
+                self._read_row(i)
         first = self._observe_rows(np.arange(self.n), None)
         self._obs = [first]
         return first.copy()
@@ -246,7 +262,7 @@ class MujocoBatch:
         if action.shape != (self.n, self.nu):
             raise ValueError(f"action must have shape {(self.n, self.nu)}, got {action.shape}")
         prev = self._obs[-1]
-        if self._all_alive and np.isfinite(action).all():  # the common case, without row bookkeeping
+        if self._all_alive and all_finite(action):  # the common case, without row bookkeeping
             rows = self._every
         else:
             bad = np.flatnonzero(self._alive & ~np.isfinite(action).all(axis=1))
@@ -255,24 +271,24 @@ class MujocoBatch:
             rows = np.flatnonzero(self._alive)
         out = prev
         if rows.size:
-            u = np.clip(action, self._lo, self._hi)
+            u = np.minimum(np.maximum(action, self._lo), self._hi)  # np.clip's values, one call less
             if self.backend == "rollout":
                 ok = self._step_rollout(rows, u)
             else:
                 ok = self._step_loop(rows, u)
             obs = self._observe_rows(rows, prev)
-            ok &= np.isfinite(obs).all(axis=1)
-            if rows.size == self.n and ok.all():
+            if ok is _ALL_OK and rows.size == self.n and all_finite(obs):
                 out = obs
-                self._returns -= self._step_costs(rows, obs, u)
+                self._unpaid.append((obs, u, None))
             else:
+                ok = (np.ones(rows.size, dtype=bool) if ok is _ALL_OK else ok) & np.isfinite(obs).all(axis=1)
                 good, failed = rows[ok], rows[~ok]
                 out = prev.copy()
                 out[good] = obs[ok]
                 if failed.size:
                     self.mark_failure(failed, "unstable_sim")
                 if good.size:
-                    self._returns[good] -= self._step_costs(good, out[good], u[good])
+                    self._unpaid.append((out, u, good))
         self._obs.append(out)
         self._t += 1
         return out.copy()
@@ -293,14 +309,13 @@ class MujocoBatch:
                 copyto(site_dst, site_src)
             if check_warnings:
                 self._warn[i] = d.warning.number
-        ok = self._state_ok(rows)
         # MuJoCo's automatic reset after a bad qpos / qvel / qacc rewinds the time
-        expected = t_before + fs * self.models[0].opt.timestep
-        ok &= np.abs(self._phys[rows, 0] - expected) < 0.5 * self.models[0].opt.timestep
+        drift = np.abs(self._take(self._phys, rows)[:, 0] - (t_before + fs * self._dt))
         if check_warnings:
-            new = self._warn[rows][:, _RESET_WARNING_IDS] > self._warn0[rows][:, _RESET_WARNING_IDS]
-            ok &= ~np.any(new, axis=1)
-        return ok
+            new = np.any(self._warn[rows][:, _RESET_WARNING_IDS] > self._warn0[rows][:, _RESET_WARNING_IDS], axis=1)
+        else:
+            new = None
+        return self._checked(rows, drift, new)
 
     def _step_rollout(self, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
         fs = self.task.frame_skip
@@ -319,32 +334,62 @@ class MujocoBatch:
             chunk_size=max(1, rows.size // (4 * max(1, self._nthread))),
         )
         final = state[:, -1]
-        dt = self.models[0].opt.timestep
-        rewound = np.abs(final[:, 0] - (start[:, 0] + fs * dt)) > 0.5 * dt
+        # MuJoCo's automatic reset after a bad qpos / qvel / qacc rewinds the time
+        drift = np.abs(final[:, 0] - (start[:, 0] + fs * self._dt))
         if everyone:  # self._phys is a view of the first columns
             np.copyto(self._full, final)
         else:
             self._full[rows] = final
-        if self._vector_obs and self._site_ids.size == 0:  # observations come from _phys alone
+        if self._vector_obs and not self._needs_sites:  # observations come from _phys alone
             self._datas_stale = True
-            return self._state_ok(rows) & ~rewound
+            return self._checked(rows, drift, None)
         for k, i in enumerate(rows):
             m, d, _, site_src, _, site_dst = self._views[i]
             mujoco.mj_setState(m, d, final[k], _FULL)
             if self._vector_obs:
                 mujoco.mj_kinematics(m, d)
                 np.copyto(site_dst, site_src)
-        return self._state_ok(rows) & ~rewound
+        return self._checked(rows, drift, None)
 
-    def _state_ok(self, rows: np.ndarray) -> np.ndarray:
+    def _checked(self, rows: np.ndarray, drift: np.ndarray, reset_warned: np.ndarray | None) -> np.ndarray | object:
+        """Which stepped rows are sound: (qpos, qvel) finite, |qvel| < 1e6, the physics time
+        advanced by one control step (``drift`` from it < dt / 2), no reset warning.
+
+        ``_ALL_OK`` when every row is: one reduction over the batch per test decides that
+        (max |(qpos, qvel)| < 1e6 implies the first two), and only otherwise are rows told apart.
+        """
         p = self._take(self._phys, rows)
+        half_dt = 0.5 * self._dt
+        if (_MAX(np.abs(p[:, 1:]), axis=None) < _STATE_LIMIT and _MAX(drift, axis=None) < half_dt
+                and (reset_warned is None or not reset_warned.any())):  # NaN compares False
+            return _ALL_OK
         finite = np.isfinite(p[:, 1:]).all(axis=1)
         calm = np.abs(p[:, 1 + self.nq :]).max(axis=1, initial=0.0) < _STATE_LIMIT  # NaN compares False
-        return finite & calm
+        ok = finite & calm & (drift < half_dt)
+        return ok if reset_warned is None else ok & ~reset_warned
 
-    def _step_costs(self, rows: np.ndarray, obs: np.ndarray, u: np.ndarray) -> np.ndarray:
-        conds = self.conditions if rows.size == self.n else [self.conditions[i] for i in rows]
-        return np.asarray(self.task.step_cost_batch(conds, obs, u), dtype=np.float64)
+    @property
+    def returns(self) -> np.ndarray:
+        """Each row's return so far (minus the summed step costs of its live steps)."""
+        self._pay()
+        return self._returns
+
+    def _pay(self) -> None:
+        """Subtract the costs of the unpaid steps: one ``step_cost_batch`` call for all of them,
+        then per step in order, as a call per step would have (costs are per row)."""
+        if not self._unpaid:
+            return
+        obs = np.concatenate([o for o, _, _ in self._unpaid])
+        u = np.concatenate([a for _, a, _ in self._unpaid])
+        with np.errstate(all="ignore"):  # the rows that do not pay may hold NaN actions
+            costs = np.asarray(self.task.step_cost_batch(self.conditions * len(self._unpaid), obs, u), dtype=np.float64)
+        for k, (_, _, paying) in enumerate(self._unpaid):
+            step = costs[k * self.n : (k + 1) * self.n]
+            if paying is None:
+                self._returns -= step
+            else:
+                self._returns[paying] -= step[paying]
+        self._unpaid = []
 
     def mark_failure(self, rows: np.ndarray, reason: str) -> None:
         for i in np.atleast_1d(rows):
@@ -356,7 +401,7 @@ class MujocoBatch:
     def outcome(self) -> Outcome:
         obs = self.observations()
         judged = [self.task.judge(cond, obs[i]) for i, cond in enumerate(self.conditions)]
-        return Outcome.from_judgements(judged, self._failure, self._returns)
+        return Outcome.from_judgements(judged, self._failure, self.returns)
 
     def observations(self) -> np.ndarray:
         """All observations so far, shape (n, t+1, state_dim)."""
@@ -398,10 +443,10 @@ class MujocoConditionEnv(gym.Env):
         return obs.astype(np.float64), {}
 
     def step(self, action):
-        before = float(self._batch._returns[0])
+        before = float(self._batch.returns[0])
         obs = self._batch.step(np.asarray(action, dtype=np.float64)[None, :])[0]
         self._t += 1
-        reward = float(self._batch._returns[0]) - before
+        reward = float(self._batch.returns[0]) - before
         failed = bool(self._batch._failure[0])
         truncated = self._t >= self.task.horizon
         info: dict[str, Any] = {"failure": self._batch._failure[0]}

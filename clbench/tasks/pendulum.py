@@ -197,9 +197,14 @@ class PendulumTask(MujocoTask):
         return self.observe_arrays(data.qpos[None], data.qvel[None], np.zeros((1, 0)), None)[0]
 
     def observe_arrays(self, qpos: np.ndarray, qvel: np.ndarray, sites: np.ndarray, prev_obs: np.ndarray | None) -> np.ndarray:
-        """[cos theta, sin theta, theta_dot] for every row at once."""
+        """[cos theta, sin theta, theta_dot] for every row at once (written in place: a call per
+        control step)."""
         theta = qpos[:, 0]
-        return np.stack([np.cos(theta), np.sin(theta), qvel[:, 0]], axis=1)
+        obs = np.empty((theta.shape[0], 3))
+        np.cos(theta, out=obs[:, 0])
+        np.sin(theta, out=obs[:, 1])
+        obs[:, 2] = qvel[:, 0]
+        return obs
 
     def batch(self, conditions: list[Condition]) -> MujocoBatch:
         # Contact-free, so mujoco.rollout's reset of warm starts at each call changes nothing
