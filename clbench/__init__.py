@@ -1,6 +1,7 @@
 """clbench: a reproducible benchmark harness for continual robot learning.
 
-Public API: the ``Task`` and ``Method`` interfaces, the registration decorators, ``run`` and
+Public API: the ``Task`` and ``Method`` interfaces, the teacher-data learner a method plugin
+extends (``TeacherLearner``, ``LearnerConfig``), the registration decorators, ``run`` and
 ``load_method``.
 Imports are lazy so that ``import clbench`` (and ``clbench --help``) does not load torch.
 """
@@ -10,8 +11,8 @@ from __future__ import annotations
 from typing import Any
 
 from clbench.version import __version__ as __version__
-__all__ = ["Method", "MethodConfig", "Task", "MujocoTask", "register_method", "register_task", "register_sequence", "run", "load_method",
-           "ClbenchError"]
+__all__ = ["Method", "MethodConfig", "LearnerConfig", "TeacherLearner", "Task", "MujocoTask", "register_method", "register_task",
+           "register_sequence", "run", "load_method", "ClbenchError"]
 
 
 def __getattr__(name: str) -> Any:
@@ -19,6 +20,10 @@ def __getattr__(name: str) -> Any:
         from clbench.methods import base
 
         return getattr(base, name)
+    if name in ("LearnerConfig", "TeacherLearner"):
+        from clbench.methods import learner
+
+        return getattr(learner, name)
     if name in ("Task", "MujocoTask", "Condition", "Outcome", "TaskConfig"):
         from clbench.tasks import base as tbase
 

@@ -197,7 +197,10 @@ def _cmd_list() -> int:
                 extra = f" -> {','.join(entry.value)}" if title == "sequences" else ""
                 source = "" if entry.source == "clbench" else f" [{entry.source}]"
                 print(f"  {entry.name:<16} {entry.description}{extra}{source}")
-    return 0
+    clashes = [line for registry in (TASKS, SEQUENCES, METHODS) for line in registry.clashes()]
+    for line in clashes:
+        print(f"clbench: error: {line}", file=sys.stderr)
+    return 2 if clashes else 0
 
 
 def _cmd_teacher(args: argparse.Namespace) -> int:

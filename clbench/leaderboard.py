@@ -26,7 +26,7 @@ from clbench import metrics, runs
 from clbench.atomic import write_csv
 from clbench.errors import ClbenchError
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 # column -> meaning (the README's schema table is generated from this)
 COLUMNS: dict[str, str] = {
     "sequence": "task names joined by commas, in learning order",
@@ -52,6 +52,7 @@ COLUMNS: dict[str, str] = {
     "metaworld": "metaworld version (empty if absent)",
     "robosuite": "robosuite version (empty if absent)",
     "git_commit": "commit of the clbench checkout that made the run",
+    "plugins": "JSON object distribution -> version of the plugins that provided the method or a task ({} for none; n/a: a row older than schema 4)",
     "teachers": "JSON object task -> SHA-256 of the teacher dataset it learned from (n/a: a row older than schema 2)",
     "config_hash": "hash of the resolved configuration (seed excluded)",
     "run_id": "sequence/method/seed<k>-<config_hash>",
@@ -59,7 +60,8 @@ COLUMNS: dict[str, str] = {
 }
 AGGREGATED = ("average_success", "forgetting", "bwt", "forward_transfer", "task_id_accuracy")
 # the schema version that added each column after version 1: older CSVs show it as n/a
-ADDED_IN: dict[str, int] = {"teachers": 2, "episodes": 3, "average_success_wilson_lo": 3, "average_success_wilson_hi": 3}
+ADDED_IN: dict[str, int] = {"teachers": 2, "episodes": 3, "average_success_wilson_lo": 3, "average_success_wilson_hi": 3,
+                            "plugins": 4}
 NOT_AVAILABLE = "n/a"
 
 
@@ -111,6 +113,7 @@ def row_from_run(path: Path) -> dict[str, Any]:
         "metaworld": v.get("metaworld"),
         "robosuite": v.get("robosuite"),
         "git_commit": v.get("git_commit"),
+        "plugins": json.dumps(v["plugins"], sort_keys=True) if isinstance(v.get("plugins"), dict) else None,
         "teachers": json.dumps({t: r["sha256"] for t, r in teachers.items() if r}, sort_keys=True),
         "config_hash": m["config_hash"],
         "run_id": f"{runs.sequence_slug(tasks)}/{m['method']}/seed{m['seed']}-{m['config_hash']}",

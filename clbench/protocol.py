@@ -32,7 +32,7 @@ from clbench.atomic import atomic_write_bytes, atomic_write_text, write_csv, wri
 from clbench.errors import ClbenchError
 from clbench.evaluation import Evaluation, probe, rollout
 from clbench.methods.base import LearnContext, Method, SequenceSpec
-from clbench.registry import METHODS, expand_sequence, make_task
+from clbench.registry import METHODS, expand_sequence, make_task, plugins_behind
 from clbench.tasks.base import Task
 from clbench.tasks.view import TaskView
 
@@ -339,7 +339,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
     else:
         run.path.mkdir(parents=True, exist_ok=True)
         write_json(run.path / runs.CONFIG, run.config)
-        write_json(run.path / "versions.json", runs.versions())
+        write_json(run.path / "versions.json", {**runs.versions(), "plugins": plugins_behind(req.method, run.task_names)})
         write_json(run.path / runs.TEACHERS, {t.name: (d.record() if d is not None else None) for t, d in zip(run.tasks, datasets)})
         message(f"run {req.method} on {','.join(run.task_names)} seed {req.seed} -> {run.path}")
         t0 = time.perf_counter()

@@ -65,6 +65,7 @@ class Registry(Generic[T]):
         self._check = check
         self._entries: dict[str, Entry[T]] = {}
         self._plugins_scanned = False
+        self._clashes: dict[str, str] = {}  # name -> the plugin distribution that also claims it
 
     # -- registration ------------------------------------------------------------------
     def add(self, name: str, value: T, description: str, source: str = "clbench", **options: Any) -> None:
@@ -85,10 +86,30 @@ class Registry(Generic[T]):
             return
         self._plugins_scanned = True
         for ep in entry_points(group=self.group):
-            if ep.name in self._entries:
-                continue
             dist = getattr(ep.dist, "name", None) or ep.value
+            if ep.name in self._entries:
+                if self._entries[ep.name].source != f"plugin {dist}":
+                    self._clashes[ep.name] = dist
+                continue
             self._entries[ep.name] = Entry(ep.name, None, "", f"plugin {dist}", {"_ep": ep})
+
+    def clashes(self) -> list[str]:
+        """One line per name that a plugin claims beside an entry already registered."""
+        self._scan()
+        return [self._clash_message(n) for n in sorted(self._clashes)]
+
+    def _clash_message(self, name: str) -> str:
+        return (f"{self.kind} {name!r} of plugin {self._clashes[name]} clashes with the {self.kind} of that name from "
+                f"{self._entries[name].source}: rename the plugin's entry point")
+
+    def provenance(self, name: str) -> dict[str, str]:
+        """The plugin distribution behind ``name`` and its version ({} for clbench's own)."""
+        entry = self.get_entry(name)
+        ep = entry.options.get("_ep")
+        dist = getattr(ep, "dist", None) if ep is not None else None
+        if dist is None:
+            return {}
+        return {str(dist.name): str(dist.version)}
 
     def _resolve(self, entry: Entry[T]) -> Entry[T]:
         module = entry.options.get("_module")
@@ -127,15 +148,16 @@ class Registry(Generic[T]):
         return [e if "_module" in e.options else self._resolve(e) for e in (self._entries[n] for n in sorted(self._entries))]
 
     def require(self, name: str) -> None:
-        """A ClbenchError unless ``name`` is registered (nothing imported)."""
+        """A ClbenchError unless ``name`` is registered once (nothing imported)."""
         self._scan()
         if name not in self._entries:
             raise ClbenchError(f"unknown {self.kind} {name!r}{did_you_mean(name, self._entries)}")
+        if name in self._clashes:
+            raise ClbenchError(self._clash_message(name))
 
     def get_entry(self, name: str) -> Entry[T]:
         self._scan()
-        if name not in self._entries:
-            raise ClbenchError(f"unknown {self.kind} {name!r}{did_you_mean(name, self._entries)}")
+        self.require(name)
         entry = self._resolve(self._entries[name])
         if entry.broken:
             raise ClbenchError(f"{self.kind} {name!r} from {entry.source} is broken: {entry.broken}")
@@ -266,6 +288,14 @@ def register_task(
 def register_sequence(name: str, tasks: list[str], *, description: str) -> None:
     _check_sequence(name, tasks)
     SEQUENCES.add(name, list(tasks), description, _registered_by=sys._getframe(1).f_globals.get("__name__", ""))
+
+
+def plugins_behind(method: str, tasks: list[str]) -> dict[str, str]:
+    """Distribution -> version of every plugin that provides the method or one of the tasks."""
+    out = dict(METHODS.provenance(method))
+    for task in tasks:
+        out.update(TASKS.provenance(task))
+    return dict(sorted(out.items()))
 
 
 def make_task(name: str, config: Any = None) -> Any:

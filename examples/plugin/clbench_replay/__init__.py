@@ -13,9 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from clbench.methods.base import LearnContext
-from clbench.methods.learner import LearnerConfig, TeacherLearner
-from clbench.seeding import Streams
+from clbench import LearnContext, LearnerConfig, TeacherLearner
 
 
 @dataclass(frozen=True)
@@ -28,7 +26,7 @@ class Replay(TeacherLearner):
 
     Config = ReplayConfig
 
-    def __init__(self, config: ReplayConfig, spec: Any, streams: Streams) -> None:
+    def __init__(self, config: ReplayConfig, spec: Any, streams: Any) -> None:
         super().__init__(config, spec, streams)
         self.memory_x: list[torch.Tensor] = []
         self.memory_y: list[torch.Tensor] = []
@@ -45,7 +43,7 @@ class Replay(TeacherLearner):
         self.memory_y.append(new[1])
         self.memory_mask.append(new[2])
         # the loss mask covers the union of action dims of all tasks in the mixture
-        mask = np.maximum(mask, *[m[0].numpy() for m in self.memory_mask]) if self.memory_mask else mask
+        mask = np.maximum.reduce([np.asarray(mask), *[m[0].numpy() for m in self.memory_mask]])
         return x, y, mask
 
     def state_dict(self) -> dict[str, Any]:
