@@ -73,6 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     show = bsub.add_parser("show", help="mean and CIs across seeds")
     show.add_argument("--seq", default=None, help="only this sequence (comma list or file stem)")
     show.add_argument("--dir", type=Path, default=Path("leaderboards"))
+    summ = bsub.add_parser("summary", help="rewrite the results table of a markdown file (the README) from the reports")
+    summ.add_argument("--dir", type=Path, default=Path("leaderboards"), help="folder of the reproduction reports (default leaderboards)")
+    summ.add_argument("--readme", type=Path, default=Path("README.md"), help="the file whose results block is rewritten")
     rend = bsub.add_parser("render", help="write index.md and index.html with figures")
     rend.add_argument("--dir", type=Path, default=Path("leaderboards"))
 
@@ -259,6 +262,14 @@ def _cmd_leaderboard(args: argparse.Namespace) -> int:
         for name, dirs in by_board.items():
             added = lb.publish(dirs, args.dir / name, replace=args.replace)
             print(f"{args.dir / name}: {added} new or replaced row(s), {len(dirs) - added} already present")
+        return 0
+    if args.board_command == "summary":
+        from clbench import summary
+
+        if not args.readme.is_file():
+            raise ClbenchError(f"{args.readme} is not a file")
+        changed = summary.update(args.readme, args.dir)
+        print(f"{args.readme}: results table {'rewritten' if changed else 'already current'}")
         return 0
     if args.board_command == "show":
         found = lb.boards(args.dir)

@@ -2,7 +2,7 @@
 
 R has one row per evaluation point — row 0 is ``init`` (before any training) and row i+1 is
 "after learning task i" — and one column per task.  Keeping the init row inside R means forward
-transfer needs no side channel.  Conventions follow design.md §4 and are echoed in
+transfer needs no side channel.  The conventions (the README's Metrics section) are echoed in
 ``conventions()`` so every metrics.json says which ones it used.
 """
 

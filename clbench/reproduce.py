@@ -24,7 +24,7 @@ import numpy as np
 import pandas as pd
 
 from clbench import leaderboard as lb
-from clbench import metrics
+from clbench import metrics, summary
 from clbench.atomic import atomic_write_text
 from clbench.errors import ClbenchError, did_you_mean
 from clbench.sweep import SweepSpec, jobs, sweep
@@ -242,7 +242,7 @@ TARGETS: dict[str, Target] = {
              "smt_gps": [(-244.8, 0.0035), (-401.6, 0.0047), (-579.0, 0.0052), (-777.1, 0.0058)]},
             note=("`smt_gps` on the pendulum: local controllers started from the teacher's iLQR solution, MDGPS local "
                   "updates and Kronecker-factored Fisher terms (the last two chosen on validation starts; "
-                  "`benchmarks/README.md`); the paper's diagonal EWC: `--set fisher=diagonal`."),
+                  "`docs/results/2026-12-14-smtgps-global-policy.md`); the paper's diagonal EWC: `--set fisher=diagonal`."),
         ),
         Target(
             "smtgps-table3", "SMT-GPS paper Table III: SMT-GPS and the batch MDGPS upper bound on peg4, 120 test positions",
@@ -250,7 +250,7 @@ TARGETS: dict[str, Target] = {
             _smtgps_table3, {"smt_gps": ("0.009096", "0.9667"), "mdgps": ("0.007466", "0.9833")},
             note=("The `mdgps` upper bound runs with clbench's defaults for it, not GPS's: on-policy samples, the "
                   "iterate chosen on the tasks' validation offsets (disjoint from these 120 positions), `kl_step` 0.25 "
-                  "and S-step weight decay 0.05 (`benchmarks/README.md`). GPS's MDGPS: `--set sample_on_policy=false "
+                  "and S-step weight decay 0.05 (`docs/results/2026-12-14-smtgps-global-policy.md`). GPS's MDGPS: `--set sample_on_policy=false "
                   "--set policy_selection=last --set kl_step=1 --set sstep_weight_decay=0.005`. `smt_gps` runs Algorithm 2 "
                   "as written (`local_update=trajopt`) with Kronecker-factored Fisher terms (`fisher=kronecker`) and 8000 "
                   "Adam steps per fit; the paper's diagonal EWC: `--set fisher=diagonal`. On the peg both fit a global policy "
@@ -322,4 +322,7 @@ def reproduce(
                "", f"Runs made by clbench commit {_commits(by_group)}.", "", ""]
     report = Path(boards) / f"{target.name}.md"
     atomic_write_text(report, "\n".join(header) + body + "\n")
+    readme = Path(boards).resolve().parent / "README.md"  # the checkout's README, when reproducing into it
+    if readme.is_file() and summary.BEGIN in readme.read_text():
+        summary.update(readme, Path(boards))
     return report

@@ -1,7 +1,7 @@
 """Time-varying linear-Gaussian dynamics fitted to samples, with a GMM prior (GPS ``DynamicsLRPrior``).
 
 For each control step t the fit gives p(x_{t+1} | x_t, u_t) = N(F_t [x_t; u_t] + f_t, D_t), and
-the initial state distribution N(x0mu, x0sigma) (``gps-notes.md`` 2a):
+the initial state distribution N(x0mu, x0sigma):
 
 - ``DynamicsPriorGMM.update(X, U)`` appends the new trajectories, keeps the most recent ones
   (GPS's trim keeps ``max_samples - 1``: its ``start = N - max_samples + 1``; reproduced), and

@@ -1,6 +1,6 @@
 """Gaussian mixture model fitted by EM: the prior of GPS's dynamics and policy fits.
 
-Written from the description of the GPS codebase's ``utility/gmm.py`` (``gps-notes.md`` 2a):
+Written from the description of the GPS codebase's ``utility/gmm.py``:
 
 - ``update(data, K)``: EM for at most ``max_iterations`` (100).  A warm start reuses the
   previous parameters when the number of clusters is unchanged; otherwise every point is

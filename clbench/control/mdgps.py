@@ -1,7 +1,6 @@
 """Mirror-descent guided policy search (MDGPS, Montgomery and Levine 2016) on a ``MujocoTask``.
 
-Written from the description of the GPS codebase's ``algorithm_mdgps.py`` (``gps-notes.md``
-2c, 2d).  One local linear-Gaussian controller per training condition acts on the physical
+Written from the description of the GPS codebase's ``algorithm_mdgps.py``.  One local linear-Gaussian controller per training condition acts on the physical
 state x = (qpos, qvel); one global policy (a torch MLP) acts on the task's observation.
 
 Iteration (``MDGPS.iteration``):
@@ -22,7 +21,7 @@ Iteration (``MDGPS.iteration``):
    ``sstep_history`` = k > 1 the states of the last k iterations' samples are used (GPS: the
    current ones only, k = 1).
 
-Options beyond GPS's defaults (each off by default; measured in ``benchmarks/README.md``):
+Options beyond GPS's defaults (each off by default; measured in ``docs/results/2026-12-14-smtgps-global-policy.md``):
 ``sample_on_policy`` (GPS's on-policy variant: from iteration 1 the samples are the global
 policy's), ``sstep_inputs="every"``, ``sstep_history``, ``sstep_weighting``,
 ``policy_selection="validation"`` (end with the iterate that does best on validation

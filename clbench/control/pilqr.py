@@ -1,7 +1,7 @@
 """PILQR (Chebotar et al., ICML 2017): LQR on fitted dynamics plus PI^2 on the residual cost.
 
-Written from the description of the GPS codebase's ``traj_opt_pilqr.py`` / ``traj_opt_pi2.py``
-(``gps-notes.md`` 2e).  Trajectory optimisation only (one local controller per training
+Written from the description of the GPS codebase's ``traj_opt_pilqr.py`` / ``traj_opt_pi2.py``.
+Trajectory optimisation only (one local controller per training
 condition, no global policy).  One update of the controller of a condition:
 
 1. **LQR step**: the KL-constrained LQR of ``clbench.control.lqr`` with one bound per step,

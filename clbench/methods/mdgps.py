@@ -15,7 +15,7 @@ from every test set; the MDGPS iterates on the peg swing by 0.3-0.5 in grid succ
 iteration to the next), and a smaller KL step with more S-step weight decay (``kl_step`` 0.25,
 ``sstep_weight_decay`` 0.05 against GPS's 1.0 and 0.005: steadier iterates and a smoother
 interpolation between the training conditions).  Measurements, and how the values were picked
-on validation conditions: ``benchmarks/README.md``.  On the peg it fits, as ``smt_gps`` does there, a
+on validation conditions: ``docs/results/2026-12-14-smtgps-global-policy.md``.  On the peg it fits, as ``smt_gps`` does there, a
 global policy that also reads t / T, with the task's declared input and torque scales
 (``docs/results/2026-12-17-smtgps-fit.md``).  GPS's MDGPS is ``--set
 sample_on_policy=false --set policy_selection=last --set kl_step=1 --set sstep_weight_decay=0.005``.  Every later ``learn`` call does nothing: the policy
@@ -45,7 +45,7 @@ from clbench.seeding import Streams
 @dataclass(frozen=True)
 class MDGPSMethodConfig(GPSMethodConfig):
     iterations: int = shared_field(MDGPSConfig, "iterations", help="MDGPS iterations over all conditions (paper budget: 12)")
-    # the upper bound's defaults are the strongest MDGPS we measured (benchmarks/README.md), not
+    # the upper bound's defaults are the strongest MDGPS we measured (docs/results/2026-12-14-smtgps-global-policy.md), not
     # GPS's off-policy last iterate (sample_on_policy=false policy_selection=last kl_step=1
     # sstep_weight_decay=0.005 gives that one); kl_step and weight decay were chosen by the
     # validation success of the chosen iterates over seeds 0-7, then checked on seeds 8-15

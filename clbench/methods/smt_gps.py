@@ -57,8 +57,8 @@ from ``init_lqr`` the KL-bounded steps never find the pumping swing-up); ``dagge
 final S-step; ``sample_on_policy`` and ``policy_selection="validation"`` (default off; with
 ``local_update=mdgps``, the first only with it) are MDGPS's options (``clbench.control.mdgps``), the second
 choosing per condition on the current task's validation conditions only.  Measured numbers and
-what falls short of the paper: README, "SMT-GPS and the MDGPS upper bound", and
-``benchmarks/README.md``.
+what falls short of the paper: ``docs/results/2026-12-14-smtgps-global-policy.md`` and
+``docs/results/2026-12-18-smtgps-gap.md``.
 
 The method needs the task's simulator and cost (``needs = {"cost"}``): tasks without a cost
 expansion (Meta-World, robosuite) are refused by the protocol with a one-line error.
@@ -127,7 +127,7 @@ class SMTGPS(Method):
     # (validation starts, 5 seeds: MDGPS local updates 0.605 against trajopt's 0.300, with
     # Kronecker terms); peg: 8000 Adam steps per fit (validation offsets, 10 seeds: 0.417,
     # against 0.267 with 4000 and 0.375 with 16000: the penalised fit needs longer); both in
-    # benchmarks/README.md; the peg's fit recipe: docs/results/2026-12-17-smtgps-fit.md
+    # docs/results/2026-12-14-smtgps-global-policy.md; the peg's fit: docs/results/2026-12-17-smtgps-fit.md
     task_defaults = {"pendulum": {"samples": 10, "local_init": "ilqr", "min_iterations": 1, "local_update": "mdgps"},
                      "peg": {"sstep_iterations": 8000, "policy_time": True, "sstep_inputs": "declared",
                              "sstep_output": "declared", "sstep_weight_decay": 0.0}}
@@ -181,7 +181,7 @@ class SMTGPS(Method):
     def fit_condition(self, alg: MDGPS, cfg: SMTGPSConfig) -> dict[str, Any]:
         """Algorithm 2 lines 9-11: the EWC-penalised fit on the condition's successful samples;
         returns ``MDGPS.fit_successful``'s data (the Fisher is taken on it).  A subclass may
-        change how the condition is folded into the policy (``benchmarks/smtgps_consolidation.py``)."""
+        change how the condition is folded into the policy (``studies/smtgps_consolidation.py``)."""
         return alg.fit_successful(cfg.success_samples, cfg.dagger_rounds)
 
     def penalty_value(self) -> float:

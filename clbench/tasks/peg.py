@@ -40,7 +40,7 @@ Cost (GPS peg examples; ``cost_expansion``, ``step_cost``), with d = ee - target
 ``step_cost`` is torque + running FK to the fixed target: returns are the same number for
 every method.  The teacher's cost (``cost_expansion`` / ``cost_terms`` / ``trajectory_cost``)
 adds, with ``timed_path`` (default on), what plain iLQR needs to avoid the wall-top minima
-(``reference/peg-feasibility.md``):
+(without them it ends with the peg resting on a wall top at most base offsets):
 
 - the running FK target follows a smooth (minimum-jerk) path from the initial peg points to
   ``path_height`` (0.2 m) above the target by 35 % of the horizon, holds to 45 %, descends into
@@ -317,7 +317,7 @@ class PegTask(ArmTask):
     def teacher_stages(self, condition: Condition) -> list[dict[str, Any]]:
         """Solve contact-free first (the peg tracks the path exactly, no wall-top jams), then
         refine with contacts from those controls; ``teacher_gain_model`` is that contact-free
-        model too (``reference/peg-feasibility.md``)."""
+        model too (solved with contacts from the start, iLQR jams the peg on the wall tops)."""
         return [
             {"name": "contact_free", "model": self.teacher_gain_model(condition), "max_iter": 100},
             {"name": "contact"},

@@ -6,7 +6,7 @@ default point mass  m l^2 theta_ddot = m g l sin(theta) - b theta_dot + u.  MuJo
 0.01 s, Euler, 5 substeps per control step (dt = 0.05 s), horizon T = 100 (5 s).  Defaults: a
 1 kg point mass at 1 m, g = 9.81 (load torque m g l = 9.81 Nm) and a +-3 Nm motor.  SMT-GPS
 only says that the load torque exceeds the motor's; 3 Nm is the lowest limit a feasibility study
-found to solve every start (``door-pendulum-feasibility.md``), so the controller must pump.
+found to solve every start (``docs/tasks.md``), so the controller must pump.
 ``mass_model="rod"`` swaps the point mass for a uniform rod of the same mass and length.
 
 Tasks and conditions.  Task ``pendulum@k`` has ONE training condition, the start angle

@@ -56,7 +56,7 @@ orientation actions the axis-angle error to a target orientation / 0.5, both in 
 Each phase has a step budget, so a stuck phase moves on instead of stalling.  Noise and
 dataset layout are as for Meta-World: per training condition ``trajectories_per_condition``
 rollouts with clip(label + noise_std N(0, I)) applied (noise_std 0.1) and the noise-free
-label stored.  Measured through ``run_teacher`` on 30 variations (the 4 training, the 10 test
+label stored.  Measured through ``run_teacher`` on 30 variations (4 training, the 10 test
 and 16 others): Lift 30/30 at noise 0, 0.05 and 0.1 (success after 29-46 steps); Door 30/30 at
 noise 0 and 0.05, 29/30 at 0.1 (success after 92-109 steps).  A fixed 90 degree yaw instead of
 the door-aligned one, or closing the gripper on the swung-away handle site, failed a training

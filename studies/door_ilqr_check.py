@@ -1,6 +1,6 @@
 """Is the door task solvable?  The generic iLQR teacher at the 4 training conditions.
 
-    python benchmarks/door_ilqr_check.py [--conditions 0,1,2,3] [--rollouts 10]
+    python studies/door_ilqr_check.py [--conditions 0,1,2,3] [--rollouts 10]
                                          [--noise 0.1,0.2] [--validation] [--seed 0]
 
 Per condition it runs ``clbench.control.teacher.solve_condition`` (the door's staged solve and

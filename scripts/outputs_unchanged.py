@@ -8,9 +8,9 @@ first on ``PYTHONPATH`` (the runs start in the output directory, so ``python -m 
 picks up the checkout it was launched from; each ``run`` prints which clbench it used):
 
     git worktree add /tmp/before <commit>
-    PYTHONPATH=/tmp/before taskset -c 0,1 python benchmarks/outputs_unchanged.py run --out /tmp/out-before
-    taskset -c 0,1 python benchmarks/outputs_unchanged.py run --out /tmp/out-after
-    python benchmarks/outputs_unchanged.py compare /tmp/out-before /tmp/out-after
+    PYTHONPATH=/tmp/before taskset -c 0,1 python scripts/outputs_unchanged.py run --out /tmp/out-before
+    taskset -c 0,1 python scripts/outputs_unchanged.py run --out /tmp/out-after
+    python scripts/outputs_unchanged.py compare /tmp/out-before /tmp/out-after
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """How much of SMT-GPS's gap to the batch upper bound on ``peg4`` is consolidation:
 the EWC term's curvature model against a memory that SMT-GPS is not allowed to keep.
 
-    python benchmarks/smtgps_consolidation.py --seeds 0:5 [--workers 2] [--method mdgps] [--replay] [--set fisher=kronecker ...]
+    python studies/smtgps_consolidation.py --seeds 0:5 [--workers 2] [--method mdgps] [--replay] [--set fisher=kronecker ...]
 
 Runs ``smt_gps`` (or ``--method``, e.g. the ``mdgps`` bound) on ``peg4`` (or ``--seq``) through the protocol (``--set`` as ``clbench run``)
 and prints, per seed and as means, the success on the test positions after the last task, right after

@@ -1,6 +1,6 @@
 """Which part of the global-policy fit holds SMT-GPS back on ``peg4``: one dataset, many recipes.
 
-    python benchmarks/smtgps_fit_diagnostic.py --seeds 0:10 [--workers 2] [--steps 8000] [--data DIR]
+    python studies/smtgps_fit_diagnostic.py --seeds 0:10 [--workers 2] [--steps 8000] [--data DIR]
 
 Per seed, the data SMT-GPS fits its global policy to: for each of peg@0..3 in turn, the local
 controllers optimised with ``local_update=trajopt`` (SMT-GPS's default on the peg, which never

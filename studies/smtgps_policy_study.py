@@ -1,7 +1,7 @@
 """Global-policy quality of MDGPS on ``peg``: success on the 9 x 9 grid and on peg4's
 120 test positions, for MDGPS settings given on the command line.
 
-    python benchmarks/smtgps_policy_study.py --seeds 0:4 [--workers 2] [--set sample_on_policy=true ...]
+    python studies/smtgps_policy_study.py --seeds 0:4 [--workers 2] [--set sample_on_policy=true ...]
 
 ``--set`` overrides ``MDGPSConfig`` fields.  ``--polish N`` adds, after the last iteration, one
 more S-step on N fresh samples per condition of the final local controllers (successful ones
@@ -97,7 +97,7 @@ def run_one(seed: int, overrides: list[str], polish: int, dagger: int, verbose: 
         out["last_grid"], out["last_peg4"] = out["grid"], out["peg4"]
         out.update(policy_scores())
         out["selected"] = selected
-    # design.md's "teacher success": the noisy sampling controllers, 10 rollouts per condition
+    # the teacher's success: the noisy sampling controllers, 10 rollouts per condition
     out["local_noisy"] = [float(np.mean(s.outcome.success)) for s in alg.evaluate_local(10, noise=True)]
     return out
 

@@ -18,7 +18,7 @@ the machine's own kernels).  A variable the machine already sets (some set OPENB
 because older kernels crash there) is never overridden: configurations that would change it
 are skipped, and the output says so.
 
-    python benchmarks/blas_kernels.py --runs pgpl:peg,door mdgps:peg --out /tmp/blas
+    python studies/blas_kernels.py --runs pgpl:peg,door mdgps:peg --out /tmp/blas
 """
 
 from __future__ import annotations
