@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from clbench.methods.base import Method, pad_to
-from clbench.tasks.base import Condition, Outcome, Task, all_finite
+from clbench.tasks.base import Condition, Outcome, Task, surely_finite
 
 
 @dataclass
@@ -55,7 +55,7 @@ def rollout(
                 f"{type(method).__name__}.act returned shape {action.shape}, expected ({sim.n}, >= {task.action_dim})"
             )
         action = action[:, : task.action_dim]
-        if not all_finite(action):
+        if not surely_finite(action):
             bad = ~np.isfinite(action).all(axis=1)
             sim.mark_failure(np.flatnonzero(bad), "nan_action")
             action = np.where(bad[:, None], 0.0, action)

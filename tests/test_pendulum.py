@@ -242,3 +242,29 @@ def test_batch_history_does_not_alias_its_state_buffers(monkeypatch):
         batch.step(np.ones((4, 1)))
     history = batch.observations()
     assert not np.allclose(history[:, 1], history[:, 3])  # each step kept its own state
+
+
+def test_returns_pay_each_live_step_once_in_order_and_judging_is_row_wise():
+    """The batch pays an episode's step costs in one call when the returns are read: they must
+    equal the per-step sum, skip the steps after a row fails, and the batched judge each row's."""
+    task = PendulumTask("pendulum@3", condition_index=3)
+    conds = task.test_conditions()[:6]
+    sim = task.batch(conds)
+    obs = [sim.reset()]
+    rng = np.random.default_rng(5)
+    actions = [rng.uniform(-3, 3, (6, 1)) for _ in range(12)]
+    actions[4][2] = np.nan  # row 2 fails at step 4 and earns nothing after it
+    expected = np.zeros(6)
+    for t, a in enumerate(actions):
+        obs.append(sim.step(a))
+        for i in range(6):
+            if not (i == 2 and t >= 4):
+                expected[i] -= task.step_cost(conds[i], obs[-1][i], a[i])
+        if t == 6:  # read midway: what is paid stays paid
+            np.testing.assert_allclose(sim.returns, expected, rtol=1e-12)
+    out = sim.outcome()
+    np.testing.assert_allclose(out.ret, expected, rtol=1e-12)
+    assert out.failure[2] == "nan_action" and not any(out.failure[i] for i in (0, 1, 3, 4, 5))
+    history = sim.observations()
+    assert task.judge_batch(conds, history) == [task.judge(c, h) for c, h in zip(conds, history)]
+    assert [j[1] for j in task.judge_batch(conds, history)] == list(out.score)

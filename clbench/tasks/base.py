@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -19,10 +20,11 @@ from typing import Any, ClassVar, Protocol
 import numpy as np
 
 
-def all_finite(x: np.ndarray) -> bool:
-    """Whether every entry of ``x`` is finite: ``np.isfinite(x).all()`` without the method's
-    Python-level dispatch (a per-control-step check)."""
-    return bool(np.logical_and.reduce(np.isfinite(x), axis=None))
+def surely_finite(x: np.ndarray) -> bool:
+    """True only if every entry of ``x`` is finite, from one reduction (a per-control-step
+    check): NaN and inf carry into the sum.  A sum that overflows says False too, so a caller
+    that gets False tells the entries apart itself."""
+    return math.isfinite(float(np.add.reduce(x, axis=None)))
 
 
 @dataclass(frozen=True)
@@ -228,6 +230,7 @@ class MujocoTask(Task):
     HOOKS: ClassVar[tuple[str, ...]] = (
         "obs_sites", "observe_arrays", "step_cost_batch", "trajectory_cost", "observation_scale", "action_scale",
         "teacher_noise_scale", "teacher_initial_controls", "teacher_stages", "teacher_gain_model", "gps_init_gains",
+        "judge_batch",
     )
     # Sites whose world positions ``observe_arrays`` reads (in this order); None: no vectorised
     # observation, the batch calls ``observe`` row by row (correct, slower)
@@ -254,6 +257,11 @@ class MujocoTask(Task):
     @abstractmethod
     def judge(self, condition: Condition, obs: np.ndarray) -> tuple[bool, float, dict[str, float]]:
         """Success, score and extras from one episode's observations, shape (T+1, state_dim)."""
+
+    def judge_batch(self, conditions: list[Condition], obs: np.ndarray) -> list[tuple[bool, float, dict[str, float]]]:
+        """``judge`` of n episodes at once, ``obs`` of shape (n, T+1, state_dim); override with a
+        vectorised version that gives the same values."""
+        return [self.judge(c, o) for c, o in zip(conditions, obs)]
 
     def observation_scale(self) -> tuple[np.ndarray, np.ndarray] | None:
         """A (centre, scale) per observation dim declared from the task's geometry and units, so

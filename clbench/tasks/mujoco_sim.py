@@ -16,11 +16,11 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from clbench.tasks.base import Condition, MujocoTask, Outcome, all_finite
+from clbench.tasks.base import Condition, MujocoTask, Outcome, surely_finite
 
 _STATE_LIMIT = 1e6  # |qpos|, |qvel| beyond this is a blown-up simulation
 _ALL_OK = object()  # MujocoBatch's checks: every stepped row is sound
-_MAX = np.maximum.reduce
+_MAX, _MIN = np.maximum.reduce, np.minimum.reduce
 _log = logging.getLogger("clbench.mujoco")
 
 
@@ -183,10 +183,8 @@ class MujocoBatch:
             # the full physics state begins with (time, qpos, qvel): a view, not a second copy
             self._phys = self._full[:, : 1 + self.nq + self.nv]
             fs = task.frame_skip
-            self._rollout_buffers = (
-                np.zeros((self.n, fs, self.nu)), np.empty((self.n, fs, self._nstate)),
-                np.empty((self.n, fs, m0.nsensordata)),
-            )
+            self._rollout_buffers = (np.zeros((self.n, fs, self.nu)), np.empty((self.n, fs, self._nstate)))
+        self._q, self._v = self._phys[:, 1 : 1 + self.nq], self._phys[:, 1 + self.nq :]  # views, fixed buffers
         self._views = [
             (m, d, d.ctrl, d.site_xpos, self._phys[i], self._all_sites[i])
             for i, (m, d) in enumerate(zip(self.models, self._datas))
@@ -217,15 +215,18 @@ class MujocoBatch:
     def _observe_rows(self, rows: np.ndarray, prev: np.ndarray | None) -> np.ndarray:
         """Observations of ``rows`` from the state already in their data."""
         if self._vector_obs:
-            p = self._take(self._phys, rows)
-            q, v = p[:, 1 : 1 + self.nq], p[:, 1 + self.nq :]
+            if rows.size == self.n:
+                q, v = self._q, self._v
+            else:
+                p = self._phys[rows]
+                q, v = p[:, 1 : 1 + self.nq], p[:, 1 + self.nq :]
             if self._site_ids.size:
                 sites = self._take(self._all_sites, rows)[:, self._site_ids].reshape(rows.size, 3 * self._site_ids.size)
             else:
                 sites = self._no_sites if rows.size == self.n else np.zeros((rows.size, 0))
             obs = np.asarray(self.task.observe_arrays(q, v, sites, None if prev is None else self._take(prev, rows)), dtype=np.float64)
             # q and v may be views of the batch's own buffers now: the history must not alias them
-            if np.may_share_memory(obs, self._phys) or np.may_share_memory(obs, self._all_sites):
+            if obs.base is not None and (np.may_share_memory(obs, self._phys) or np.may_share_memory(obs, self._all_sites)):
                 obs = obs.copy()
             return obs
         return np.stack(
@@ -262,7 +263,7 @@ class MujocoBatch:
         if action.shape != (self.n, self.nu):
             raise ValueError(f"action must have shape {(self.n, self.nu)}, got {action.shape}")
         prev = self._obs[-1]
-        if self._all_alive and all_finite(action):  # the common case, without row bookkeeping
+        if self._all_alive and surely_finite(action):  # the common case, without row bookkeeping
             rows = self._every
         else:
             bad = np.flatnonzero(self._alive & ~np.isfinite(action).all(axis=1))
@@ -277,7 +278,7 @@ class MujocoBatch:
             else:
                 ok = self._step_loop(rows, u)
             obs = self._observe_rows(rows, prev)
-            if ok is _ALL_OK and rows.size == self.n and all_finite(obs):
+            if ok is _ALL_OK and rows.size == self.n and surely_finite(obs):
                 out = obs
                 self._unpaid.append((obs, u, None))
             else:
@@ -309,63 +310,63 @@ class MujocoBatch:
                 copyto(site_dst, site_src)
             if check_warnings:
                 self._warn[i] = d.warning.number
-        # MuJoCo's automatic reset after a bad qpos / qvel / qacc rewinds the time
-        drift = np.abs(self._take(self._phys, rows)[:, 0] - (t_before + fs * self._dt))
+        advanced = self._take(self._phys, rows)[:, 0] - t_before
         if check_warnings:
             new = np.any(self._warn[rows][:, _RESET_WARNING_IDS] > self._warn0[rows][:, _RESET_WARNING_IDS], axis=1)
         else:
             new = None
-        return self._checked(rows, drift, new)
+        return self._checked(rows, advanced, new)
 
     def _step_rollout(self, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
         fs = self.task.frame_skip
         everyone = rows.size == self.n
         start = self._full if everyone else np.ascontiguousarray(self._full[rows])
         if everyone:  # buffers reused from step to step
-            control, state, sens = self._rollout_buffers
+            control, state = self._rollout_buffers
             np.copyto(control, u[:, None, :])
         else:
             control = np.repeat(u[rows][:, None, :], fs, axis=1)
             state = np.empty((rows.size, fs, self._nstate))
-            sens = np.empty((rows.size, fs, self.models[0].nsensordata))
+        # no sensor data is read; a chunk size only matters with threads
         self._pool.rollout(
-            self.models if rows.size == self.n else [self.models[i] for i in rows], self._rdatas, start, control,
-            skip_checks=True, nstep=fs, state=state, sensordata=sens,
-            chunk_size=max(1, rows.size // (4 * max(1, self._nthread))),
+            self.models if everyone else [self.models[i] for i in rows], self._rdatas, start, control,
+            skip_checks=True, nstep=fs, state=state,
+            chunk_size=max(1, rows.size // (4 * self._nthread)) if self._nthread else None,
         )
         final = state[:, -1]
-        # MuJoCo's automatic reset after a bad qpos / qvel / qacc rewinds the time
-        drift = np.abs(final[:, 0] - (start[:, 0] + fs * self._dt))
+        advanced = final[:, 0] - start[:, 0]
         if everyone:  # self._phys is a view of the first columns
             np.copyto(self._full, final)
         else:
             self._full[rows] = final
         if self._vector_obs and not self._needs_sites:  # observations come from _phys alone
             self._datas_stale = True
-            return self._checked(rows, drift, None)
+            return self._checked(rows, advanced, None)
         for k, i in enumerate(rows):
             m, d, _, site_src, _, site_dst = self._views[i]
             mujoco.mj_setState(m, d, final[k], _FULL)
             if self._vector_obs:
                 mujoco.mj_kinematics(m, d)
                 np.copyto(site_dst, site_src)
-        return self._checked(rows, drift, None)
+        return self._checked(rows, advanced, None)
 
-    def _checked(self, rows: np.ndarray, drift: np.ndarray, reset_warned: np.ndarray | None) -> np.ndarray | object:
+    def _checked(self, rows: np.ndarray, advanced: np.ndarray, reset_warned: np.ndarray | None) -> np.ndarray | object:
         """Which stepped rows are sound: (qpos, qvel) finite, |qvel| < 1e6, the physics time
-        advanced by one control step (``drift`` from it < dt / 2), no reset warning.
+        ``advanced`` by one control step to within dt / 2 (MuJoCo's automatic reset after a bad
+        qpos / qvel / qacc rewinds it), no reset warning.
 
-        ``_ALL_OK`` when every row is: one reduction over the batch per test decides that
-        (max |(qpos, qvel)| < 1e6 implies the first two), and only otherwise are rows told apart.
+        ``_ALL_OK`` when every row is, decided by whole-batch reductions (|qpos|, |qvel| < 1e6
+        implies the first two); only otherwise are rows told apart.  NaN compares False.
         """
-        p = self._take(self._phys, rows)
-        half_dt = 0.5 * self._dt
-        if (_MAX(np.abs(p[:, 1:]), axis=None) < _STATE_LIMIT and _MAX(drift, axis=None) < half_dt
-                and (reset_warned is None or not reset_warned.any())):  # NaN compares False
+        p = self._take(self._phys, rows)[:, 1:]
+        step, half_dt = self.task.frame_skip * self._dt, 0.5 * self._dt
+        if (_MAX(p, axis=None) < _STATE_LIMIT and _MIN(p, axis=None) > -_STATE_LIMIT
+                and abs(_MAX(advanced, axis=None) - step) < half_dt and abs(_MIN(advanced, axis=None) - step) < half_dt
+                and (reset_warned is None or not reset_warned.any())):
             return _ALL_OK
-        finite = np.isfinite(p[:, 1:]).all(axis=1)
-        calm = np.abs(p[:, 1 + self.nq :]).max(axis=1, initial=0.0) < _STATE_LIMIT  # NaN compares False
-        ok = finite & calm & (drift < half_dt)
+        finite = np.isfinite(p).all(axis=1)
+        calm = np.abs(p[:, self.nq :]).max(axis=1, initial=0.0) < _STATE_LIMIT
+        ok = finite & calm & (np.abs(advanced - step) < half_dt)
         return ok if reset_warned is None else ok & ~reset_warned
 
     @property
@@ -399,8 +400,7 @@ class MujocoBatch:
             self._all_alive = False
 
     def outcome(self) -> Outcome:
-        obs = self.observations()
-        judged = [self.task.judge(cond, obs[i]) for i, cond in enumerate(self.conditions)]
+        judged = self.task.judge_batch(self.conditions, self.observations())
         return Outcome.from_judgements(judged, self._failure, self.returns)
 
     def observations(self) -> np.ndarray:

@@ -283,13 +283,18 @@ class PendulumTask(MujocoTask):
         return {"noise_std": 0.2}
 
     def judge(self, condition: Condition, obs: np.ndarray) -> tuple[bool, float, dict[str, float]]:
+        return self.judge_batch([condition], np.asarray(obs)[None])[0]
+
+    def judge_batch(self, conditions: list[Condition], obs: np.ndarray) -> list[tuple[bool, float, dict[str, float]]]:
+        """Success: |theta_T| < ``success_angle`` and |theta_dot_T| < ``success_velocity``; score
+        |theta_T|; extras the final speed and the closest approach to upright."""
         obs = np.asarray(obs)
-        theta = np.arctan2(obs[:, 1], obs[:, 0])
-        final_angle = abs(float(theta[-1]))
-        final_velocity = abs(float(obs[-1, 2]))
-        ok = final_angle < self.cfg.success_angle and final_velocity < self.cfg.success_velocity
-        extras = {"final_velocity": final_velocity, "min_angle": float(np.min(np.abs(theta)))}
-        return bool(ok), final_angle, extras
+        theta = np.arctan2(obs[:, :, 1], obs[:, :, 0])
+        final_angle, final_velocity = np.abs(theta[:, -1]), np.abs(obs[:, -1, 2])
+        closest = np.min(np.abs(theta), axis=1)
+        ok = (final_angle < self.cfg.success_angle) & (final_velocity < self.cfg.success_velocity)
+        return [(bool(k), float(a), {"final_velocity": float(v), "min_angle": float(c)})
+                for k, a, v, c in zip(ok, final_angle, final_velocity, closest)]
 
 
 # -- registration ----------------------------------------------------------------------------
