@@ -10,7 +10,10 @@ from __future__ import annotations
 
 from typing import Any
 
+from clbench import gym_ids as _gym_ids
 from clbench.version import __version__ as __version__
+
+_gym_ids.register_when_gymnasium_loads()  # the clbench/ Gymnasium ids, without importing a simulator
 __all__ = ["Method", "MethodConfig", "LearnerConfig", "TeacherLearner", "Task", "MujocoTask", "register_method", "register_task",
            "register_sequence", "run", "load_method", "ClbenchError"]
 

@@ -27,7 +27,6 @@ HEADLINES: dict[str, tuple[tuple[tuple[str, str], ...], tuple[tuple[str, str], .
         (("success rate", "success"), ("distance to target (m)", "distance m")),
         (("paper success", "success"), ("paper distance", "distance m")),
     ),
-    "smtgps-fig4": ((("success rate", "success"), ("forgetting", "forgetting")), ()),
     "smtgps-table2": (
         (("ddpg final position (rad)", "DDPG final rad"), ("smt_gps final position (rad)", "SMT-GPS final rad")),
         (("paper DDPG cost / pos", "DDPG cost / rad"), ("paper SMT-GPS cost / pos", "SMT-GPS cost / rad")),

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Install everything and run the main job.
+# Install clbench's core (no extras: the main job needs none) and run the main job.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh

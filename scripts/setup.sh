@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Create .venv (if needed) and install clbench with its test extra, torch first.
+# Create .venv (if needed) and install clbench, torch first: bash scripts/setup.sh [EXTRAS]
+# (a comma list such as test,ray,metaworld,robosuite; none installs the core only).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -10,4 +11,5 @@ fi
 python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 python -c "import torch, sys; sys.exit(0 if torch.__version__.startswith('2.13.0') else 1)" 2>/dev/null \
   || python -m pip install -q torch==2.13.0
-python -m pip install -q -e ".[test,ray,metaworld,robosuite]"
+EXTRAS=${1:-}
+python -m pip install -q -e ".${EXTRAS:+[$EXTRAS]}"

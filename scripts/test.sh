@@ -2,7 +2,7 @@
 # Install everything the tests need (into .venv) and run the suite.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+bash scripts/setup.sh test,ray,metaworld,robosuite
 # The leaderboard page is checked in headless Chromium (Debian's package).
 if ! command -v chromium >/dev/null 2>&1; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then

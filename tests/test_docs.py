@@ -124,3 +124,32 @@ def test_the_readme_plugin_runs_as_written(tmp_path: Path, isolated_cache: Path)
     assert res.returncode == 0, res.stderr
     (metrics,) = out.glob("*/anchor/*/metrics.json")
     assert '"forgetting"' in metrics.read_text()
+
+
+def test_the_readme_sb3_snippet_runs_as_written(isolated_cache: Path):
+    (code,) = [b for b in re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S) if "SAC(" in b]
+    # one torch thread, as clbench runs: SB3's default of every core is 20x slower on a shared machine
+    env = dict(os.environ, CLBENCH_CACHE=str(isolated_cache), PYTHONWARNINGS="error::UserWarning", OMP_NUM_THREADS="1")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]  # both checkers pass without a warning
+
+
+@pytest.mark.parametrize("code", [
+    "import gymnasium as gym; env = gym.make('clbench:clbench/PegInsertion-v0')",
+    "import clbench, gymnasium as gym; env = gym.make('clbench/DoorOpening-v0')",
+    "import gymnasium as gym, clbench; env = gym.make('clbench/Pendulum-v0', normalize_actions=True)",
+])
+def test_gymnasium_finds_the_ids_without_glue(code: str):
+    probe = code + "; import sys; print(env.action_space.shape, sorted(m for m in ('torch',) if m in sys.modules))"
+    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.strip().endswith("[]")  # making an env does not load torch
+
+
+def test_import_clbench_registers_the_ids_without_loading_gymnasium_or_a_simulator():
+    probe = ("import sys, clbench; loaded = [m for m in ('gymnasium', 'mujoco', 'torch') if m in sys.modules]; "
+             "import gymnasium; from clbench.gym_ids import GYM_IDS; "
+             "print(loaded, all(i in gymnasium.registry for i in GYM_IDS))")
+    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == ["[]", "True"]

@@ -76,14 +76,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-import gymnasium as gym
 import mujoco
 import numpy as np
 
+from clbench.gym_ids import normalized
 from clbench.registry import register_task
 from clbench.tasks.arm import ArmTask
 from clbench.tasks.base import Condition, CostExpansion, TaskConfig
-from clbench.tasks.mujoco_sim import MujocoConditionEnv
 
 ASSET = Path(__file__).parent / "assets" / "door.xml"
 ENV_ID = "clbench/DoorOpening-v0"
@@ -316,12 +315,13 @@ def _waypoint(d: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     return val, grad, hess
 
 
-def make_door_env(x: float | None = None, y: float | None = None, **config: Any) -> MujocoConditionEnv:
-    """Gymnasium entry point: ``gym.make("clbench/DoorOpening-v0", x=0.05, y=0.0)``."""
+def make_door_env(x: float | None = None, y: float | None = None, normalize_actions: bool = False, **config: Any) -> Any:
+    """Gymnasium entry point: ``gym.make("clbench/DoorOpening-v0", x=0.05, y=0.0)``;
+    ``normalize_actions`` rescales the torques to [-1, 1]."""
     task = DoorTask("door", DoorConfig(**config))
     default = task.train_conditions()[0].params
     cond = _cond(default["x"] if x is None else x, default["y"] if y is None else y)
-    return task.make_env(cond)
+    return normalized(task.make_env(cond), normalize_actions)
 
 
 register_task(
@@ -329,5 +329,3 @@ register_task(
     DoorTask,
     description="door opening: hook and pull, 4 base offsets on a 0.1 m square, 11x11 test grid",
 )
-if ENV_ID not in gym.registry:
-    gym.register(ENV_ID, entry_point="clbench.tasks.door:make_door_env")

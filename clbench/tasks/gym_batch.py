@@ -39,7 +39,6 @@ import numpy as np
 from clbench.tasks.base import Condition, Outcome
 
 
-
 def _budget_mb(default: float = 1536.0) -> float:
     try:
         return max(0.0, float(os.environ.get("CLBENCH_ENV_POOL_MB", default)))

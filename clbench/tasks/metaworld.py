@@ -78,6 +78,7 @@ import numpy as np
 
 from clbench.data import TeacherDataset
 from clbench.errors import ClbenchError, MissingExtraError
+from clbench.gym_ids import normalized
 from clbench.registry import register_sequence, register_task
 from clbench.tasks.base import Condition, TaskConfig
 from clbench.tasks.gym_batch import EpisodeRecord, GymBatch, give_back, lease
@@ -409,12 +410,12 @@ def _dist_version(dist: str) -> str | None:
         return None
 
 
-def make_metaworld_env(env_name: str = "peg-insert-side", variation: int = 0, horizon: int = 200) -> MetaWorldEnv:
+def make_metaworld_env(env_name: str = "peg-insert-side", variation: int = 0, horizon: int = 200, normalize_actions: bool = False) -> Any:
     """Gymnasium entry point: ``gym.make("clbench/MetaWorld-v0", env_name="door-open", variation=3)``."""
     _require_metaworld(f"Meta-World env {env_name}")
     (vec,) = _rand_vecs(env_name, [int(variation)])
     cond = Condition({"variation": float(variation), **{f"rv{k}": float(x) for k, x in enumerate(vec)}})
-    return MetaWorldEnv(env_name, cond, horizon)
+    return normalized(MetaWorldEnv(env_name, cond, horizon), normalize_actions)
 
 
 # -- registration (no metaworld import) ------------------------------------------------------
@@ -429,5 +430,3 @@ register_sequence("cw10", [f"mw-{e}" for e in CW10], description="Continual Worl
 register_sequence(
     "mw-peg-door", ["mw-peg-insert-side", "mw-door-open"], description="Meta-World peg-insert-side, door-open"
 )
-if GYM_ID not in gym.registry:
-    gym.register(GYM_ID, entry_point="clbench.tasks.metaworld:make_metaworld_env")

@@ -431,10 +431,16 @@ class MujocoConditionEnv(gym.Env):
         lo = model.actuator_ctrlrange[:, 0].astype(np.float32)
         hi = model.actuator_ctrlrange[:, 1].astype(np.float32)
         self.action_space = gym.spaces.Box(lo, hi, dtype=np.float32)
-        self.observation_space = gym.spaces.Box(
-            -np.inf, np.inf, shape=(task.state_dim,), dtype=np.float64
-        )
+        # finite bounds: past |1e6| the simulation has blown up and the episode has failed
+        self.observation_space = gym.spaces.Box(-_STATE_LIMIT, _STATE_LIMIT, shape=(task.state_dim,), dtype=np.float64)
         self._t = 0
+        self._rescale: tuple[np.ndarray, np.ndarray] | None = None  # normalised action -> torque
+
+    def normalize_actions(self) -> None:
+        """Act in [-1, 1] from now on: -1 and 1 are the actuators' control limits."""
+        lo, hi = self.action_space.low.astype(np.float64), self.action_space.high.astype(np.float64)
+        self._rescale = ((hi + lo) / 2, (hi - lo) / 2)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=lo.shape, dtype=np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
@@ -444,7 +450,11 @@ class MujocoConditionEnv(gym.Env):
 
     def step(self, action):
         before = float(self._batch.returns[0])
-        obs = self._batch.step(np.asarray(action, dtype=np.float64)[None, :])[0]
+        action = np.asarray(action, dtype=np.float64)
+        if self._rescale is not None:
+            centre, half = self._rescale
+            action = centre + half * action  # the batch clips to the control limits
+        obs = self._batch.step(action[None, :])[0]
         self._t += 1
         reward = float(self._batch.returns[0]) - before
         failed = bool(self._batch._failure[0])

@@ -67,9 +67,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-import gymnasium
 import numpy as np
 
+from clbench.gym_ids import normalized
 from clbench.registry import register_sequence, register_task
 from clbench.tasks.arm import ArmTask
 from clbench.tasks.base import Condition, CostExpansion, TaskConfig
@@ -478,15 +478,13 @@ register_sequence(
 
 
 def make_peg_env(
-    task: str = "peg", condition_index: int = 0, x: float | None = None, y: float | None = None, **config: Any
+    task: str = "peg", condition_index: int = 0, x: float | None = None, y: float | None = None,
+    normalize_actions: bool = False, **config: Any,
 ):
     """Gymnasium entry point: the env for training condition ``condition_index`` of ``task``
-    (``peg`` or ``peg@k``), or for base offset (x, y) when both are given."""
+    (``peg`` or ``peg@k``), or for base offset (x, y) when both are given; ``normalize_actions``
+    rescales the torques to [-1, 1]."""
     index = int(task.split("@")[1]) if "@" in task else None
     t = PegTask(task, PegConfig(**config), condition_index=index)
     cond = _cond(x, y) if x is not None and y is not None else t.train_conditions()[condition_index]
-    return t.make_env(cond)
-
-
-if GYM_ID not in gymnasium.registry:
-    gymnasium.register(GYM_ID, entry_point="clbench.tasks.peg:make_peg_env")
+    return normalized(t.make_env(cond), normalize_actions)

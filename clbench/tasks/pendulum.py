@@ -41,11 +41,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-import gymnasium
 import mujoco
 import numpy as np
 
 from clbench.errors import ClbenchError
+from clbench.gym_ids import normalized
 from clbench.registry import register_sequence, register_task
 from clbench.tasks.base import Condition, CostExpansion, MujocoTask, TaskConfig
 from clbench.tasks.mujoco_sim import MujocoBatch, MujocoConditionEnv
@@ -313,18 +313,15 @@ register_sequence(
 )
 
 
-def make_gym_env(condition_index: int = 3, config: PendulumConfig | None = None, **overrides: Any):
+def make_gym_env(condition_index: int = 3, config: PendulumConfig | None = None, normalize_actions: bool = False, **overrides: Any):
     """Entry point of ``gymnasium.make("clbench/Pendulum-v0", condition_index=k, mass=...)``.
 
     Keyword overrides are ``PendulumConfig`` fields; the env is the training condition of
-    ``pendulum@<condition_index>`` (default 3, the hanging start).
+    ``pendulum@<condition_index>`` (default 3, the hanging start); ``normalize_actions``
+    rescales the torque to [-1, 1].
     """
     cfg = config if config is not None else PendulumConfig()
     if overrides:
         cfg = dataclasses.replace(cfg, **overrides)
     task = PendulumTask(f"pendulum@{condition_index}", cfg, condition_index=condition_index)
-    return task.make_env()
-
-
-if GYM_ID not in gymnasium.registry:
-    gymnasium.register(id=GYM_ID, entry_point="clbench.tasks.pendulum:make_gym_env")
+    return normalized(task.make_env(), normalize_actions)

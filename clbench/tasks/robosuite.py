@@ -76,6 +76,7 @@ import numpy as np
 
 from clbench.data import TeacherDataset
 from clbench.errors import ClbenchError, MissingExtraError
+from clbench.gym_ids import normalized
 from clbench.registry import register_sequence, register_task
 from clbench.seeding import global_seed
 from clbench.tasks.base import Condition, TaskConfig
@@ -466,16 +467,14 @@ class RobosuiteTask(SeededVariationTask):
 _POSES: dict[tuple[str, int], tuple[float, float, float]] = {}  # (env, variation) -> initial pose
 
 
-def make_robosuite_env(env_name: str = "Lift", variation: int = 0, horizon: int | None = None) -> RobosuiteEnv:
+def make_robosuite_env(env_name: str = "Lift", variation: int = 0, horizon: int | None = None, normalize_actions: bool = False) -> Any:
     """Gymnasium entry point: ``gym.make("clbench/Robosuite-v0", env_name="Door", variation=3)``."""
     env_name = ENVS.get(env_name.lower(), env_name)
     cond = Condition({"variation": float(variation)})
-    return RobosuiteEnv(env_name, cond, horizon or DEFAULT_HORIZON.get(env_name, 100))
+    return normalized(RobosuiteEnv(env_name, cond, horizon or DEFAULT_HORIZON.get(env_name, 100)), normalize_actions)
 
 
 # -- registration (no robosuite import) ----------------------------------------------------------
 register_task("rs-lift", RobosuiteTask, env_name="Lift", description="robosuite Lift, Panda OSC_POSE (extra robosuite): 40 train / 10 test variations")
 register_task("rs-door", RobosuiteTask, env_name="Door", description="robosuite Door (latched), Panda OSC_POSE (extra robosuite): 40 train / 10 test variations")
 register_sequence("rs-lift-door", ["rs-lift", "rs-door"], description="robosuite Lift, then Door")
-if GYM_ID not in gym.registry:
-    gym.register(GYM_ID, entry_point="clbench.tasks.robosuite:make_robosuite_env")
