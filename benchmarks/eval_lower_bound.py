@@ -29,20 +29,20 @@ import time
 
 import mujoco
 import numpy as np
-from mujoco import rollout as mujoco_rollout
 import torch
+from mujoco import rollout as mujoco_rollout
 
+from clbench import teachers
+from clbench.errors import ClbenchError
 from clbench.evaluation import rollout
 from clbench.methods.base import LearnContext, SequenceSpec
 from clbench.methods.finetune import Finetune
 from clbench.methods.learner import LearnerConfig
-from clbench import teachers
-from clbench.teachers import teacher_dataset
-from clbench.errors import ClbenchError
 from clbench.registry import expand_sequence, make_task
+from clbench.seeding import run_streams, task_streams
 from clbench.tasks.mujoco_sim import set_physical_state
 from clbench.tasks.view import TaskView
-from clbench.seeding import run_streams, task_streams
+from clbench.teachers import teacher_dataset
 
 
 def main() -> None:

@@ -29,7 +29,7 @@ import torch
 
 from clbench import teachers
 from clbench.methods.optim import FusedAdam
-from clbench.methods.pgpl import VAE, PGPL, PGPLConfig
+from clbench.methods.pgpl import PGPL, VAE, PGPLConfig
 from clbench.nets import mlp
 from clbench.registry import make_task
 

@@ -18,10 +18,10 @@ from clbench import teachers
 from clbench.methods.base import LearnContext, SequenceSpec
 from clbench.methods.pgpl import PGPL, VAE, PGPLConfig
 from clbench.nets import mlp
-from clbench.teachers import teacher_dataset
 from clbench.registry import make_task
 from clbench.seeding import run_streams, task_streams
 from clbench.tasks.view import TaskView
+from clbench.teachers import teacher_dataset
 
 
 def plain_loop(x: torch.Tensor, y: torch.Tensor, cfg: PGPLConfig, state_dim: int, action_dim: int) -> None:

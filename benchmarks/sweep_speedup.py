@@ -15,9 +15,9 @@ import time
 from pathlib import Path
 
 from clbench import teachers
-from clbench.teachers import teacher_dataset
 from clbench.registry import make_task
 from clbench.sweep import SweepSpec, sweep
+from clbench.teachers import teacher_dataset
 
 
 def main() -> None:

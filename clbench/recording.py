@@ -150,7 +150,7 @@ def write_recording(run: Any, method: Any, results: Any, path: Path) -> Path:
         conditions = task.test_conditions()[:ROLLOUT_POINTS]
         loggers: list[_GeomLogger] = []
 
-        def on_step(sim: Any, t: int, _task: str = task.name) -> None:
+        def on_step(sim: Any, t: int, _task: str = task.name, loggers: list[_GeomLogger] = loggers) -> None:
             if not loggers:
                 loggers.extend(_GeomLogger(rec, f"rollouts/{_task}/point{k}", m) for k, m in enumerate(sim.models))
                 for lg, d in zip(loggers, sim.datas):

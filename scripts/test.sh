@@ -13,4 +13,5 @@ if ! command -v chromium >/dev/null 2>&1; then
 fi
 . .venv/bin/activate
 export XDG_CONFIG_HOME="${XDG_CONFIG_HOME:-$(mktemp -d)}" XDG_DATA_HOME="${XDG_DATA_HOME:-$(mktemp -d)}"
+ruff check .  # lint first: the configuration is in pyproject.toml
 python -m pytest "$@"

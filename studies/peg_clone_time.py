@@ -45,7 +45,7 @@ def main() -> None:
             W = np.broadcast_to(np.eye(7), (N * T, 7, 7)).copy()
             pol.fit(z, (A.reshape(-1, 7) - m) / s, W, replace(MDGPSConfig(), sstep_iterations=8000, sstep_weight_decay=0.0),
                     np.random.default_rng(seed))
-            won = sample(task, grid + val, lambda t, x, o: m + s * pol.act(o, t), np.zeros((len(grid) + len(val), T, 7))).outcome.success
+            won = sample(task, grid + val, lambda t, x, o, pol=pol: m + s * pol.act(o, t), np.zeros((len(grid) + len(val), T, 7))).outcome.success
             rows.append((float(np.mean(won[: len(grid)])), float(np.mean(won[len(grid):]))))
         g, v = np.array(rows).T
         print(f"time input {timed}: grid {g.mean():.3f} ({' '.join(f'{x:.2f}' for x in g)}), validation {v.mean():.3f}")

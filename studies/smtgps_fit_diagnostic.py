@@ -44,8 +44,8 @@ def seeds_arg(text: str) -> list[int]:
 
 def collect(seed: int, path: Path) -> None:
     """SMT-GPS's successful samples of peg@0..3 (trajopt local updates), as smt_gps makes them."""
-    from clbench.methods.smt_gps import SMTGPS
     from clbench.methods.gps import start_mdgps
+    from clbench.methods.smt_gps import SMTGPS
     from clbench.registry import make_task
 
     rng = np.random.default_rng(seed)

@@ -159,6 +159,8 @@ CLI_CASES = [
 ]
 
 
+@pytest.mark.slow
+@pytest.mark.integration
 @pytest.mark.parametrize("setting,expect", CLI_CASES, ids=[c[0] for c in CLI_CASES])
 def test_cli_out_of_bounds_one_line_exit_2_nothing_written(tmp_path: Path, setting: str, expect: str) -> None:
     out = tmp_path / "out"

@@ -79,6 +79,7 @@ def test_generating_a_gps_teacher_leaves_global_random_state_unchanged():
     assert data.pairs()[0].shape == (4 * 2 * task.horizon, task.state_dim)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(BUDGETS))
 def test_no_method_reads_or_moves_global_random_state(name: str, tmp_path: Path):
     # a global state no run should see: if a method drew from it, a second run from another
@@ -100,6 +101,7 @@ def test_no_method_reads_or_moves_global_random_state(name: str, tmp_path: Path)
     _same_outputs(a.path, b.path)
 
 
+@pytest.mark.slow
 def test_pgpl_after_mdgps_in_one_process_equals_pgpl_alone(tmp_path: Path):
     alone = run("pgpl", SEQ, seed=3, out=tmp_path / "alone", overrides=BUDGETS["pgpl"])
     run("mdgps", SEQ, seed=3, out=tmp_path / "mdgps", overrides=BUDGETS["mdgps"])
@@ -107,6 +109,7 @@ def test_pgpl_after_mdgps_in_one_process_equals_pgpl_alone(tmp_path: Path):
     _same_outputs(alone.path, after.path)
 
 
+@pytest.mark.slow
 def test_headline_run_with_teachers_generated_equals_the_same_run_warm(tmp_path: Path, monkeypatch):
     monkeypatch.setenv("CLBENCH_CACHE", str(tmp_path / "empty-cache"))
     made: list[str] = []

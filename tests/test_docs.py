@@ -99,6 +99,8 @@ def _readme_files() -> dict[str, str]:
     return {path.strip(): body for path, body in blocks}
 
 
+@pytest.mark.slow
+@pytest.mark.integration
 def test_the_readme_plugin_runs_as_written(tmp_path: Path, isolated_cache: Path):
     files = _readme_files()
     assert set(files) == {"clbench-anchor/pyproject.toml", "clbench-anchor/clbench_anchor/__init__.py"}
@@ -126,6 +128,8 @@ def test_the_readme_plugin_runs_as_written(tmp_path: Path, isolated_cache: Path)
     assert '"forgetting"' in metrics.read_text()
 
 
+@pytest.mark.slow
+@pytest.mark.integration
 def test_the_readme_sb3_snippet_runs_as_written(isolated_cache: Path):
     (code,) = [b for b in re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S) if "SAC(" in b]
     # one torch thread, as clbench runs: SB3's default of every core is 20x slower on a shared machine
@@ -139,6 +143,7 @@ def test_the_readme_sb3_snippet_runs_as_written(isolated_cache: Path):
     "import clbench, gymnasium as gym; env = gym.make('clbench/DoorOpening-v0')",
     "import gymnasium as gym, clbench; env = gym.make('clbench/Pendulum-v0', normalize_actions=True)",
 ])
+@pytest.mark.integration
 def test_gymnasium_finds_the_ids_without_glue(code: str):
     probe = code + "; import sys; print(env.action_space.shape, sorted(m for m in ('torch',) if m in sys.modules))"
     res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
@@ -146,6 +151,7 @@ def test_gymnasium_finds_the_ids_without_glue(code: str):
     assert res.stdout.strip().endswith("[]")  # making an env does not load torch
 
 
+@pytest.mark.integration
 def test_import_clbench_registers_the_ids_without_loading_gymnasium_or_a_simulator():
     probe = ("import sys, clbench; loaded = [m for m in ('gymnasium', 'mujoco', 'torch') if m in sys.modules]; "
              "import gymnasium; from clbench.gym_ids import GYM_IDS; "

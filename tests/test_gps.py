@@ -385,7 +385,7 @@ def test_mdgps_on_policy_samples_the_global_policy():
     assert len(alg.states[0].tested) == 1
     for _ in range(cfg.iterations - 1):
         before = alg.policy.copy()
-        rec = alg.iteration()
+        alg.iteration()
         for st in alg.states:  # every action = the pre-S-step policy's mean + its scaled noise
             s = st.samples
             o = s.obs[:, :-1].reshape(-1, s.obs.shape[-1])
@@ -552,6 +552,8 @@ def test_gps_teacher_best_tested_controllers():
         assert costs[3] == pytest.approx(md["iteration_records"][0]["sample_cost"][ci])
 
 
+@pytest.mark.slow
+@pytest.mark.integration
 def test_mdgps_on_peg_is_deterministic_in_a_fresh_process():
     """The same seed gives the same local controllers and global policy, also in another
     process (no hash-seed or import-order dependence): two MDGPS iterations on the peg."""

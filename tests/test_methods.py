@@ -33,6 +33,7 @@ BUDGETS = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(BUDGETS))
 def test_every_method_is_deterministic_and_seed_sensitive(name: str, tmp_path: Path):
     a = run(name, SEQ, seed=0, out=tmp_path / "a", overrides=BUDGETS[name])
@@ -45,6 +46,7 @@ def test_every_method_is_deterministic_and_seed_sensitive(name: str, tmp_path: P
     assert torch.are_deterministic_algorithms_enabled()  # the run switched torch's deterministic mode on
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(BUDGETS))
 def test_resume_after_task_0_equals_an_unbroken_run(name: str, tmp_path: Path):
     """Every method's state_dict carries all it needs: resuming from a checkpoint changes nothing."""

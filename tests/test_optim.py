@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from clbench.nets import mlp
 from clbench.methods.optim import FusedAdam
+from clbench.nets import mlp
 
 
 def _train(make_opt, weight_decay: float, steps: int = 60) -> list[torch.Tensor]:

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import json
-import warnings
 import multiprocessing as mp
 import shutil
 import subprocess
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +36,7 @@ def _entities(rrd: Path) -> dict[str, list]:
     return found
 
 
+@pytest.mark.slow
 def test_recording_has_the_entities(recorded_run):
     rrd = recorded_run.path / "recording.rrd"
     assert rrd.stat().st_size > 10_000
@@ -70,6 +71,7 @@ def _publish(args: tuple[str, str]) -> int:
     return lb.publish([Path(run_dir)], Path(board))
 
 
+@pytest.mark.slow
 def test_concurrent_publishers_keep_every_row(recorded_run, tmp_path: Path):
     dirs = []
     for k in range(8):  # 8 distinct runs: copies of one with different seeds in their metrics
@@ -116,6 +118,7 @@ def board(recorded_run, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return board
 
 
+@pytest.mark.slow
 def test_show_and_render_aggregate_across_seeds(board: Path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no library warning reaches the user
@@ -157,6 +160,8 @@ def _chromium() -> str | None:
     return shutil.which("chromium") or shutil.which("chromium-browser")
 
 
+@pytest.mark.slow
+@pytest.mark.integration
 def test_html_page_loads_in_headless_chromium(board: Path, tmp_path: Path):
     browser = _chromium()
     assert browser, "chromium is installed by scripts/test.sh; run the suite through it"

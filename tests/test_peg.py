@@ -13,7 +13,17 @@ from gymnasium.utils.env_checker import check_env
 
 from clbench.registry import SEQUENCES, make_task
 from clbench.tasks.mujoco_sim import MujocoBatch, clip_to_ctrlrange, control_step, set_physical_state
-from clbench.tasks.peg import GYM_ID, SQUARE_OFFSETS, SQUARE_RANGE, TARGET, TRAIN_OFFSETS, X_RANGE, Y_RANGE, PegConfig, PegTask
+from clbench.tasks.peg import (
+    GYM_ID,
+    SQUARE_OFFSETS,
+    SQUARE_RANGE,
+    TARGET,
+    TRAIN_OFFSETS,
+    X_RANGE,
+    Y_RANGE,
+    PegConfig,
+    PegTask,
+)
 
 
 @pytest.fixture(scope="module")

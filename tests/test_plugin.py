@@ -10,7 +10,6 @@ from pathlib import Path
 
 import pytest
 
-
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -34,6 +33,7 @@ def _clbench(args: list[str], plugin_path: Path, cache: Path) -> subprocess.Comp
     return subprocess.run([sys.executable, "-m", "clbench", *args], capture_output=True, text=True, env=env, timeout=600)
 
 
+@pytest.mark.slow
 def test_plugin_is_listed_and_runs_a_four_task_sequence(plugin_path: Path, isolated_cache: Path, tmp_path: Path):
     listed = _clbench(["list"], plugin_path, isolated_cache)
     assert listed.returncode == 0, listed.stderr
@@ -63,6 +63,7 @@ def test_a_builtin_run_records_no_plugin(finished_run):
     assert row_from_run(finished_run.path)["plugins"] == "{}"
 
 
+@pytest.mark.slow
 def test_a_plugin_named_like_a_builtin_is_an_error(tmp_path_factory: pytest.TempPathFactory, isolated_cache: Path, tmp_path: Path):
     target = tmp_path_factory.mktemp("clash-site")
     _install(ROOT / "tests" / "plugins" / "clash", target)
@@ -77,6 +78,7 @@ def test_a_plugin_named_like_a_builtin_is_an_error(tmp_path_factory: pytest.Temp
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow
 def test_broken_plugins_are_listed_as_broken_and_refused(plugin_path: Path, isolated_cache: Path, tmp_path: Path):
     listed = _clbench(["list"], plugin_path, isolated_cache)
     assert listed.returncode == 0, listed.stderr

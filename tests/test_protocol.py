@@ -78,6 +78,8 @@ def _cli(args: list[str]) -> subprocess.Popen:
 KILL_ARGS = ["--method", "finetune", "--seq", SEQ, "--seed", "3", "--quiet", "--no-record", "--set", "epochs=60", "--set", "protocol.eval_limit=8"]
 
 
+@pytest.mark.slow
+@pytest.mark.integration
 def test_sigkill_mid_task_2_then_resume_is_byte_identical(tmp_path: Path):
     broken, whole = tmp_path / "broken", tmp_path / "whole"
     proc = _cli(["run", *KILL_ARGS, "--out", str(broken)])
@@ -104,6 +106,8 @@ def test_sigkill_mid_task_2_then_resume_is_byte_identical(tmp_path: Path):
         assert (run_dir / name).read_bytes() == (unbroken.path / name).read_bytes(), name
 
 
+@pytest.mark.slow
+@pytest.mark.integration
 def test_ctrl_c_leaves_a_resumable_run_and_says_how(tmp_path: Path):
     # a longer second task than KILL_ARGS', so that on a loaded machine the signal still lands in it
     args = [a if a != "epochs=60" else "epochs=200" for a in KILL_ARGS]

@@ -13,9 +13,9 @@ from clbench import data
 from clbench.cli import main
 from clbench.control.teacher import TeacherConfig
 from clbench.evaluation import rollout
-from clbench.teachers import teacher_dataset
 from clbench.registry import make_task
 from clbench.tasks.pendulum import PendulumConfig
+from clbench.teachers import teacher_dataset
 
 SMALL_TEACHER = TeacherConfig(trajectories_per_condition=2, ilqr_iterations=15, ilqr_random_restarts=0, min_success=0.0)
 

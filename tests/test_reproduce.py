@@ -15,6 +15,7 @@ from clbench.reproduce import TARGETS, RunGroup, get_target
 TINY_DDPG = ["steps=100", "learning_starts=20", "batch_size=16", "net=16,16", "protocol.eval_limit=2"]
 
 
+@pytest.mark.slow
 def test_reproduce_writes_leaderboard_and_report(tmp_path: Path, capsys):
     args = ["reproduce", "smtgps-table2", "--methods", "ddpg", "--seeds", "0:2", "--runs", str(tmp_path / "runs"),
             "--leaderboards", str(tmp_path / "boards"), "--workers", "1"]

@@ -39,6 +39,7 @@ def test_sequence_registered():
     assert SEQUENCES.get("rs-lift-door") == ["rs-lift", "rs-door"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name, dim", [("rs-lift", 53), ("rs-door", 57)])
 def test_check_env_passes_on_the_wrapper(name, dim):
     task = make_task(name, RobosuiteConfig(n_train=1, n_test=1, n_validation=0))
@@ -62,6 +63,7 @@ def test_conditions_are_fixed_disjoint_and_deterministic(lift):
     assert len(poses) == 54  # every variation places the cube differently
 
 
+@pytest.mark.slow
 def test_same_condition_same_start_different_conditions_differ(lift):
     c0, c1 = lift.train_conditions()[:2]
     state = np.random.get_state()[1].copy()
@@ -81,6 +83,7 @@ def test_same_condition_same_start_different_conditions_differ(lift):
     assert np.array_equal(first, obs[0])
 
 
+@pytest.mark.slow
 def test_success_agrees_with_check_success(lift):
     cond = lift.test_conditions()[0]
     env = RobosuiteEnv("Lift", cond, horizon=60)

@@ -35,6 +35,7 @@ def smt_runs(tmp_path_factory: pytest.TempPathFactory):
     return a, b, p1
 
 
+@pytest.mark.slow
 def test_smt_gps_end_to_end_is_deterministic(smt_runs):
     a, b, _ = smt_runs
     for f in ("metrics.json", "grids.csv", "curves.csv"):
@@ -112,6 +113,7 @@ def test_penalty_keeps_the_earlier_condition_closer():
     assert moved[1.0] < 0.5 * moved[0.0], moved
 
 
+@pytest.mark.slow
 def test_mdgps_is_a_marked_batch_upper_bound(tmp_path: Path):
     overrides = ["iterations=2", "samples=3", "sstep_iterations=60", "success_samples=3", "protocol.eval_limit=4"]
     res = run("mdgps", SEQ2, seed=0, out=tmp_path, overrides=overrides)

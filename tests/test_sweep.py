@@ -35,6 +35,8 @@ def test_a_bad_job_fails_the_sweep_before_anything_runs(tmp_path: Path):
     assert not tmp_path.joinpath("pendulum_0-pendulum_1").exists()
 
 
+@pytest.mark.slow
+@pytest.mark.integration
 def test_local_and_ray_give_the_same_numbers_and_finished_runs_are_skipped(tmp_path: Path):
     local = sw.sweep(_spec(tmp_path / "local", vary=("lr=1e-3,3e-3",)), "local", workers=2)
     assert len(local) == 4 and not any(r.skipped for r in local)

@@ -12,8 +12,9 @@ Initial controllers: ``init_lqr`` holding the initial pose, with guessed gains
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, ClassVar, Generic, TypeVar
+from typing import ClassVar, Generic, TypeVar
 
 import numpy as np
 

@@ -135,7 +135,7 @@ class DDPG(Method):
             self._learn(ctx, cfg, env, seed)
         self.scales.append((env.lo.tolist(), env.hi.tolist()))
 
-    def _learn(self, ctx: LearnContext, cfg: DDPGConfig, env: "_TaskEnv", seed: int) -> None:
+    def _learn(self, ctx: LearnContext, cfg: DDPGConfig, env: _TaskEnv, seed: int) -> None:
         if self.model is None:
             self.model = self._build(env, cfg)
         else:

@@ -25,8 +25,8 @@ import torch
 from torch import nn
 
 from clbench.methods.base import LearnContext, Method, MethodConfig, SequenceSpec
-from clbench.nets import mlp
 from clbench.methods.optim import FusedAdam
+from clbench.nets import mlp
 from clbench.seeding import Streams
 
 

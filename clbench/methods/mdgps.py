@@ -37,7 +37,15 @@ from clbench.control.gmm import single_threaded_blas
 from clbench.control.mdgps import GlobalPolicy, MDGPSConfig
 from clbench.errors import ClbenchError
 from clbench.methods.base import LearnContext, Method, SequenceSpec
-from clbench.methods.gps import GPSMethodConfig, check_declared_scales, check_uniform_dims, load_policy, policy_act, policy_state, start_mdgps
+from clbench.methods.gps import (
+    GPSMethodConfig,
+    check_declared_scales,
+    check_uniform_dims,
+    load_policy,
+    policy_act,
+    policy_state,
+    start_mdgps,
+)
 from clbench.registry import register_method
 from clbench.seeding import Streams
 

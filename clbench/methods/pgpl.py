@@ -39,8 +39,8 @@ from torch import nn
 
 from clbench.methods.base import LearnContext, Method, MethodConfig, SequenceSpec
 from clbench.methods.learner import RunningMoments
-from clbench.nets import linear, mlp
 from clbench.methods.optim import FusedAdam
+from clbench.nets import linear, mlp
 from clbench.registry import register_method
 from clbench.seeding import Streams, torch_generator
 
