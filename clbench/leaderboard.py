@@ -12,7 +12,9 @@ both with fixed random states so published numbers regenerate exactly.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import tempfile
 import warnings
 from collections.abc import Iterable
 from pathlib import Path
@@ -66,7 +68,21 @@ NOT_AVAILABLE = "n/a"
 
 
 def leaderboard_name(tasks: list[str]) -> str:
-    return runs.sequence_slug(tasks) + ".csv"
+    """``<sequence>.csv`` when the tasks are a registered sequence (``peg4.csv``), else the tasks
+    joined (``peg-door.csv``)."""
+    from clbench.registry import SEQUENCES
+
+    named = [e.name for e in SEQUENCES.listing() if not e.broken and list(e.value or ()) == list(tasks)]
+    return (named[0] if named else runs.sequence_slug(tasks)) + ".csv"
+
+
+def _lock_for(path: Path) -> FileLock:
+    """The lock of one leaderboard file, kept in the temp folder so that the leaderboard folder
+    holds only its CSVs (a lock file cannot be deleted safely while another process may wait on it)."""
+    digest = hashlib.sha256(str(Path(path).resolve()).encode()).hexdigest()[:16]
+    folder = Path(tempfile.gettempdir()) / "clbench-locks"
+    folder.mkdir(exist_ok=True)
+    return FileLock(str(folder / f"{digest}.lock"), timeout=120)
 
 
 def row_from_run(path: Path) -> dict[str, Any]:
@@ -228,7 +244,7 @@ def publish(run_dirs: Iterable[Path], path: Path, replace: bool = False) -> int:
     if path.is_dir():
         raise ClbenchError(f"leaderboard {path} is a directory")
     path.parent.mkdir(parents=True, exist_ok=True)
-    with FileLock(str(path) + ".lock", timeout=120):
+    with _lock_for(path):
         frame = read(path)
         index = {(r, h): k for k, (r, h) in enumerate(zip(frame["run_id"].astype(str), frame["config_hash"].astype(str)))}
         added, dropped = [], []
@@ -265,13 +281,14 @@ def aggregate(frame: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
     for group, rows in frame.groupby(keys, sort=True, dropna=False):
         rec: dict[str, Any] = dict(zip(keys, group))
         rec["seeds"] = int(len(rows))
+        few = len(rows) < 2  # a CI across seeds needs two of them
         for col in AGGREGATED:
             values = pd.to_numeric(rows[col], errors="coerce").dropna().to_numpy(float)
             if values.size == 0:
                 rec.update({col: np.nan, f"{col}_lo": np.nan, f"{col}_hi": np.nan, f"{col}_iqm": np.nan})
                 continue
             mean, lo, hi = metrics.bootstrap_ci(values, seed=seed)
-            rec.update({col: mean, f"{col}_lo": lo, f"{col}_hi": hi})
+            rec.update({col: mean, f"{col}_lo": np.nan if few else lo, f"{col}_hi": np.nan if few else hi})
             if col == "average_success":
                 per_task = np.array([list(json.loads(s).values()) for s in rows["final_success"]], float)
                 with warnings.catch_warnings():  # rliable 1.2 hands arch the RandomState arch now deprecates
@@ -280,7 +297,8 @@ def aggregate(frame: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
                         {"m": per_task}, lambda x: np.array([rmetrics.aggregate_iqm(x)]),
                         reps=2000, confidence_interval_size=0.90, random_state=np.random.RandomState(seed),  # rliable 1.2's API
                     )
-                rec.update(iqm=float(point["m"][0]), iqm_lo=float(ci["m"][0][0]), iqm_hi=float(ci["m"][1][0]))
+                rec.update(iqm=float(point["m"][0]), iqm_lo=np.nan if few else float(ci["m"][0][0]),
+                           iqm_hi=np.nan if few else float(ci["m"][1][0]))
         rec.update(_pooled_wilson(rows))
         out.append(rec)
     return pd.DataFrame(out)
@@ -301,6 +319,13 @@ def _cell(value: Any) -> str:
     return "n/a" if value is None or pd.isna(value) else f"{value:.3f}"
 
 
+def _with_ci(value: float, lo: float, hi: float, seeds: int) -> str:
+    """``mean [lo, hi]``, or the mean with ``CI n/a`` and the seed count when there are too few."""
+    if pd.isna(lo) or pd.isna(hi):
+        return f"{value:.3f} [CI n/a: {seeds} seed{'s' if seeds != 1 else ''}]"
+    return f"{value:.3f} [{lo:.3f}, {hi:.3f}]"
+
+
 def render_markdown(frame: pd.DataFrame) -> str:
     """A markdown table of ``aggregate`` output."""
     agg = aggregate(frame)
@@ -313,8 +338,8 @@ def render_markdown(frame: pd.DataFrame) -> str:
         wilson = "n/a" if pd.isna(r["wilson_lo"]) else f"{int(r['episodes'])} [{r['wilson_lo']:.3f}, {r['wilson_hi']:.3f}]"
         lines.append(
             f"| {r['sequence']} | {r['method']} | {r['setting']}{' (task-aware)' if r['task_aware'] else ''} | {r['seeds']} "
-            f"| {r['average_success']:.3f} [{r['average_success_lo']:.3f}, {r['average_success_hi']:.3f}] | {wilson} "
-            f"| {r['iqm']:.3f} [{r['iqm_lo']:.3f}, {r['iqm_hi']:.3f}] "
+            f"| {_with_ci(r['average_success'], r['average_success_lo'], r['average_success_hi'], r['seeds'])} | {wilson} "
+            f"| {_with_ci(r['iqm'], r['iqm_lo'], r['iqm_hi'], r['seeds'])} "
             f"| {_cell(r['forgetting'])} | {_cell(r['bwt'])} | {_cell(r['forward_transfer'])} | {tid} |"
         )
     return "\n".join(lines) + "\n"

@@ -180,3 +180,14 @@ def test_html_page_loads_in_headless_chromium(board: Path, tmp_path: Path):
     blue = np.mean((img[..., 2] > 150) & (img[..., 0] < 80))
     dark = np.mean(img.mean(axis=2) < 100)
     assert blue > 0.002 and dark > 0.002
+
+
+def test_one_seed_shows_no_ci_and_boards_are_named_by_their_sequence(board: Path, tmp_path: Path):
+    one = lb.read(board / lb.leaderboard_name(SEQ.split(","))).iloc[:1]
+    agg = lb.aggregate(one)
+    assert agg.loc[0, "seeds"] == 1 and pd.isna(agg.loc[0, "average_success_lo"]) and pd.isna(agg.loc[0, "iqm_hi"])
+    assert "[CI n/a: 1 seed]" in lb.render_markdown(one)
+    assert lb.leaderboard_name(["peg@0", "peg@1", "peg@2", "peg@3"]) == "peg4.csv"
+    assert lb.leaderboard_name(["pendulum@0", "pendulum@1", "pendulum@2", "pendulum@3"]) == "pendulum.csv"
+    assert lb.leaderboard_name(["peg", "door"]) == "peg-door.csv"  # no sequence of that name
+    assert not [p.name for p in board.iterdir() if p.suffix == ".lock"]  # publishing left no lock file behind

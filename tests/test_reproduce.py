@@ -22,7 +22,7 @@ def test_reproduce_writes_leaderboard_and_report(tmp_path: Path, capsys):
     for o in TINY_DDPG:
         args += ["--set", o]
     assert main(args) == 0
-    board = lb.read(tmp_path / "boards" / "pendulum_0-pendulum_1-pendulum_2-pendulum_3.csv")
+    board = lb.read(tmp_path / "boards" / "pendulum.csv")
     assert sorted(board["seed"]) == [0, 1] and set(board["method"]) == {"ddpg"}
     report = (tmp_path / "boards" / "smtgps-table2.md").read_text()
     assert "Not the paper's budget" in report
@@ -31,7 +31,7 @@ def test_reproduce_writes_leaderboard_and_report(tmp_path: Path, capsys):
     capsys.readouterr()
     assert main(args) == 0  # second call reuses the finished runs
     assert capsys.readouterr().out.count("[reused]") == 2
-    assert len(lb.read(tmp_path / "boards" / "pendulum_0-pendulum_1-pendulum_2-pendulum_3.csv")) == 2
+    assert len(lb.read(tmp_path / "boards" / "pendulum.csv")) == 2
 
 
 def test_unknown_target_is_a_user_error():
