@@ -46,7 +46,10 @@ COLUMNS: dict[str, str] = {
     "forward_transfer": "mean of R[after j-1][j] - R[init][j] over j >= 1 (GEM form; empty for one task)",
     "task_id_accuracy": "fraction of correct task inferences (empty if the method infers none)",
     "final_success": "JSON object task -> success after the last task",
-    "wall_time_s": "learning plus evaluation time of the run, seconds",
+    "wall_time_s": "learning plus evaluation time of the run, seconds (teacher data excluded)",
+    "teacher_time_s": "time spent loading or making the teacher datasets, seconds (n/a: a row older than schema 4)",
+    "learn_time_s": "time spent learning, seconds (n/a: a row older than schema 4)",
+    "eval_time_s": "time spent evaluating, seconds (n/a: a row older than schema 4)",
     "clbench": "clbench version",
     "mujoco": "mujoco version",
     "torch": "torch version",
@@ -63,7 +66,7 @@ COLUMNS: dict[str, str] = {
 AGGREGATED = ("average_success", "forgetting", "bwt", "forward_transfer", "task_id_accuracy")
 # the schema version that added each column after version 1: older CSVs show it as n/a
 ADDED_IN: dict[str, int] = {"teachers": 2, "episodes": 3, "average_success_wilson_lo": 3, "average_success_wilson_hi": 3,
-                            "plugins": 4}
+                            "plugins": 4, "teacher_time_s": 4, "learn_time_s": 4, "eval_time_s": 4}
 NOT_AVAILABLE = "n/a"
 
 
@@ -98,12 +101,14 @@ def row_from_run(path: Path) -> dict[str, Any]:
         raise ClbenchError(f"{path / runs.METRICS} is damaged (no {', '.join(missing)}); rerun with --resume to rebuild it")
     v = _run_json(path, "versions.json", dict)
     teachers = _run_json(path, runs.TEACHERS, dict) if (path / runs.TEACHERS).exists() else {}
-    wall = 0.0
+    phase_seconds = {"teacher": 0.0, "learn": 0.0, "eval": 0.0}
     if (path / "timing.json").exists():
         try:
-            wall = float(sum(p["seconds"] for p in _run_json(path, "timing.json", dict)["phases"]))
+            for p in _run_json(path, "timing.json", dict)["phases"]:
+                phase_seconds[p["phase"]] = phase_seconds.get(p["phase"], 0.0) + float(p["seconds"])
         except (KeyError, TypeError, ValueError):
             raise ClbenchError(f"{path / 'timing.json'} is damaged (no phases with seconds)") from None
+    wall = phase_seconds["learn"] + phase_seconds["eval"]
     tasks = list(m["sequence"])
     row = {
         "sequence": ",".join(tasks),
@@ -122,6 +127,9 @@ def row_from_run(path: Path) -> dict[str, Any]:
         "task_id_accuracy": m.get("task_id_accuracy"),
         "final_success": json.dumps(dict(zip(tasks, m["final_success_per_task"])), sort_keys=True),
         "wall_time_s": round(wall, 3),
+        "teacher_time_s": round(phase_seconds["teacher"], 3),
+        "learn_time_s": round(phase_seconds["learn"], 3),
+        "eval_time_s": round(phase_seconds["eval"], 3),
         "clbench": v.get("clbench"),
         "mujoco": v.get("mujoco"),
         "torch": v.get("torch"),
@@ -156,7 +164,8 @@ def _run_json(run_dir: Path, name: str, kind: type) -> Any:
 
 # columns that hold numbers (or are empty / n/a)
 NUMERIC = ("seed", "average_success", "episodes", "average_success_wilson_lo", "average_success_wilson_hi", "forgetting",
-           "max_forgetting", "bwt", "forward_transfer", "task_id_accuracy", "wall_time_s", "schema")
+           "max_forgetting", "bwt", "forward_transfer", "task_id_accuracy", "wall_time_s", "teacher_time_s",
+           "learn_time_s", "eval_time_s", "schema")
 
 
 def _check_cells(frame: pd.DataFrame, path: Path) -> None:

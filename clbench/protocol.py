@@ -322,7 +322,9 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
         log_lines.append(f"[{time.strftime('%Y-%m-%d %H:%M:%S')}] {text}")
         reporter.message(text)
 
+    t_teacher = time.perf_counter()
     datasets = resolve_teachers(run, message)  # before anything is written: a failing teacher leaves no run dir
+    teacher_seconds = time.perf_counter() - t_teacher
     if req.force and run.path.exists():
         runs.clear(run.path)
     method = build_method(run)
@@ -346,6 +348,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
         _evaluate_all(run, method, -1, results)
         results.timing.append({"phase": "eval", "after_task": "init", "seconds": time.perf_counter() - t0})
 
+    results.timing.append({"phase": "teacher", "after_task": "start", "seconds": teacher_seconds})  # load or make
     views = tuple(TaskView(t) for t in run.tasks)
     for i in range(start, len(run.tasks)):
         task = run.tasks[i]

@@ -191,3 +191,11 @@ def test_one_seed_shows_no_ci_and_boards_are_named_by_their_sequence(board: Path
     assert lb.leaderboard_name(["pendulum@0", "pendulum@1", "pendulum@2", "pendulum@3"]) == "pendulum.csv"
     assert lb.leaderboard_name(["peg", "door"]) == "peg-door.csv"  # no sequence of that name
     assert not [p.name for p in board.iterdir() if p.suffix == ".lock"]  # publishing left no lock file behind
+
+
+def test_a_row_splits_its_wall_time_into_teacher_learning_and_evaluation(finished_run):
+    row = lb.row_from_run(finished_run.path)
+    phases = json.loads((finished_run.path / "timing.json").read_text())["phases"]
+    assert {p["phase"] for p in phases} == {"teacher", "learn", "eval"}
+    assert row["teacher_time_s"] >= 0 and row["learn_time_s"] > 0 and row["eval_time_s"] > 0
+    assert row["wall_time_s"] == pytest.approx(row["learn_time_s"] + row["eval_time_s"], abs=2e-3)  # teacher data excluded
