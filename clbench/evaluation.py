@@ -48,6 +48,7 @@ def rollout(
     # a Method's act_at (the step index for policies that read the time); anything else with an
     # ``act(obs, task_id)``, as the fault tests' stand-ins, through that
     act_at = getattr(method, "act_at", None) or (lambda o, i, t: method.act(o, i))
+    check = not getattr(sim, "fails_non_finite_actions", False)  # the built-in batches do it themselves
     for t in range(task.horizon):
         action = np.asarray(act_at(pad_to(obs, state_dim), task_id, t), dtype=np.float64)
         if action.ndim != 2 or action.shape[0] != sim.n or action.shape[1] < task.action_dim:
@@ -55,7 +56,7 @@ def rollout(
                 f"{type(method).__name__}.act returned shape {action.shape}, expected ({sim.n}, >= {task.action_dim})"
             )
         action = action[:, : task.action_dim]
-        if not surely_finite(action):
+        if check and not surely_finite(action):
             bad = ~np.isfinite(action).all(axis=1)
             sim.mark_failure(np.flatnonzero(bad), "nan_action")
             action = np.where(bad[:, None], 0.0, action)

@@ -72,7 +72,12 @@ class Outcome:
 
 
 class BatchSim(Protocol):
-    """N conditions of one task stepped together, with faults detected per row."""
+    """N conditions of one task stepped together, with faults detected per row.
+
+    A batch whose ``step`` itself fails the rows of non-finite actions with ``nan_action`` (and
+    steps the rest) sets ``fails_non_finite_actions = True``; the evaluation then leaves that
+    check to it.
+    """
 
     n: int
 

@@ -154,6 +154,8 @@ class GymBatch:
     otherwise ``release(envs)`` gets them back once all rows are frozen, or on ``close``.
     """
 
+    fails_non_finite_actions = True  # BatchSim: ``step`` marks them, the evaluation need not
+
     def __init__(
         self,
         conditions: Sequence[Condition],

@@ -124,6 +124,8 @@ class MujocoBatch:
     was no faster than the loop backend, which is the default.
     """
 
+    fails_non_finite_actions = True  # BatchSim: ``step`` marks them, the evaluation need not
+
     def __init__(
         self, task: MujocoTask, conditions: list[Condition], backend: str = "loop", nthread: int = 0
     ) -> None:
@@ -361,7 +363,7 @@ class MujocoBatch:
         p = self._take(self._phys, rows)[:, 1:]
         step, half_dt = self.task.frame_skip * self._dt, 0.5 * self._dt
         if (_MAX(p, axis=None) < _STATE_LIMIT and _MIN(p, axis=None) > -_STATE_LIMIT
-                and abs(_MAX(advanced, axis=None) - step) < half_dt and abs(_MIN(advanced, axis=None) - step) < half_dt
+                and _MIN(advanced, axis=None) > step - half_dt  # time only moves on by dt or rewinds
                 and (reset_warned is None or not reset_warned.any())):
             return _ALL_OK
         finite = np.isfinite(p).all(axis=1)
