@@ -60,13 +60,14 @@ COLUMNS: dict[str, str] = {
     "plugins": "JSON object distribution -> version of the plugins that provided the method or a task ({} for none; n/a: a row older than schema 4)",
     "teachers": "JSON object task -> SHA-256 of the teacher dataset it learned from (n/a: a row older than schema 2)",
     "config_hash": "hash of the resolved configuration (seed excluded)",
+    "overrides": "JSON list of the run's --set values, how its configuration differs from the defaults (n/a: a row older than schema 4)",
     "run_id": "sequence/method/seed<k>-<config_hash>",
     "schema": "leaderboard schema version",
 }
 AGGREGATED = ("average_success", "forgetting", "bwt", "forward_transfer", "task_id_accuracy")
 # the schema version that added each column after version 1: older CSVs show it as n/a
 ADDED_IN: dict[str, int] = {"teachers": 2, "episodes": 3, "average_success_wilson_lo": 3, "average_success_wilson_hi": 3,
-                            "plugins": 4, "teacher_time_s": 4, "learn_time_s": 4, "eval_time_s": 4}
+                            "plugins": 4, "teacher_time_s": 4, "learn_time_s": 4, "eval_time_s": 4, "overrides": 4}
 NOT_AVAILABLE = "n/a"
 
 
@@ -100,6 +101,7 @@ def row_from_run(path: Path) -> dict[str, Any]:
     if missing:
         raise ClbenchError(f"{path / runs.METRICS} is damaged (no {', '.join(missing)}); rerun with --resume to rebuild it")
     v = _run_json(path, "versions.json", dict)
+    config = _run_json(path, runs.CONFIG, dict) if (path / runs.CONFIG).exists() else {}
     teachers = _run_json(path, runs.TEACHERS, dict) if (path / runs.TEACHERS).exists() else {}
     phase_seconds = {"teacher": 0.0, "learn": 0.0, "eval": 0.0}
     if (path / "timing.json").exists():
@@ -140,6 +142,7 @@ def row_from_run(path: Path) -> dict[str, Any]:
         "plugins": json.dumps(v["plugins"], sort_keys=True) if isinstance(v.get("plugins"), dict) else None,
         "teachers": json.dumps({t: r["sha256"] for t, r in teachers.items() if r}, sort_keys=True),
         "config_hash": m["config_hash"],
+        "overrides": json.dumps(list(config["overrides"])) if isinstance(config.get("overrides"), list) else None,
         "run_id": f"{runs.sequence_slug(tasks)}/{m['method']}/seed{m['seed']}-{m['config_hash']}",
         "schema": SCHEMA_VERSION,
     }
@@ -290,6 +293,10 @@ def aggregate(frame: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
     for group, rows in frame.groupby(keys, sort=True, dropna=False):
         rec: dict[str, Any] = dict(zip(keys, group))
         rec["seeds"] = int(len(rows))
+        rec["label"] = _label(frame, rows)
+        finals = [json.loads(f) for f in rows["final_success"]]
+        for task in finals[0] if finals else ():
+            rec[f"final:{task}"] = float(np.mean([f[task] for f in finals]))
         few = len(rows) < 2  # a CI across seeds needs two of them
         for col in AGGREGATED:
             values = pd.to_numeric(rows[col], errors="coerce").dropna().to_numpy(float)
@@ -311,6 +318,23 @@ def aggregate(frame: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
         rec.update(_pooled_wilson(rows))
         out.append(rec)
     return pd.DataFrame(out)
+
+
+def _label(frame: pd.DataFrame, rows: pd.DataFrame) -> str:
+    """The method's name, with how its configuration differs (its ``--set`` values) when the board
+    holds more than one configuration of it: ``smt_gps (ewc_weight=0, task.n_test=70)``."""
+    method = str(rows["method"].iloc[0])
+    same = frame[(frame["method"] == rows["method"].iloc[0]) & (frame["sequence"] == rows["sequence"].iloc[0])]
+    if same["config_hash"].nunique() < 2:
+        return method
+    shown = rows["overrides"].iloc[0] if "overrides" in rows else None
+    try:
+        values = [v for v in json.loads(shown) if not v.startswith("protocol.")] if isinstance(shown, str) else None
+    except ValueError:
+        values = None
+    if values is None:
+        return f"{method} (config {rows['config_hash'].iloc[0]})"
+    return f"{method} ({', '.join(values)})" if values else f"{method} (defaults)"
 
 
 def _pooled_wilson(rows: pd.DataFrame) -> dict[str, float]:
@@ -338,18 +362,21 @@ def _with_ci(value: float, lo: float, hi: float, seeds: int) -> str:
 def render_markdown(frame: pd.DataFrame) -> str:
     """A markdown table of ``aggregate`` output."""
     agg = aggregate(frame)
+    tasks = [c.split(":", 1)[1] for c in agg.columns if c.startswith("final:")]
     lines = [
-        "| sequence | method | setting | seeds | average success (90 % CI) | episodes (95 % Wilson) | IQM (90 % CI) | forgetting | BWT | FWT | task-ID acc. |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| sequence | method | setting | seeds | average success (90 % CI) | episodes (95 % Wilson) | IQM (90 % CI) | forgetting | BWT | FWT | task-ID acc. |"
+        + "".join(f" {t} |" for t in tasks),
+        "|---|---|---|---|---|---|---|---|---|---|---|" + "---|" * len(tasks),
     ]
     for _, r in agg.iterrows():
         tid = "" if pd.isna(r["task_id_accuracy"]) else f"{r['task_id_accuracy']:.3f}"
         wilson = "n/a" if pd.isna(r["wilson_lo"]) else f"{int(r['episodes'])} [{r['wilson_lo']:.3f}, {r['wilson_hi']:.3f}]"
         lines.append(
-            f"| {r['sequence']} | {r['method']} | {r['setting']}{' (task-aware)' if r['task_aware'] else ''} | {r['seeds']} "
+            f"| {r['sequence']} | {r['label']} | {r['setting']}{' (task-aware)' if r['task_aware'] else ''} | {r['seeds']} "
             f"| {_with_ci(r['average_success'], r['average_success_lo'], r['average_success_hi'], r['seeds'])} | {wilson} "
             f"| {_with_ci(r['iqm'], r['iqm_lo'], r['iqm_hi'], r['seeds'])} "
             f"| {_cell(r['forgetting'])} | {_cell(r['bwt'])} | {_cell(r['forward_transfer'])} | {tid} |"
+            + "".join(f" {_cell(r.get(f'final:{t}'))} |" for t in tasks)
         )
     return "\n".join(lines) + "\n"
 
@@ -368,7 +395,7 @@ def _bar_figure(agg: pd.DataFrame, title: str, path: Path) -> None:
 
     from clbench.figures import _save
 
-    labels = [f"{m}{' (UB)' if s == 'upper_bound' else ''}" for m, s in zip(agg["method"], agg["setting"])]
+    labels = [f"{m}{' (UB)' if s == 'upper_bound' else ''}" for m, s in zip(agg["label"], agg["setting"])]
     mean = agg["average_success"].to_numpy(float)
     err = np.vstack([mean - agg["average_success_lo"].to_numpy(float), agg["average_success_hi"].to_numpy(float) - mean])
     fig, ax = plt.subplots(figsize=(1.5 + 0.9 * len(labels), 3.2))

@@ -199,3 +199,26 @@ def test_a_row_splits_its_wall_time_into_teacher_learning_and_evaluation(finishe
     assert {p["phase"] for p in phases} == {"teacher", "learn", "eval"}
     assert row["teacher_time_s"] >= 0 and row["learn_time_s"] > 0 and row["eval_time_s"] > 0
     assert row["wall_time_s"] == pytest.approx(row["learn_time_s"] + row["eval_time_s"], abs=2e-3)  # teacher data excluded
+
+
+def test_configurations_of_one_method_are_labelled_by_their_settings_and_tasks_get_columns(recorded_run, tmp_path: Path):
+    board = tmp_path / "board.csv"
+    dirs = []
+    for k, (extra, config_hash) in enumerate([([], None), (["ewc_lambda=5"], "feedfacefe")]):
+        d = tmp_path / f"r{k}"
+        shutil.copytree(recorded_run.path, d, ignore=shutil.ignore_patterns("recording.rrd", "checkpoints"))
+        config = json.loads((d / "config.json").read_text())
+        config["overrides"] = [*config["overrides"], *extra]
+        (d / "config.json").write_text(json.dumps(config))
+        if config_hash:
+            m = json.loads((d / "metrics.json").read_text())
+            m["config_hash"] = config_hash
+            (d / "metrics.json").write_text(json.dumps(m))
+        dirs.append(d)
+    lb.publish(dirs, board)
+    frame = lb.read(board)
+    labels = sorted(lb.aggregate(frame)["label"])
+    assert len(labels) == 2 and labels[0] != labels[1] and any("ewc_lambda=5" in label for label in labels)
+    assert not any("protocol." in label for label in labels)  # how results are taken is not a variant
+    header = lb.render_markdown(frame).splitlines()[0]
+    assert all(f" {t} |" in header for t in SEQ.split(","))
