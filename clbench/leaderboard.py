@@ -295,8 +295,9 @@ def aggregate(frame: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
         rec["seeds"] = int(len(rows))
         rec["label"] = _label(frame, rows)
         finals = [json.loads(f) for f in rows["final_success"]]
-        for task in finals[0] if finals else ():
-            rec[f"final:{task}"] = float(np.mean([f[task] for f in finals]))
+        for task in str(rec["sequence"]).split(","):  # in learning order
+            if finals and task in finals[0]:
+                rec[f"final:{task}"] = float(np.mean([f[task] for f in finals]))
         few = len(rows) < 2  # a CI across seeds needs two of them
         for col in AGGREGATED:
             values = pd.to_numeric(rows[col], errors="coerce").dropna().to_numpy(float)
@@ -398,14 +399,14 @@ def _bar_figure(agg: pd.DataFrame, title: str, path: Path) -> None:
     labels = [f"{m}{' (UB)' if s == 'upper_bound' else ''}" for m, s in zip(agg["label"], agg["setting"])]
     mean = agg["average_success"].to_numpy(float)
     err = np.vstack([mean - agg["average_success_lo"].to_numpy(float), agg["average_success_hi"].to_numpy(float) - mean])
-    fig, ax = plt.subplots(figsize=(1.5 + 0.9 * len(labels), 3.2))
+    fig, ax = plt.subplots(figsize=(3.0 + 0.9 * len(labels), 3.4))
     ax.bar(range(len(labels)), mean, yerr=err, capsize=4, color="tab:blue")
     ax.scatter(range(len(labels)), agg["iqm"].to_numpy(float), color="black", marker="D", zorder=3, label="IQM")
     ax.set_xticks(range(len(labels)), labels, rotation=20, ha="right")
     ax.set_ylim(0, 1.05)
-    ax.set_ylabel("average success")
-    ax.set_title(title)
-    ax.legend(fontsize=7)
+    ax.set_ylabel("average success after the last task")
+    ax.set_title(f"{title}: mean, 90 % CI and IQM across seeds", fontsize=9)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=7, frameon=False)
     fig.tight_layout()
     _save(fig, path)
     plt.close(fig)

@@ -391,7 +391,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
     if req.record:
         from clbench.figures import write_figures
 
-        write_figures(run.path)
+        write_figures(run.path, run.tasks)
     message(f"finished: average success {result.metrics['average_success']:.3f}")
     _write_log(run, log_lines)
     return result

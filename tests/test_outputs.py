@@ -171,6 +171,7 @@ def test_html_page_loads_in_headless_chromium(board: Path, tmp_path: Path):
              f"--user-data-dir={tmp_path / 'profile'}"]
     dom = subprocess.run([browser, *flags, "--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120)
     assert "<table" in dom.stdout and "finetune" in dom.stdout
+    assert all(f"<th>{t}</th>" in dom.stdout for t in SEQ.split(","))  # the per-task columns
     shot = tmp_path / "shot.png"
     subprocess.run([browser, *flags, f"--screenshot={shot}", "--window-size=1000,900", page.as_uri()], capture_output=True, timeout=120)
     from PIL import Image
@@ -222,3 +223,33 @@ def test_configurations_of_one_method_are_labelled_by_their_settings_and_tasks_g
     assert not any("protocol." in label for label in labels)  # how results are taken is not a variant
     header = lb.render_markdown(frame).splitlines()[0]
     assert all(f" {t} |" in header for t in SEQ.split(","))
+
+
+def test_figures_name_their_axes_mark_the_training_conditions_and_are_not_blank(finished_run):
+    from PIL import Image
+
+    from clbench import figures
+    from clbench.registry import make_task
+
+    tasks = [make_task(t) for t in SEQ.split(",")]
+    grid = pd.read_csv(finished_run.path / "grids.csv", keep_default_na=False, na_values=[""])
+    fig = figures.grid_figure(grid, tasks[-1].name, tasks[0].name, tasks[0].condition_labels,
+                              [dict(c.params) for c in tasks[0].train_conditions()])
+    ax = fig.axes[0]
+    assert ax.get_xlabel() == "start angle (rad, 0 upright)" and ax.get_ylabel() == "start velocity (rad/s)"
+    assert tasks[0].name in ax.get_title() and "success" in ax.get_title()
+    marked = [c for c in ax.collections if c.get_label() == "training condition"]
+    assert len(marked) == 1 and len(marked[0].get_offsets()) == len(tasks[0].train_conditions())
+    legend = ax.get_legend()
+    assert legend is not None and legend.get_bbox_to_anchor().x0 >= ax.get_window_extent().x1 - 1  # beside the axes
+
+    matrix = pd.read_csv(finished_run.path / "matrix.csv")
+    names = list(matrix.columns[1:])
+    fig = figures.matrix_figure(matrix[names].to_numpy(float), names)
+    assert len(fig.axes[0].texts) == matrix[names].size and fig.axes[0].get_ylabel() == "after learning task i"
+
+    written = figures.write_figures(finished_run.path, tasks)
+    assert {p.name for p in written} >= {"matrix.png", "curves.png"}
+    for path in written:
+        img = np.asarray(Image.open(path).convert("L"), dtype=float)
+        assert img.shape[0] > 200 and img.shape[1] > 300 and img.std() > 10  # drawn, not blank

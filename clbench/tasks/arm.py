@@ -42,6 +42,7 @@ class ArmTask(MujocoTask):
     obs_sites: ClassVar[tuple[str, ...]]
     initial_qpos: ClassVar[np.ndarray]  # x0 = (initial_qpos, 0) at every condition
     frame_skip: ClassVar[int] = 5
+    condition_labels: ClassVar[dict[str, str]] = {"x": "arm base offset x (m)", "y": "arm base offset y (m)"}
 
     def __init__(self, name: str, config: TaskConfig | None = None) -> None:
         super().__init__(name, config)

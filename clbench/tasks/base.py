@@ -142,6 +142,8 @@ class Task(ABC):
     test_only: ClassVar[frozenset[str]] = frozenset({"test_conditions"})
     # Whether the batch exposes MuJoCo ``models`` and ``datas`` whose geom poses a recording logs
     geom_recording: ClassVar[bool] = False
+    # Axis label, with its unit, of each condition parameter (the figures' success grids)
+    condition_labels: ClassVar[dict[str, str]] = {}
 
     def __init__(self, name: str, config: TaskConfig | None = None) -> None:
         self.name = name

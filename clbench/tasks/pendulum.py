@@ -110,6 +110,7 @@ class PendulumTask(MujocoTask):
     Config: ClassVar[type[TaskConfig]] = PendulumConfig
     frame_skip: ClassVar[int] = 5
     HORIZON: ClassVar[int] = 100
+    condition_labels: ClassVar[dict[str, str]] = {"theta0": "start angle (rad, 0 upright)", "omega0": "start velocity (rad/s)"}
 
     def __init__(
         self, name: str, config: PendulumConfig | None = None, condition_index: int | None = None

@@ -55,6 +55,7 @@ class SeededVariationTask(Task):
     """Training, validation and test conditions from disjoint ranges of variation seeds."""
 
     provides: ClassVar[frozenset[str]] = frozenset({"env", "teacher_data"})  # a scripted teacher
+    condition_labels: ClassVar[dict[str, str]] = {"variation": "variation seed"}
     teacher_batch: ClassVar[int] = 40  # at most this many envs alive at once while making a dataset
     env_name: str
     # the noisy scripted expert's least acceptable mean success, per env (default for others):
