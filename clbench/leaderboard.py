@@ -400,8 +400,11 @@ def _bar_figure(agg: pd.DataFrame, title: str, path: Path) -> None:
     mean = agg["average_success"].to_numpy(float)
     err = np.vstack([mean - agg["average_success_lo"].to_numpy(float), agg["average_success_hi"].to_numpy(float) - mean])
     fig, ax = plt.subplots(figsize=(3.0 + 0.9 * len(labels), 3.4))
-    ax.bar(range(len(labels)), mean, yerr=err, capsize=4, color="tab:blue")
-    ax.scatter(range(len(labels)), agg["iqm"].to_numpy(float), color="black", marker="D", zorder=3, label="IQM")
+    ax.bar(range(len(labels)), mean, yerr=err, capsize=4, color="tab:blue", label="mean, 90 % CI")
+    iqm = agg["iqm"].to_numpy(float)
+    iqm_err = np.vstack([iqm - agg["iqm_lo"].to_numpy(float), agg["iqm_hi"].to_numpy(float) - iqm])
+    ax.errorbar(np.arange(len(labels)) + 0.2, iqm, yerr=iqm_err, fmt="D", color="black", capsize=3, zorder=3,
+                label="IQM, 90 % CI")
     ax.set_xticks(range(len(labels)), labels, rotation=20, ha="right")
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("average success after the last task")
