@@ -1,0 +1,97 @@
+"""The standard CL baselines' mechanisms, each tested where it would fail if it were missing."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from clbench import teachers
+from clbench.methods.base import SequenceSpec
+from clbench.methods.memory import AGEM, MemoryConfig
+from clbench.protocol import load_method, run
+from clbench.registry import make_task
+from clbench.seeding import run_streams
+from clbench.teachers import teacher_dataset
+
+from .conftest import SEQ
+
+TINY = ["epochs=3", "protocol.eval_limit=4"]
+
+
+def _after(name: str, tmp_path: Path, extra: list[str]):
+    res = run(name, SEQ, seed=0, out=tmp_path / name, overrides=TINY + extra)
+    return load_method(res.path, 0), load_method(res.path, 1)
+
+
+def _first_task_states() -> np.ndarray:
+    task = make_task(SEQ.split(",")[0])
+    return teacher_dataset(task, teachers.config_for(task)).pairs()[0]
+
+
+def _drift(after0, after1) -> float:
+    """How far learning the second task moved the outputs on the first task's teacher states."""
+    states = _first_task_states()
+    return float(np.abs(after1.act(states, 0) - after0.act(states, 0)).mean())
+
+
+def _weighted_move(omega: dict, before, after) -> float:
+    """sum_i Omega_i (theta_i - theta*_i)^2: the penalty's own measure of the move."""
+    b, a = dict(before.net.named_parameters()), dict(after.net.named_parameters())
+    with torch.no_grad():
+        return float(sum((omega[k] * (a[k] - b[k]) ** 2).sum() for k in omega))
+
+
+@pytest.mark.parametrize("name,key", [("l2", "l2_lambda"), ("si", "si_c"), ("mas", "mas_lambda")])
+def test_a_huge_weight_holds_the_weights_that_matter(name: str, key: str, tmp_path: Path):
+    free0, free1 = _after("finetune", tmp_path, [])
+    held0, held1 = _after(name, tmp_path, [f"{key}=1e6"])
+    omega = held0.omega
+    assert all(torch.equal(p, q) for p, q in zip(free0.net.parameters(), held0.net.parameters()))  # same start
+    assert _weighted_move(omega, held0, held1) < 1e-2 * _weighted_move(omega, free0, free1)
+    if name == "l2":  # L2 holds every weight, so the outputs too; SI and MAS leave the weights of zero
+        assert _drift(held0, held1) < 0.2 * _drift(free0, free1)  # importance free (measured: they still move them)
+    weak0, weak1 = _after(name, tmp_path / "weak", [f"{key}=0"])
+    assert _drift(weak0, weak1) == _drift(free0, free1)  # weight 0 is finetune
+
+
+@pytest.mark.parametrize("name,extra", [("er", ["memory_per_task=0"]), ("lwf", ["lwf_alpha=0"])])
+def test_without_memory_or_distillation_the_method_is_finetune_byte_for_byte(name: str, extra: list[str], tmp_path: Path):
+    ref = run("finetune", SEQ, seed=0, out=tmp_path / "ref", overrides=TINY)
+    other = run(name, SEQ, seed=0, out=tmp_path / name, overrides=TINY + extra)
+    for f in ("matrix.csv", "grids.csv"):
+        assert (ref.path / f).read_bytes() == (other.path / f).read_bytes()
+    replayed = run(name, SEQ, seed=0, out=tmp_path / "on", overrides=TINY)  # the default memory / weight changes learning
+    assert (ref.path / "grids.csv").read_bytes() != (replayed.path / "grids.csv").read_bytes()
+
+
+def test_agem_projection_never_raises_the_memory_loss_to_first_order():
+    spec = SequenceSpec(("a", "b"), 4, 2, (4, 4), (2, 2))
+    method = AGEM(MemoryConfig(hidden=(8,)), spec, run_streams(0))
+    gen = torch.Generator().manual_seed(0)
+    mx, my = torch.randn(30, 4, generator=gen), torch.randn(30, 2, generator=gen)
+    method.mem_x, method.mem_y, method.mem_mask = [mx], [my], [torch.ones(30, 2)]
+    method._join()
+    params = list(method.net.parameters())
+    conflicts = 0
+    for trial in range(20):
+        g = [torch.randn(p.shape, generator=gen) for p in params]
+        for p, gi in zip(params, g):
+            p.grad = gi.clone()
+        ctx = SimpleNamespace(torch_rng=torch.Generator().manual_seed(trial))
+        method.after_backward(ctx, torch.zeros(5, 4), torch.zeros(5, 2))
+        # the same memory minibatch, drawn again with the same seed
+        idx = torch.randint(30, (5,), generator=torch.Generator().manual_seed(trial))
+        loss = ((method.net(mx[idx]) - my[idx]) ** 2).sum() / (5 * 2)
+        g_ref = torch.autograd.grad(loss, params)
+        dot_before = sum((a * b).sum() for a, b in zip(g, g_ref))
+        dot_after = sum((p.grad * b).sum() for p, b in zip(params, g_ref))
+        assert dot_after >= -1e-5  # a step along -grad does not raise the memory loss
+        if dot_before >= 0:
+            assert all(torch.equal(p.grad, gi) for p, gi in zip(params, g))  # no conflict: untouched
+        else:
+            conflicts += 1
+    assert conflicts > 0  # the projection was exercised
