@@ -59,9 +59,11 @@ def run_all(out: Path, only: list[str]) -> None:
         print(f"{method:9s} {seq:9s} {time.perf_counter() - t0:7.1f} s", flush=True)
 
 
-def compare(before: Path, after: Path) -> int:
+def compare(before: Path, after: Path, only: list[str]) -> int:
     bad = 0
     for method, seq in RUNS:
+        if only and method not in only:
+            continue
         a, b = _run_dir(before, method, seq), _run_dir(after, method, seq)
         diffs = [name for name in BYTE_EQUAL if (a / name).read_bytes() != (b / name).read_bytes()]
         ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (a, b))
@@ -82,11 +84,12 @@ def main() -> None:
     p_cmp = sub.add_parser("compare")
     p_cmp.add_argument("before", type=Path)
     p_cmp.add_argument("after", type=Path)
+    p_cmp.add_argument("--only", default="", help="comma-separated methods (default: all)")
     args = parser.parse_args()
     if args.command == "run":
         run_all(args.out, [m for m in args.only.split(",") if m])
     else:
-        raise SystemExit(compare(args.before, args.after))
+        raise SystemExit(compare(args.before, args.after, [m for m in args.only.split(",") if m]))
 
 
 if __name__ == "__main__":
