@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -10,11 +11,13 @@ import pytest
 import torch
 
 from clbench import teachers
-from clbench.methods.base import SequenceSpec
+from clbench.methods.base import LearnContext, SequenceSpec
+from clbench.methods.finetune import Finetune
+from clbench.methods.learner import LearnerConfig
 from clbench.methods.memory import AGEM, MemoryConfig
 from clbench.protocol import load_method, run
 from clbench.registry import make_task
-from clbench.seeding import run_streams
+from clbench.seeding import run_streams, task_streams
 from clbench.teachers import teacher_dataset
 
 from .conftest import SEQ
@@ -95,3 +98,26 @@ def test_agem_projection_never_raises_the_memory_loss_to_first_order():
         else:
             conflicts += 1
     assert conflicts > 0  # the projection was exercised
+
+
+def test_multitask_after_the_last_task_is_one_joint_training_on_every_tasks_data(tmp_path: Path):
+    res = run("multitask", SEQ, seed=0, out=tmp_path, overrides=TINY)
+    joint = load_method(res.path, 1)
+    metrics = json.loads((res.path / "metrics.json").read_text())
+    assert metrics["upper_bound"] is True
+    # the same training, written out: finetune from the same initial weights, on both tasks' pairs as one task,
+    # with the last task's generator
+    names = SEQ.split(",")
+    pairs = [teacher_dataset(t, teachers.config_for(t)).pairs() for t in map(make_task, names)]
+    x = np.concatenate([p[0] for p in pairs]).astype(np.float64)
+    y = np.concatenate([p[1] for p in pairs]).astype(np.float64)
+    spec = joint.spec
+    config = LearnerConfig(epochs=3)  # TINY's method key
+    ref = Finetune(config, spec, run_streams(0))
+    ref.task_pairs = lambda ctx: (x, y, np.ones(spec.action_dim))
+    streams = task_streams(0, len(names) - 1)
+    ctx = LearnContext(task=None, task_index=1, config=config, rng=streams.numpy, torch_rng=streams.torch, spec=spec,
+                       teacher_data=lambda: None, log=lambda *a: None, progress=lambda *a: None)
+    ref.learn(ctx)
+    for (k, a), b in zip(joint.net.state_dict().items(), ref.net.state_dict().values()):
+        assert torch.equal(a, b), k

@@ -29,7 +29,7 @@ def _method_after(name: str, tmp_path: Path, extra: list[str] | None = None):
 
 BUDGETS = {
     "finetune": TINY, "ewc": TINY, "imm": TINY, "pgpl": TINY, "l2": TINY, "si": TINY, "mas": TINY, "lwf": TINY,
-    "er": TINY + ["memory_per_task=50"], "agem": TINY + ["memory_per_task=50"],
+    "er": TINY + ["memory_per_task=50"], "agem": TINY + ["memory_per_task=50"], "multitask": TINY,
     "ddpg": ["steps=150", "learning_starts=50", "batch_size=32", "net=32,32", "protocol.eval_limit=4"],
 }
 

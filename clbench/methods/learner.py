@@ -140,7 +140,8 @@ class TeacherLearner(Method):
 
     # -- the shared training loop -------------------------------------------------------------
     def task_pairs(self, ctx: LearnContext) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Padded (states, actions) and a per-pair mask of the task's real action dims."""
+        """Padded (states, actions) and the mask of the task's real action dims (action_dim,),
+        or one mask per pair (n, action_dim) when the pairs mix tasks."""
         dataset = ctx.teacher_data()
         states, actions = dataset.pairs()
         x = ctx.pad_states(states.astype(np.float64))
@@ -162,6 +163,7 @@ class TeacherLearner(Method):
         x, y, mask = self.task_pairs(ctx)
         xt, yt = self._normalized(ctx, x, y)
         mask_t = torch.as_tensor(mask, dtype=torch.float32)
+        per_pair = mask_t.ndim == 2  # pairs of several tasks (multitask), each with its own action dims
         n_actions = mask_t.sum()  # once, not per minibatch
         self.start_task(ctx, xt, yt)
         opt = FusedAdam(self.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -174,7 +176,11 @@ class TeacherLearner(Method):
                 idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
                 xb, yb = xt[idx], yt[idx]
                 pred = self.net(xb)
-                loss = (((pred - yb) ** 2) * mask_t).sum(1).mean() / n_actions
+                if per_pair:
+                    mb = mask_t[idx]
+                    loss = (((pred - yb) ** 2) * mb).sum() / mb.sum()
+                else:
+                    loss = (((pred - yb) ** 2) * mask_t).sum(1).mean() / n_actions
                 extra = self.penalty(ctx, xb, yb)
                 full = loss + extra if extra is not None else loss
                 opt.zero_grad()
