@@ -22,6 +22,7 @@ from typing import Any, ClassVar
 import torch
 from torch.func import functional_call, grad, vmap
 
+from clbench.fisher import Anchor, ewc_penalty
 from clbench.methods.base import LearnContext
 from clbench.methods.learner import LearnerConfig, TeacherLearner
 from clbench.registry import register_method
@@ -42,10 +43,8 @@ class _Anchored(TeacherLearner):
         strength = float(getattr(ctx.config, self.strength_key))
         if not self.anchor or strength == 0:
             return None
-        total = torch.zeros(())
-        for k, p in self.net.named_parameters():
-            total = total + (self.omega[k] * (p - self.anchor[k]) ** 2).sum()
-        return strength * total
+        # EWC's quadratic form with Omega for the Fisher; its 1/2 is taken back by doubling the strength
+        return ewc_penalty([Anchor(1.0, self.anchor, self.omega)], dict(self.net.named_parameters()), 2.0 * strength)
 
     def importance(self, ctx: LearnContext, x: torch.Tensor, y: torch.Tensor) -> dict[str, torch.Tensor]:
         """This task's Omega (added to the earlier tasks')."""

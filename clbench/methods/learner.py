@@ -107,6 +107,11 @@ class RunningMoments(nn.Module):
         return mean.float(), std.float()
 
 
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Squared error over each row's real action dims (``mask`` per row), averaged over them."""
+    return (((pred - target) ** 2) * mask).sum() / mask.sum()
+
+
 class TeacherLearner(Method):
     """Behaviour cloning of each task's teacher pairs into one shared network."""
 
@@ -177,8 +182,7 @@ class TeacherLearner(Method):
                 xb, yb = xt[idx], yt[idx]
                 pred = self.net(xb)
                 if per_pair:
-                    mb = mask_t[idx]
-                    loss = (((pred - yb) ** 2) * mb).sum() / mb.sum()
+                    loss = masked_mse(pred, yb, mask_t[idx])
                 else:
                     loss = (((pred - yb) ** 2) * mask_t).sum(1).mean() / n_actions
                 extra = self.penalty(ctx, xb, yb)

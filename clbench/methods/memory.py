@@ -24,14 +24,9 @@ from typing import Any
 import torch
 
 from clbench.methods.base import LearnContext
-from clbench.methods.learner import LearnerConfig, TeacherLearner
+from clbench.methods.learner import LearnerConfig, TeacherLearner, masked_mse
 from clbench.registry import register_method
 from clbench.seeding import Streams
-
-
-def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """The learner's loss: squared error over each row's real action dims, averaged."""
-    return (((pred - target) ** 2) * mask).sum() / mask.sum()
 
 
 @dataclass(frozen=True)
