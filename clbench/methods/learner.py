@@ -90,12 +90,14 @@ class RunningMoments(nn.Module):
         """(x - mean) / std in float32, as torch would compute it, but in numpy: acting does this
         once per control step, and each torch op on a small array costs ~15 us, numpy's ~2 us."""
         _, _, mean, std = self._cached()
-        return torch.from_numpy((np.asarray(x).astype(np.float32) - mean) / std)
+        z = np.subtract(x, mean, dtype=np.float32)  # x rounded to float32 first, as astype would
+        return torch.from_numpy(np.divide(z, std, out=z))
 
     def unstandardise(self, y: torch.Tensor) -> np.ndarray:
         """y * std + mean in float32 (numpy, as ``standardise``), returned as float64."""
         _, _, mean, std = self._cached()
-        return (y.numpy() * std + mean).astype(np.float64)
+        z = np.multiply(y.numpy(), std)
+        return np.add(z, mean, out=z).astype(np.float64)
 
     def _mean_std(self) -> tuple[torch.Tensor, torch.Tensor]:
         if float(self.count) == 0:

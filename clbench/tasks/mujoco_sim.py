@@ -386,12 +386,16 @@ class MujocoBatch:
         u = np.concatenate([a for _, a, _ in self._unpaid])
         with np.errstate(all="ignore"):  # the rows that do not pay may hold NaN actions
             costs = np.asarray(self.task.step_cost_batch(self.conditions * len(self._unpaid), obs, u), dtype=np.float64)
-        for k, (_, _, paying) in enumerate(self._unpaid):
-            step = costs[k * self.n : (k + 1) * self.n]
-            if paying is None:
-                self._returns -= step
-            else:
-                self._returns[paying] -= step[paying]
+        costs = costs.reshape(len(self._unpaid), self.n)
+        if any(paying is not None for _, _, paying in self._unpaid):
+            pays = np.ones(costs.shape, dtype=bool)
+            for k, (_, _, paying) in enumerate(self._unpaid):
+                if paying is not None:
+                    pays[k] = False
+                    pays[k, paying] = True
+            costs = np.where(pays, costs, 0.0)  # r - 0.0 is r, bit for bit
+        # r - c_1 - c_2 - ... in that order for every row at once (accumulate is sequential)
+        self._returns[:] = np.subtract.accumulate(np.vstack([self._returns[None], costs]), axis=0)[-1]
         self._unpaid = []
 
     def mark_failure(self, rows: np.ndarray, reason: str) -> None:
