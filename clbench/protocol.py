@@ -92,6 +92,8 @@ def _resolve_config(req: RunRequest) -> ResolvedRun:
         raise ClbenchError(f"seed must be a non-negative integer below 2**63, got {req.seed!r}")
     names = expand_sequence(req.seq)
     method_cls = METHODS.get(req.method)
+    if method_cls.needs_task_identity and not req.task_aware:
+        raise ClbenchError(f"method {req.method!r} needs the true task identity to act: run it with --task-aware")
     overrides = cfg.parse_overrides(req.overrides)
     cfg.check_scopes(overrides, names)
 

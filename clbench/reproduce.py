@@ -36,6 +36,7 @@ class RunGroup:
     sequence: str
     overrides: tuple[str, ...] = ()
     label: str = ""  # shown in reports (default: the method name)
+    task_aware: bool = False  # hand the method the true task id (PackNet cannot infer it)
 
     @property
     def name(self) -> str:
@@ -167,6 +168,92 @@ def _pgpl_sweep(target: Target, runs: dict[str, list[Path]], info: dict[str, Any
     return "\n".join(lines)
 
 
+# -- the standard CL baselines ---------------------------------------------------------------
+# Each baseline's main hyper-parameter and the values the selection target tries, on validation
+# conditions; EWC and IMM are selected on peg,door by pgpl-sweep and on the pendulum here.
+BASELINE_GRID: dict[str, tuple[str, tuple[float, ...]]] = {
+    "l2": ("l2_lambda", (0.1, 1.0, 10.0)),
+    "si": ("si_c", (0.01, 0.1, 1.0)),
+    "mas": ("mas_lambda", (0.1, 1.0, 10.0)),
+    "lwf": ("lwf_alpha", (0.25, 1.0, 4.0)),
+    "er": ("memory_per_task", (50, 200, 1000)),
+    "agem": ("memory_per_task", (50, 200, 1000)),
+    "packnet": ("prune", (0.25, 0.5, 0.75)),
+}
+BASELINE_SEQUENCES = ("peg,door", "pendulum")
+AWARE = frozenset({"packnet"})
+# The settings the baseline boards run, per (method, sequence): baselines-sweep's selections as
+# last measured (its report); rerun that target to check them.
+BASELINE_SETTINGS: dict[tuple[str, str], tuple[str, ...]] = {
+    ("ewc", "peg,door"): PGPL_BASELINES["ewc"], ("imm", "peg,door"): PGPL_BASELINES["imm"],
+    ("pgpl", "peg,door"): PGPL_FIG7,  # pgpl-table2's runs, shared
+}
+
+
+def _baseline_sweep_groups() -> tuple[RunGroup, ...]:
+    val = "protocol.eval_set=validation"
+    groups = []
+    for seq in BASELINE_SEQUENCES:
+        grid = dict(BASELINE_GRID)
+        if seq != "peg,door":  # peg,door's EWC and IMM come from pgpl-sweep
+            grid["ewc"] = ("ewc_lambda", EWC_LAMBDAS)
+        for method, (key, values) in grid.items():
+            groups += [RunGroup(method, seq, (val, f"{key}={v:g}"), f"{method} {key}={v:g} on {seq}", method in AWARE) for v in values]
+        if seq != "peg,door":
+            groups += [RunGroup("imm", seq, (val, f"merge={m}", f"alpha={a:g}"), f"imm merge={m} alpha={a:g} on {seq}")
+                       for m in ("mean", "mode") for a in IMM_ALPHAS]
+    return tuple(groups)
+
+
+def _selection(target: Target, runs: dict[str, list[Path]], info: dict[str, Any]) -> str:
+    """Per sequence, each setting's final success on the validation conditions averaged over the
+    tasks (the selection score), and the best setting of each method."""
+    lines = ["| sequence | setting | seeds | average final success (validation) | per task | forgetting |", "|---|---|---|---|---|---|"]
+    best: dict[tuple[str, str], tuple[float, str]] = {}
+    for group in target.groups:
+        ms = _metrics(runs[group.name])
+        avg = [float(np.mean(m["final_success_per_task"])) for m in ms]
+        per_task = " / ".join(f"{v:.2f}" for v in np.mean([m["final_success_per_task"] for m in ms], axis=0))
+        forget = [m["forgetting"] for m in ms if m["forgetting"] is not None]
+        setting = " ".join(o for o in group.overrides if not o.startswith("protocol."))
+        lines.append(f"| {group.sequence} | {group.method} `{setting}` | {len(ms)} | {_fmt(avg)} | {per_task} | {_fmt(forget)} |")
+        score, key = float(np.mean(avg)), (group.method, group.sequence)
+        if key not in best or score > best[key][0]:
+            best[key] = (score, setting)
+    lines.append("")
+    lines += [f"Selected for {m} on {seq}: `{setting}` (mean validation average {score:.3f})." for (m, seq), (score, setting) in best.items()]
+    lines.append("")
+    lines.append("The baseline boards run the settings in `BASELINE_SETTINGS` (clbench/reproduce.py), which are these selections as last measured.")
+    return "\n".join(lines)
+
+
+def _baselines_report(target: Target, runs: dict[str, list[Path]], info: dict[str, Any]) -> str:
+    """Every continual method on one sequence: final success per task, average, forgetting and
+    task-ID accuracy, mean and CI across seeds; the multitask upper bound labelled as such."""
+    first = _metrics(runs[target.groups[0].name])[0]
+    tasks = list(first["sequence"])
+    lines = ["| method | setting | average final success | " + " | ".join(tasks) + " | forgetting | max forgetting | task-ID accuracy |",
+             "|---|---|---|" + "---|" * len(tasks) + "---|---|---|"]
+    for group in target.groups:
+        ms = _metrics(runs[group.name])
+        label = f"{group.name} (upper bound)" if any(m.get("upper_bound") for m in ms) else group.name
+        setting = " ".join(o for o in group.overrides if not o.startswith("protocol.")) or "defaults"
+        setting += " (task-aware)" if group.task_aware else ""
+        cells = [_fmt([m["final_success_per_task"][j] for m in ms]) for j in range(len(tasks))]
+        tid = [m["task_id_accuracy"] for m in ms if m["task_id_accuracy"] is not None]
+        lines.append(f"| {label} | {setting} | {_fmt([m['average_success'] for m in ms])} | " + " | ".join(cells)
+                     + f" | {_fmt([m['forgetting'] for m in ms])} | {_fmt([m['max_forgetting'] for m in ms])} | {_fmt(tid)} |")
+    lines.append("")
+    lines.append("Settings: the validation selections of `baselines-sweep` (and `pgpl-sweep` for EWC and IMM on peg,door); "
+                 "`packnet` is handed the task identity, every other method infers it or needs none.")
+    return "\n".join(lines)
+
+
+def _baseline_groups(seq: str) -> tuple[RunGroup, ...]:
+    methods = ("finetune", "ewc", "imm", "pgpl", *BASELINE_GRID, "multitask")
+    return tuple(RunGroup(m, seq, BASELINE_SETTINGS.get((m, seq), ()), task_aware=m in AWARE) for m in methods)
+
+
 # -- SMT-GPS paper ----------------------------------------------------------------------------
 def _per_task_last_row(dirs: list[Path]) -> pd.DataFrame:
     frames = []
@@ -268,6 +355,18 @@ TARGETS: dict[str, Target] = {
                   "a global policy that reads t / T with declared input and torque scales); `policy1` is the "
                   "same with `ewc_weight=0`, no penalty."),
         ),
+        Target(
+            "baselines-sweep", "The baselines' main hyper-parameters on peg,door and the pendulum, selected on validation conditions",
+            _baseline_sweep_groups(), _selection, seeds=(0, 1), publish=False,
+        ),
+        Target(
+            "baselines-peg-door", "Every continual method on peg then door: the papers' methods and the standard baselines",
+            _baseline_groups("peg,door"), _baselines_report,
+        ),
+        Target(
+            "baselines-pendulum", "Every continual method on the 4 pendulum tasks: the papers' methods and the standard baselines",
+            _baseline_groups("pendulum"), _baselines_report,
+        ),
     )
 }
 
@@ -300,7 +399,8 @@ def reproduce(
     if not groups:
         raise ClbenchError(f"--methods leaves no runs of {name} (it has {', '.join(g.name for g in target.groups)})")
     out = Path(runs_root) / "reproduce"
-    specs = [SweepSpec(methods=(g.method,), sequences=(g.sequence,), seeds=seeds, out=out, overrides=(*g.overrides, *overrides)) for g in groups]
+    specs = [SweepSpec(methods=(g.method,), sequences=(g.sequence,), seeds=seeds, out=out, overrides=(*g.overrides, *overrides),
+                       task_aware=g.task_aware) for g in groups]
     all_jobs = [jobs(s) for s in specs]  # validates everything before any run starts
     t0 = time.perf_counter()
     results = sweep(specs[0], executor, workers, None, on_done, [req for js in all_jobs for req in js])  # one pool for all groups

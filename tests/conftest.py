@@ -12,6 +12,13 @@ SMALL = ["epochs=5", "protocol.eval_limit=8"]
 SEQ = "pendulum@0,pendulum@1"
 
 
+def aware(method: str) -> bool:
+    """Whether a method must be handed the task identity (``--task-aware``, PackNet)."""
+    from clbench.registry import METHODS
+
+    return bool(METHODS.get(method).needs_task_identity)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def isolated_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
     cache = Path(os.environ.get("CLBENCH_TEST_CACHE") or tmp_path_factory.mktemp("cache"))

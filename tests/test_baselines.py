@@ -121,3 +121,66 @@ def test_multitask_after_the_last_task_is_one_joint_training_on_every_tasks_data
     ref.learn(ctx)
     for (k, a), b in zip(joint.net.state_dict().items(), ref.net.state_dict().values()):
         assert torch.equal(a, b), k
+
+
+def test_packnet_keeps_the_first_tasks_weights_bit_identical_and_packs_the_second_into_the_rest(tmp_path: Path):
+    res = run("packnet", SEQ, seed=0, out=tmp_path, overrides=TINY + ["retrain_epochs=2"], task_aware=True)
+    first, second = load_method(res.path, 0), load_method(res.path, 1)
+    after0 = {k: v.detach() for k, v in first.net.named_parameters()}
+    after1 = {k: v.detach() for k, v in second.net.named_parameters()}
+    for name, w0 in after0.items():
+        w1 = after1[name]
+        if name not in first.owner:  # biases: trained with the first task, fixed after it
+            assert torch.equal(w0, w1), name
+            continue
+        own0, own1 = first.owner[name], second.owner[name]
+        kept = own0 == 1
+        # each layer keeps the largest half of what it trained (prune=0.5) and zeroes the rest
+        assert int(kept.sum()) == kept.numel() - kept.numel() // 2, name
+        assert float(w0[~kept].abs().max()) == 0.0  # released: zero until a later task trains them
+        assert torch.equal(w1[kept], w0[kept]) and torch.equal(own1[kept], own0[kept]), name  # bit-identical
+        second_kept = own1 == 2
+        assert int(second_kept.sum()) == int((~kept).sum()) - int((~kept).sum()) // 2 and not (second_kept & kept).any()
+        assert bool((w1[second_kept] != 0).all()), name  # the second task trained only the freed weights
+    states = _first_task_states()
+    np.testing.assert_array_equal(second.act(states, 0), first.act(states, 0))  # the first task acts as it did
+    assert not np.array_equal(second.act(states, 1), second.act(states, 0))
+    free0, free1 = _after("finetune", tmp_path / "ft", [])
+    assert _drift(free0, free1) > 0  # without the masks the second task does move the first task's outputs
+
+
+def test_packnet_refuses_the_task_agnostic_protocol_in_one_line(capsys):
+    from clbench.cli import main
+
+    assert main(["run", "--method", "packnet", "--seq", SEQ]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--task-aware" in err[0]
+
+
+def test_packnet_prunes_the_smallest_magnitudes_of_each_layer():
+    from clbench.methods.packnet import PackNet, PackNetConfig
+
+    spec = SequenceSpec(("a",), 4, 2, (4,), (2,))
+    method = PackNet(PackNetConfig(hidden=(8,)), spec, run_streams(0))
+    before = {k: v.detach().clone() for k, v in method.net.named_parameters()}
+    method._prune(1, 0.75)
+    for name, p in method.net.named_parameters():
+        if name not in method.owner:
+            continue
+        kept = method.owner[name] == 1
+        magnitudes = before[name].abs()
+        assert int(kept.sum()) == p.numel() - (3 * p.numel()) // 4
+        assert float(magnitudes[kept].min()) >= float(magnitudes[~kept].max())  # the largest quarter stays
+        assert torch.equal(p.detach()[kept], before[name][kept]) and float(p.detach()[~kept].abs().max()) == 0.0
+
+
+NEW_BASELINES = ("l2", "si", "mas", "lwf", "er", "agem", "multitask", "packnet")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", NEW_BASELINES)
+def test_each_baseline_runs_peg_then_door(name: str, tmp_path: Path):
+    res = run(name, "peg,door", seed=0, out=tmp_path, overrides=["epochs=1", "retrain_epochs=1", "protocol.eval_limit=2"]
+              if name == "packnet" else ["epochs=1", "protocol.eval_limit=2"], task_aware=name == "packnet")
+    matrix = np.loadtxt(res.path / "matrix.csv", delimiter=",", skiprows=1, usecols=(1, 2))
+    assert matrix.shape == (3, 2) and np.all((matrix >= 0) & (matrix <= 1))

@@ -21,7 +21,7 @@ from clbench.nets import mlp
 from clbench.protocol import run
 from clbench.registry import make_task
 
-from .conftest import SEQ
+from .conftest import SEQ, aware
 
 OUTPUTS = ("metrics.json", "grids.csv", "matrix.csv")
 # tiny budgets that still run every method's real code path
@@ -30,6 +30,7 @@ BUDGETS = {
     "ewc": ["epochs=2", "protocol.eval_limit=4"],
     "imm": ["epochs=2", "protocol.eval_limit=4", "drop_transfer=0.5"],
     "pgpl": ["epochs=2", "protocol.eval_limit=4"],
+    "packnet": ["epochs=2", "retrain_epochs=1", "protocol.eval_limit=4"],
     "smt_gps": ["max_iterations=2", "min_iterations=1", "samples=3", "sstep_iterations=60", "success_samples=3", "protocol.eval_limit=4"],
     "mdgps": ["iterations=2", "samples=3", "sstep_iterations=60", "success_samples=3", "protocol.eval_limit=4"],
     "ddpg": ["steps=150", "learning_starts=50", "batch_size=32", "net=32,32", "protocol.eval_limit=4"],
@@ -90,12 +91,12 @@ def test_no_method_reads_or_moves_global_random_state(name: str, tmp_path: Path)
         np.random.seed(11)
         try:
             before = _global_states()
-            a = run(name, SEQ, seed=0, out=tmp_path / "a", overrides=BUDGETS[name])
+            a = run(name, SEQ, seed=0, out=tmp_path / "a", overrides=BUDGETS[name], task_aware=aware(name))
             _assert_unchanged(before)
             torch.rand(5)  # move every global state
             np.random.random(5)
             random.random()
-            b = run(name, SEQ, seed=0, out=tmp_path / "b", overrides=BUDGETS[name])
+            b = run(name, SEQ, seed=0, out=tmp_path / "b", overrides=BUDGETS[name], task_aware=aware(name))
         finally:
             np.random.set_state(np_state)
     _same_outputs(a.path, b.path)

@@ -16,7 +16,7 @@ from clbench.nets import mlp
 from clbench.protocol import RunRequest, execute, load_method, resolve, run
 from clbench.seeding import run_streams
 
-from .conftest import SEQ
+from .conftest import SEQ, aware
 
 TINY = ["epochs=3", "protocol.eval_limit=4"]
 
@@ -30,6 +30,7 @@ def _method_after(name: str, tmp_path: Path, extra: list[str] | None = None):
 BUDGETS = {
     "finetune": TINY, "ewc": TINY, "imm": TINY, "pgpl": TINY, "l2": TINY, "si": TINY, "mas": TINY, "lwf": TINY,
     "er": TINY + ["memory_per_task=50"], "agem": TINY + ["memory_per_task=50"], "multitask": TINY,
+    "packnet": TINY + ["retrain_epochs=2"],
     "ddpg": ["steps=150", "learning_starts=50", "batch_size=32", "net=32,32", "protocol.eval_limit=4"],
 }
 
@@ -37,9 +38,9 @@ BUDGETS = {
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(BUDGETS))
 def test_every_method_is_deterministic_and_seed_sensitive(name: str, tmp_path: Path):
-    a = run(name, SEQ, seed=0, out=tmp_path / "a", overrides=BUDGETS[name])
-    b = run(name, SEQ, seed=0, out=tmp_path / "b", overrides=BUDGETS[name])
-    c = run(name, SEQ, seed=1, out=tmp_path / "c", overrides=BUDGETS[name])
+    a = run(name, SEQ, seed=0, out=tmp_path / "a", overrides=BUDGETS[name], task_aware=aware(name))
+    b = run(name, SEQ, seed=0, out=tmp_path / "b", overrides=BUDGETS[name], task_aware=aware(name))
+    c = run(name, SEQ, seed=1, out=tmp_path / "c", overrides=BUDGETS[name], task_aware=aware(name))
     for f in ("metrics.json", "grids.csv"):
         assert (a.path / f).read_bytes() == (b.path / f).read_bytes(), f
     differs = [(a.path / f).read_bytes() != (c.path / f).read_bytes() for f in ("curves.csv", "grids.csv")]
@@ -51,11 +52,11 @@ def test_every_method_is_deterministic_and_seed_sensitive(name: str, tmp_path: P
 @pytest.mark.parametrize("name", sorted(BUDGETS))
 def test_resume_after_task_0_equals_an_unbroken_run(name: str, tmp_path: Path):
     """Every method's state_dict carries all it needs: resuming from a checkpoint changes nothing."""
-    whole = run(name, SEQ, seed=2, out=tmp_path / "whole", overrides=BUDGETS[name])
-    broken = run(name, SEQ, seed=2, out=tmp_path / "broken", overrides=BUDGETS[name])
+    whole = run(name, SEQ, seed=2, out=tmp_path / "whole", overrides=BUDGETS[name], task_aware=aware(name))
+    broken = run(name, SEQ, seed=2, out=tmp_path / "broken", overrides=BUDGETS[name], task_aware=aware(name))
     (broken.path / "metrics.json").unlink()
     (broken.path / "checkpoints" / "after-task-1.pt").unlink()
-    resumed = execute(resolve(RunRequest(method=name, seq=SEQ, seed=2, out=tmp_path / "broken", overrides=BUDGETS[name], resume=True)))
+    resumed = execute(resolve(RunRequest(method=name, seq=SEQ, seed=2, out=tmp_path / "broken", overrides=BUDGETS[name], resume=True, task_aware=aware(name))))
     assert resumed.resumed_from == 0
     for f in ("metrics.json", "grids.csv", "curves.csv"):
         assert (resumed.path / f).read_bytes() == (whole.path / f).read_bytes(), f

@@ -60,3 +60,35 @@ def test_selection_sweep_runs_on_validation_and_publishes_nothing(tmp_path: Path
     assert not list(boards.glob("*.csv"))  # validation runs are no leaderboard rows
     config = (next((tmp_path / "runs").rglob("config.json"))).read_text()
     assert '"eval_set": "validation"' in config
+
+
+@pytest.mark.slow
+def test_the_baseline_targets_select_on_validation_and_run_every_continual_method(tmp_path: Path, monkeypatch):
+    from clbench.reproduce import BASELINE_GRID, BASELINE_SETTINGS
+
+    sweep_target = TARGETS["baselines-sweep"]
+    assert not sweep_target.publish
+    assert all("protocol.eval_set=validation" in g.overrides for g in sweep_target.groups)
+    assert {g.method for g in sweep_target.groups} == set(BASELINE_GRID) | {"ewc", "imm"}
+    for name in ("baselines-peg-door", "baselines-pendulum"):
+        target = TARGETS[name]
+        assert target.publish and target.seeds == (0, 1, 2, 3, 4)
+        assert {g.method for g in target.groups} == {"finetune", "ewc", "imm", "pgpl", "multitask", *BASELINE_GRID}
+        assert all(g.task_aware == (g.method == "packnet") for g in target.groups)
+        assert not any("protocol.eval_set=validation" in g.overrides for g in target.groups)  # boards report test sets
+        for g in target.groups:
+            assert g.overrides == BASELINE_SETTINGS.get((g.method, g.sequence), ())
+    # the plumbing, at a tiny budget (the pendulum's packnet groups): packnet handed the task id, its selection
+    # report, a board row that says so
+    pendulum_only = tuple(g for g in sweep_target.groups if g.sequence == "pendulum")
+    monkeypatch.setitem(TARGETS, "baselines-sweep", dataclasses.replace(sweep_target, groups=pendulum_only))
+    boards = tmp_path / "boards"
+    common = ["--runs", str(tmp_path / "runs"), "--leaderboards", str(boards), "--workers", "1", "--set", "epochs=1",
+              "--set", "protocol.eval_limit=2"]
+    assert main(["reproduce", "baselines-sweep", "--methods", "packnet", "--seeds", "0:1", *common]) == 0
+    report = (boards / "baselines-sweep.md").read_text()
+    assert report.count("| pendulum | packnet `prune=") == 3 and "Selected for packnet on pendulum:" in report
+    assert main(["reproduce", "baselines-pendulum", "--methods", "packnet", "--seeds", "0:1", *common]) == 0
+    board = lb.read(boards / "pendulum.csv")
+    assert list(board["method"]) == ["packnet"] and bool(board["task_aware"].iloc[0])
+    assert "(task-aware)" in (boards / "baselines-pendulum.md").read_text()

@@ -98,6 +98,9 @@ class Method(ABC):
     Config: ClassVar[type] = MethodConfig
     needs: ClassVar[frozenset[str]] = frozenset({"teacher_data"})
     upper_bound: ClassVar[bool] = False  # True for batch (non-continual) reference methods
+    # True for a method that cannot infer the task and must be handed it (PackNet's masks): the
+    # task-agnostic protocol refuses it, naming --task-aware
+    needs_task_identity: ClassVar[bool] = False
     # Config values that differ per task family or task name by default (the paper's values),
     # e.g. {"door": {"epochs": 150}}; a user's --set still wins.
     task_defaults: ClassVar[dict[str, dict[str, Any]]] = {}

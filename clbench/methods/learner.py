@@ -165,18 +165,30 @@ class TeacherLearner(Method):
             self.y_stats.update(y)
         return self.x_stats.standardise(x), self.y_stats.standardise(y)
 
-    def learn(self, ctx: LearnContext) -> None:
-        cfg: LearnerConfig = ctx.config
+    def prepared_pairs(self, ctx: LearnContext) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The task's standardised (inputs, targets) and its action mask as tensors."""
         x, y, mask = self.task_pairs(ctx)
         xt, yt = self._normalized(ctx, x, y)
-        mask_t = torch.as_tensor(mask, dtype=torch.float32)
+        return xt, yt, torch.as_tensor(mask, dtype=torch.float32)
+
+    def learn(self, ctx: LearnContext) -> None:
+        xt, yt, mask_t = self.prepared_pairs(ctx)
+        self.start_task(ctx, xt, yt)
+        self.train_epochs(ctx, xt, yt, mask_t, ctx.config.epochs)
+        self.end_task(ctx, xt, yt)
+        self.tasks_learned += 1
+
+    def train_epochs(self, ctx: LearnContext, xt: torch.Tensor, yt: torch.Tensor, mask_t: torch.Tensor,
+                     epochs: int, first_epoch: int = 0) -> None:
+        """``epochs`` passes of minibatch Adam (a fresh optimiser) with the hooks; epochs are
+        logged from ``first_epoch`` on (PackNet's retraining continues the count)."""
+        cfg: LearnerConfig = ctx.config
         per_pair = mask_t.ndim == 2  # pairs of several tasks (multitask), each with its own action dims
         n_actions = mask_t.sum()  # once, not per minibatch
-        self.start_task(ctx, xt, yt)
         opt = FusedAdam(self.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         n = xt.shape[0]
         steps_per_epoch = (n + cfg.batch_size - 1) // cfg.batch_size
-        for epoch in range(cfg.epochs):
+        for epoch in range(epochs):
             order = torch.randperm(n, generator=ctx.torch_rng)
             total = torch.zeros(())
             for b in range(steps_per_epoch):
@@ -195,10 +207,8 @@ class TeacherLearner(Method):
                 opt.step()
                 self.after_step(ctx)
                 total += loss.detach()
-            ctx.log("train/policy_loss", float(total) / steps_per_epoch, epoch)
-            ctx.progress(epoch + 1, cfg.epochs)
-        self.end_task(ctx, xt, yt)
-        self.tasks_learned += 1
+            ctx.log("train/policy_loss", float(total) / steps_per_epoch, first_epoch + epoch)
+            ctx.progress(epoch + 1, epochs)
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, task_id: int) -> np.ndarray:
