@@ -32,6 +32,10 @@ BUDGETS = {
     "er": TINY + ["memory_per_task=50"], "agem": TINY + ["memory_per_task=50"], "multitask": TINY,
     "packnet": TINY + ["retrain_epochs=2"],
     "ddpg": ["steps=150", "learning_starts=50", "batch_size=32", "net=32,32", "protocol.eval_limit=4"],
+    # a kept replay buffer (checkpointed) and one actor head per task
+    "sb3:SAC": ["steps=150", "learning_starts=50", "batch_size=32", "net=32,32", "buffer_size=1000", "reset_buffer=false",
+                "heads=per_task", "protocol.eval_limit=4"],
+    "sb3:PPO": ["steps=128", "n_steps=64", "batch_size=32", "net=32,32", "reset_optimizer=true", "protocol.eval_limit=4"],
 }
 
 
@@ -235,3 +239,26 @@ def test_pgpl_per_task_input_statistics_and_raw_units(tmp_path: Path):
 
     # raw units weight each torque dim's error by its variance: the pendulum's torques have std > 1
     assert first_loss("raw") > first_loss("first")
+
+
+def test_ddpg_is_sb3_ddpg_under_its_old_name(tmp_path: Path):
+    old = run("ddpg", SEQ, seed=0, out=tmp_path, overrides=BUDGETS["ddpg"])
+    new = run("sb3:DDPG", SEQ, seed=0, out=tmp_path, overrides=BUDGETS["ddpg"])
+    for f in ("matrix.csv", "grids.csv"):
+        assert (old.path / f).read_bytes() == (new.path / f).read_bytes(), f
+    assert json.loads((old.path / "metrics.json").read_text())["method"] == "ddpg"
+    assert old.path.parent.name == "ddpg"
+
+
+def test_sb3_keys_follow_the_algorithms_signature(capsys):
+    from clbench.cli import main
+    from clbench.registry import METHODS
+
+    sac, ppo = METHODS.get("sb3:SAC").Config(), METHODS.get("sb3:PPO").Config()
+    assert sac.ent_coef == "auto" and sac.buffer_size == 1_000_000 and not hasattr(sac, "n_epochs")  # SB3's defaults
+    assert ppo.n_epochs == 10 and ppo.clip_range == 0.2 and not hasattr(ppo, "tau")
+    assert METHODS.get("sb3:DDPG").Config().learning_starts == 10000  # the old ddpg's
+    for bad in (["--set", "n_epochs=3"], ["--set", "ent_coef=lots"], ["--set", "heads=two"]):
+        assert main(["run", "--method", "sb3:SAC", "--seq", "pendulum", *bad]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("clbench: error:"), err
