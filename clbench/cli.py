@@ -73,6 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     show = bsub.add_parser("show", help="mean and CIs across seeds")
     show.add_argument("--seq", default=None, help="only this sequence (comma list or file stem)")
     show.add_argument("--dir", type=Path, default=Path("leaderboards"))
+    show.add_argument("--robustness", action="store_true", help="add each perturbation's control -> perturbed success (clbench evaluate)")
     summ = bsub.add_parser("summary", help="rewrite the results table of a markdown file (the README) from the reports")
     summ.add_argument("--dir", type=Path, default=Path("leaderboards"), help="folder of the reproduction reports (default leaderboards)")
     summ.add_argument("--readme", type=Path, default=Path("README.md"), help="the file whose results block is rewritten")
@@ -104,6 +105,12 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                      help="parallel runs (default: one per core; runs pin torch to 1 thread, so numbers do not depend on it)")
 
+    ev = sub.add_parser("evaluate", help="re-evaluate a finished run under perturbed dynamics or sensing, beside a control arm")
+    ev.add_argument("run", type=Path, help="a finished run dir")
+    ev.add_argument("--perturb", action="append", default=[], metavar="KEY=VALUE",
+                    help="mass, damping, friction, gain (scales; 1 = none), obs_noise (std), action_delay (steps); repeatable, applied together")
+    ev.add_argument("--after-task", type=int, default=None, help="only the row after this task (0-based; default every row)")
+
     view = sub.add_parser("view", help="open a run's recording in the rerun viewer")
     view.add_argument("run", type=Path)
     return parser
@@ -127,6 +134,8 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_reproduce(args)
         if args.command == "view":
             return _cmd_view(args)
+        if args.command == "evaluate":
+            return _cmd_evaluate(args)
     except ClbenchError as exc:
         sys.stderr.write(f"clbench: error: {exc}\n")
         return EXIT_USER_ERROR
@@ -282,7 +291,7 @@ def _cmd_leaderboard(args: argparse.Namespace) -> int:
             raise ClbenchError(f"no leaderboard CSVs in {args.dir}")
         for stem, frame in found.items():
             print(f"## {stem}\n")
-            print(lb.render_markdown(frame) if len(frame) else "(empty)\n")
+            print(lb.render_markdown(frame, robustness=args.robustness) if len(frame) else "(empty)\n")
         return 0
     md, page = lb.render(args.dir)
     print(f"wrote {md} and {page}")
@@ -332,6 +341,15 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
                        args.executor, args.workers, done, replace=args.replace)
     print(report.read_text())
     print(f"wrote {report}")
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from clbench.robustness import evaluate, parse_perturbations
+
+    perturb = parse_perturbations(args.perturb)
+    out = evaluate(args.run, perturb, args.after_task, message=print)
+    print(f"wrote {out}")
     return 0
 
 

@@ -28,7 +28,7 @@ from clbench import metrics, runs
 from clbench.atomic import write_csv
 from clbench.errors import ClbenchError
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 # column -> meaning (the README's schema table is generated from this)
 COLUMNS: dict[str, str] = {
     "sequence": "task names joined by commas, in learning order",
@@ -62,12 +62,15 @@ COLUMNS: dict[str, str] = {
     "config_hash": "hash of the resolved configuration (seed excluded)",
     "overrides": "JSON list of the run's --set values, how its configuration differs from the defaults (n/a: a row older than schema 4)",
     "run_id": "sequence/method/seed<k>-<config_hash>",
+    "robustness": "JSON object perturbation -> {control, perturbed}: average success after the last task from the run's "
+                  "`clbench evaluate --perturb` results ({} for none; n/a: a row older than schema 5)",
     "schema": "leaderboard schema version",
 }
 AGGREGATED = ("average_success", "forgetting", "bwt", "forward_transfer", "task_id_accuracy")
 # the schema version that added each column after version 1: older CSVs show it as n/a
 ADDED_IN: dict[str, int] = {"teachers": 2, "episodes": 3, "average_success_wilson_lo": 3, "average_success_wilson_hi": 3,
-                            "plugins": 4, "teacher_time_s": 4, "learn_time_s": 4, "eval_time_s": 4, "overrides": 4}
+                            "plugins": 4, "teacher_time_s": 4, "learn_time_s": 4, "eval_time_s": 4, "overrides": 4,
+                            "robustness": 5}
 NOT_AVAILABLE = "n/a"
 
 
@@ -144,9 +147,20 @@ def row_from_run(path: Path) -> dict[str, Any]:
         "config_hash": m["config_hash"],
         "overrides": json.dumps(list(config["overrides"])) if isinstance(config.get("overrides"), list) else None,
         "run_id": f"{runs.sequence_slug(tasks)}/{m['method']}/seed{m['seed']}-{m['config_hash']}",
+        "robustness": json.dumps(_robustness(path, tasks[-1]), sort_keys=True),
         "schema": SCHEMA_VERSION,
     }
     return row
+
+
+def _robustness(path: Path, last_task: str) -> dict[str, dict[str, float]]:
+    """Each finished perturbed evaluation of the run that covers its last row."""
+    out = {}
+    for f in sorted((path / "robustness").glob("*/robustness.json")):
+        r = _run_json(f.parent, f.name, dict)
+        if r.get("rows") and r["rows"][-1] == last_task:
+            out[f.parent.name] = {"control": float(r["control_average"]), "perturbed": float(r["perturbed_average"])}
+    return out
 
 
 # what a row needs of metrics.json
@@ -267,6 +281,11 @@ def publish(run_dirs: Iterable[Path], path: Path, replace: bool = False) -> int:
                     continue  # the same run twice in one call
                 diff = _result_differences(frame.iloc[index[key]], row)
                 if not diff:
+                    if row["robustness"] in ("{}", str(frame.iloc[index[key]]["robustness"])):
+                        continue  # nothing new
+                    dropped.append(index[key])  # the same results, perturbed evaluations added since
+                    index[key] = None
+                    added.append(row)
                     continue
                 if not replace:
                     raise ClbenchError(f"{path}: run {row['run_id']} is present with other results ({'; '.join(diff)}); "
@@ -360,16 +379,38 @@ def _with_ci(value: float, lo: float, hi: float, seeds: int) -> str:
     return f"{value:.3f} [{lo:.3f}, {hi:.3f}]"
 
 
-def render_markdown(frame: pd.DataFrame) -> str:
-    """A markdown table of ``aggregate`` output."""
+def robustness_cells(frame: pd.DataFrame, agg: pd.DataFrame) -> list[str]:
+    """Per aggregated group: each perturbation's mean control -> perturbed average success over
+    the seeds evaluated with it (``leaderboard show --robustness``)."""
+    keys = ["sequence", "method", "setting", "task_aware", "config_hash"]
+    cells = []
+    for _, r in agg.iterrows():
+        rows = frame[np.logical_and.reduce([frame[k].astype(str) == str(r[k]) for k in keys])]
+        found: dict[str, list[tuple[float, float]]] = {}
+        for cell in rows["robustness"]:
+            try:
+                for name, v in json.loads(str(cell)).items():
+                    found.setdefault(name, []).append((v["control"], v["perturbed"]))
+            except (ValueError, TypeError, KeyError, AttributeError):
+                continue  # n/a: a row older than schema 5
+        cells.append("; ".join(f"{name}: {np.mean([c for c, _ in v]):.3f} -> {np.mean([p for _, p in v]):.3f} ({len(v)} seeds)"
+                               for name, v in sorted(found.items())) or "none")
+    return cells
+
+
+def render_markdown(frame: pd.DataFrame, robustness: bool = False) -> str:
+    """A markdown table of ``aggregate`` output (with a robustness column if asked)."""
     agg = aggregate(frame)
+    extra = robustness_cells(frame, agg) if robustness else None
     tasks = [c.split(":", 1)[1] for c in agg.columns if c.startswith("final:")]
     lines = [
         "| sequence | method | setting | seeds | average success (90 % CI) | episodes (95 % Wilson) | IQM (90 % CI) | forgetting | BWT | FWT | task-ID acc. |"
         + "".join(f" {t} |" for t in tasks),
         "|---|---|---|---|---|---|---|---|---|---|---|" + "---|" * len(tasks),
     ]
-    for _, r in agg.iterrows():
+    if extra is not None:
+        lines = [lines[0] + " robustness: control -> perturbed |", lines[1] + "---|"]
+    for k, (_, r) in enumerate(agg.iterrows()):
         tid = "" if pd.isna(r["task_id_accuracy"]) else f"{r['task_id_accuracy']:.3f}"
         wilson = "n/a" if pd.isna(r["wilson_lo"]) else f"{int(r['episodes'])} [{r['wilson_lo']:.3f}, {r['wilson_hi']:.3f}]"
         lines.append(
@@ -378,6 +419,7 @@ def render_markdown(frame: pd.DataFrame) -> str:
             f"| {_with_ci(r['iqm'], r['iqm_lo'], r['iqm_hi'], r['seeds'])} "
             f"| {_cell(r['forgetting'])} | {_cell(r['bwt'])} | {_cell(r['forward_transfer'])} | {tid} |"
             + "".join(f" {_cell(r.get(f'final:{t}'))} |" for t in tasks)
+            + ("" if extra is None else f" {extra[k]} |")
         )
     return "\n".join(lines) + "\n"
 

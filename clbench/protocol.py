@@ -189,7 +189,7 @@ def resolve_teachers(run: ResolvedRun, message: Callable[[str], None]) -> list[t
 
 
 @dataclass
-class _Results:
+class EvaluationRecords:
     rows: list[list[float]] = field(default_factory=list)  # R, init row first
     grid: list[dict[str, Any]] = field(default_factory=list)
     taskid: list[dict[str, Any]] = field(default_factory=list)
@@ -197,11 +197,15 @@ class _Results:
     timing: list[dict[str, Any]] = field(default_factory=list)
 
 
-def _evaluate_all(run: ResolvedRun, method: Method, after: int, results: _Results) -> list[float]:
-    """Row ``after`` (-1 = init) of R, with grid and task-id records."""
+def evaluate_row(run: ResolvedRun, method: Method, after: int, results: EvaluationRecords,
+                 on_task: Callable[[int], None] | None = None) -> list[float]:
+    """Row ``after`` (-1 = init) of R, with grid and task-id records (``on_task(j)`` before task
+    j is evaluated: the robustness evaluation's sensing wrapper follows the evaluated task)."""
     row = []
     after_name = "init" if after < 0 else run.task_names[after]
     for j, task in enumerate(run.tasks):
+        if on_task is not None:
+            on_task(j)
         inferred = -1
         if run.request.task_aware or after < 0:
             task_id = j if run.request.task_aware else 0
@@ -256,7 +260,7 @@ def _checkpoint_path(run_dir: Path, index: int) -> Path:
     return run_dir / runs.CHECKPOINTS / f"after-task-{index}.pt"
 
 
-def save_checkpoint(run: ResolvedRun, index: int, method: Method, results: _Results) -> None:
+def save_checkpoint(run: ResolvedRun, index: int, method: Method, results: EvaluationRecords) -> None:
     payload = {
         "format": CHECKPOINT_FORMAT,
         "config_hash": run.config_hash,
@@ -330,7 +334,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
     if req.force and run.path.exists():
         runs.clear(run.path)
     method = build_method(run)
-    results = _Results()
+    results = EvaluationRecords()
     start = 0
     resumed_from = None
     latest = _latest_checkpoint(run) if req.resume and run.path.exists() else None
@@ -347,7 +351,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
         write_json(run.path / runs.TEACHERS, {t.name: (d.record() if d is not None else None) for t, d in zip(run.tasks, datasets)})
         message(f"run {req.method} on {','.join(run.task_names)} seed {req.seed} -> {run.path}")
         t0 = time.perf_counter()
-        _evaluate_all(run, method, -1, results)
+        evaluate_row(run, method, -1, results)
         results.timing.append({"phase": "eval", "after_task": "init", "seconds": time.perf_counter() - t0})
 
     results.timing.append({"phase": "teacher", "after_task": "start", "seconds": teacher_seconds})  # load or make
@@ -376,7 +380,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
         t0 = time.perf_counter()
         method.learn(ctx)
         t1 = time.perf_counter()
-        row = _evaluate_all(run, method, i, results)
+        row = evaluate_row(run, method, i, results)
         t2 = time.perf_counter()
         results.timing.append({"phase": "learn", "after_task": task.name, "seconds": t1 - t0})
         results.timing.append({"phase": "eval", "after_task": task.name, "seconds": t2 - t1})
@@ -449,7 +453,11 @@ def resolve_run_dir(run_dir: str | Path) -> ResolvedRun:
 def load_method(run_dir: str | Path, after_task: int | None = None) -> Method:
     """The method of a run as it was after task ``after_task`` (default: the last checkpoint),
     rebuilt from the run's ``config.json`` and loaded from its checkpoint."""
-    run = resolve_run_dir(run_dir)
+    return load_method_of(resolve_run_dir(run_dir), after_task)
+
+
+def load_method_of(run: ResolvedRun, after_task: int | None = None) -> Method:
+    """``load_method`` for a run already resolved."""
     if after_task is None:
         latest = _latest_checkpoint(run)
         if latest is None:
@@ -474,9 +482,9 @@ def _load_state(method: Method, payload: dict[str, Any], path: Path) -> None:
                            "delete it or rerun with --force") from None
 
 
-def _results_from(payload: dict[str, Any], path: Path) -> _Results:
+def _results_from(payload: dict[str, Any], path: Path) -> EvaluationRecords:
     try:
-        return _Results(**payload["results"])
+        return EvaluationRecords(**payload["results"])
     except (KeyError, TypeError) as exc:
         raise ClbenchError(f"checkpoint {path} holds no valid results ({type(exc).__name__}: {exc}); "
                            "delete it or rerun with --force") from None
@@ -500,7 +508,7 @@ def _matrix_frame(R: np.ndarray, names: list[str]) -> pd.DataFrame:
     return frame
 
 
-def _write_outputs(run: ResolvedRun, results: _Results, resumed_from: int | None) -> RunResult:
+def _write_outputs(run: ResolvedRun, results: EvaluationRecords, resumed_from: int | None) -> RunResult:
     R = np.asarray(results.rows, dtype=float)
     counted = [r for r in results.taskid if r["counted"]]
     true_ids = np.array([r["true_id"] for r in counted], dtype=int)
