@@ -223,7 +223,8 @@ def _selection(target: Target, runs: dict[str, list[Path]], info: dict[str, Any]
     lines.append("")
     lines += [f"Selected for {m} on {seq}: `{setting}` (mean validation average {score:.3f})." for (m, seq), (score, setting) in best.items()]
     lines.append("")
-    lines.append("The baseline boards run the settings in `BASELINE_SETTINGS` (clbench/reproduce.py), which are these selections as last measured.")
+    lines.append("The highest mean wins; a tie goes to the value listed first. The baseline boards run the settings in "
+                 "`BASELINE_SETTINGS` (clbench/reproduce.py), which are these selections as last measured.")
     return "\n".join(lines)
 
 
