@@ -187,6 +187,13 @@ AWARE = frozenset({"packnet"})
 BASELINE_SETTINGS: dict[tuple[str, str], tuple[str, ...]] = {
     ("ewc", "peg,door"): PGPL_BASELINES["ewc"], ("imm", "peg,door"): PGPL_BASELINES["imm"],
     ("pgpl", "peg,door"): PGPL_FIG7,  # pgpl-table2's runs, shared
+    ("l2", "peg,door"): ("l2_lambda=0.1",), ("si", "peg,door"): ("si_c=1",), ("mas", "peg,door"): ("mas_lambda=1",),
+    ("lwf", "peg,door"): ("lwf_alpha=4",), ("er", "peg,door"): ("memory_per_task=1000",),
+    ("agem", "peg,door"): ("memory_per_task=1000",), ("packnet", "peg,door"): ("prune=0.5",),
+    ("l2", "pendulum"): ("l2_lambda=0.1",), ("si", "pendulum"): ("si_c=0.01",), ("mas", "pendulum"): ("mas_lambda=1",),
+    ("lwf", "pendulum"): ("lwf_alpha=0.25",), ("er", "pendulum"): ("memory_per_task=200",),
+    ("agem", "pendulum"): ("memory_per_task=1000",), ("packnet", "pendulum"): ("prune=0.75",),
+    ("ewc", "pendulum"): ("ewc_lambda=10",), ("imm", "pendulum"): ("merge=mode", "alpha=0.75"),
 }
 
 
