@@ -380,14 +380,15 @@ TARGETS: dict[str, Target] = {
 
 
 def _commits(by_group: dict[str, list[Path]]) -> str:
-    """The commits the runs were made by, per group where they differ (from versions.json)."""
-    made = {}
-    for group, paths in by_group.items():
-        commits = sorted({str(json.loads((p / "versions.json").read_text()).get("git_commit"))[:7] for p in paths})
-        made[group] = ", ".join(commits) or "unknown"
-    if len(set(made.values())) <= 1:
-        return next(iter(made.values()), "unknown")
-    return "; ".join(f"{c} ({g})" for g, c in made.items())
+    """The commits the runs were made by (from versions.json): one, or each with its number of runs."""
+    counts: dict[str, int] = {}
+    for paths in by_group.values():
+        for p in paths:
+            commit = str(json.loads((p / "versions.json").read_text()).get("git_commit"))[:7]
+            counts[commit] = counts.get(commit, 0) + 1
+    if len(counts) <= 1:
+        return next(iter(counts), "unknown")
+    return ", ".join(f"{c} ({n} runs)" for c, n in counts.items())
 
 
 def get_target(name: str) -> Target:
