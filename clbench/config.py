@@ -167,8 +167,6 @@ def _check_number(where: str, key: str, value: Any, meta: Any, shown: str, each:
             raise ClbenchError(f"{where} key {key!r} must be <= {meta['max']}{each}, got {shown}")
         if "gt" in meta and not value > meta["gt"]:
             raise ClbenchError(f"{where} key {key!r} must be > {meta['gt']}{each}, got {shown}")
-        if "lt" in meta and not value < meta["lt"]:
-            raise ClbenchError(f"{where} key {key!r} must be < {meta['lt']}{each}, got {shown}")
 
 
 def validate(config: Any, where: str) -> None:

@@ -105,7 +105,9 @@ def perturbed_task(task: Any, perturb: dict[str, float]) -> Any:
     (batches build their models through it)."""
     if not any(perturb.get(k, PERTURBATIONS[k].neutral) != PERTURBATIONS[k].neutral for k in _MODEL_KEYS):
         return task
-    if not callable(getattr(task, "model_for", None)):
+    from clbench.tasks.base import MujocoTask
+
+    if not isinstance(task, MujocoTask):
         raise ClbenchError(f"task {task.name} has no MuJoCo model clbench can perturb (--perturb {', '.join(_MODEL_KEYS)})")
     base = type(task)
 

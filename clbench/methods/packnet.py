@@ -33,7 +33,7 @@ FREE = 0  # owner of a weight no task holds; task k owns with k + 1
 
 @dataclass(frozen=True)
 class PackNetConfig(LearnerConfig):
-    prune: float = field(default=0.5, metadata={"gt": 0.0, "lt": 1.0, "help": "fraction of a task's trained weights released after it, per layer (paper: 0.5-0.75)"})
+    prune: float = field(default=0.5, metadata={"gt": 0.0, "max": 0.95, "help": "fraction of a task's trained weights released after it, per layer (paper: 0.5-0.75)"})
     retrain_epochs: int = field(default=20, metadata={"min": 0, "max": 100_000, "help": "epochs retraining the kept weights after pruning"})
 
 

@@ -14,7 +14,7 @@ conventions as keys (Wolczyk et al., NeurIPS 2021, sec. 4):
 
 Every other keyword of the algorithm's constructor that takes a number, a flag or a word is a
 ``--set`` key under its own name, with SB3's default, checked against the signature (an unknown
-key is one line); ``net`` sets ``policy_kwargs={"net_arch": [...]}`` (empty: SB3's default) and
+key is one line); ``net`` sets ``policy_kwargs={"net_arch": [...]}`` (SB3's sizes by default) and
 ``noise_std`` adds Gaussian action noise for the off-policy algorithms.  Observations are
 zero-padded to the sequence's state dim; the agent acts in [-1, 1]^A and each task scales the
 first ``action_dim`` outputs to its control range.
@@ -49,8 +49,22 @@ _NOT_KEYS = frozenset({
 # read when the agent is built and never again: one value for the whole sequence
 _BUILD_ONLY = ("buffer_size", "optimize_memory_usage", "use_sde", "use_rms_prop", "rms_prop_eps", "n_steps",
                "ent_coef", "target_entropy", "net")
-# the old ddpg's defaults (RL Zoo's Pendulum settings), kept by sb3:DDPG
-_DEFAULTS = {"DDPG": {"buffer_size": 200000, "learning_starts": 10000, "gamma": 0.98, "noise_std": 0.1, "net": (400, 300)}}
+# SB3's default hidden sizes (PPO and A2C: the same sizes for the actor and the critic), and the
+# old ddpg's defaults (RL Zoo's Pendulum settings), kept by sb3:DDPG
+_DEFAULTS: dict[str, dict[str, Any]] = {
+    "A2C": {"net": (64, 64)}, "PPO": {"net": (64, 64)}, "SAC": {"net": (256, 256)}, "TD3": {"net": (400, 300)},
+    "DDPG": {"buffer_size": 200000, "learning_starts": 10000, "gamma": 0.98, "noise_std": 0.1, "net": (400, 300)},
+}
+# bounds of SB3's numeric keywords (any other: 0 to 1e7)
+_AT_LEAST_1 = frozenset({"train_freq", "gradient_steps", "batch_size", "n_steps", "n_epochs", "buffer_size",
+                         "target_update_interval", "policy_delay"})
+_POSITIVE = frozenset({"learning_rate", "tau", "clip_range", "max_grad_norm", "rms_prop_eps"})
+_FRACTIONS = frozenset({"gamma", "gae_lambda", "tau"})
+
+
+def _bounds(name: str) -> dict[str, float]:
+    low = {"gt": 0.0} if name in _POSITIVE else {"min": 1} if name in _AT_LEAST_1 else {"min": -1} if name == "sde_sample_freq" else {"min": 0}
+    return {**low, "max": 1.0 if name in _FRACTIONS or name == "learning_rate" else 10_000_000}
 
 
 @dataclass(frozen=True)
@@ -59,7 +73,7 @@ class SB3Config(MethodConfig):
     reset_buffer: bool = field(default=True, metadata={"help": "empty the replay buffer at each task start"})
     reset_optimizer: bool = field(default=False, metadata={"help": "clear the optimisers' moments at each task start"})
     heads: str = field(default="shared", metadata={"choices": ("shared", "per_task"), "help": "one actor output layer, or one per task"})
-    net: tuple[int, ...] = field(default=(), metadata={"min": 1, "max": 4096, "help": "actor and critic hidden sizes (empty: SB3's default)"})
+    net: tuple[int, ...] = field(default=(64, 64), metadata={"min": 1, "max": 4096, "min_len": 1, "help": "actor and critic hidden sizes (SB3's by default)"})
     noise_std: float = field(default=0.0, metadata={"min": 0.0, "max": 2.0, "help": "Gaussian action noise in [-1, 1] units (off-policy)"})
 
 
@@ -78,9 +92,9 @@ def sb3_config(algo: str) -> type:
         if name in _NOT_KEYS or not isinstance(p.default, (bool, int, float, str)):
             continue
         value = defaults.get(name, p.default)
-        meta = {"help": f"stable-baselines3 {algo}'s {name}"}
-        if isinstance(value, (int, float)) and not isinstance(value, bool) and name not in ("sde_sample_freq",):
-            meta["min"] = 0
+        meta: dict[str, Any] = {"help": f"stable-baselines3 {algo}'s {name}"}
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            meta.update(_bounds(name))
         extra.append((name, type(value), field(default=value, metadata=meta)))
     hints = typing.get_type_hints(SB3Config)
     base = [(n, hints[n], field(default=v, metadata=SB3Config.__dataclass_fields__[n].metadata))
@@ -166,8 +180,7 @@ class SB3Method(Method):
             kw["learning_rate"] = cfg.lr
         if "action_noise" in names:
             kw["action_noise"] = self._noise(cfg)
-        if tuple(cfg.net):
-            kw["policy_kwargs"] = {"net_arch": list(cfg.net)}
+        kw["policy_kwargs"] = {"net_arch": list(cfg.net)}
         return kw
 
     def _noise(self, cfg: Any) -> Any:
