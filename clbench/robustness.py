@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -162,7 +163,7 @@ def _frames(run: Any, rows: list[int], results: Any) -> tuple[Any, Any]:
 
 
 def evaluate(run_dir: str | Path, perturb: dict[str, float], after_task: int | None = None,
-             message: Any = lambda text: None) -> Path:
+             message: Callable[[str], None] = lambda text: None) -> Path:
     """Evaluate a finished run's rows (every one, or the one after ``after_task``) with and
     without ``perturb``; returns the output directory."""
     import pandas as pd

@@ -51,21 +51,18 @@ class PackNet(TeacherLearner):
 
     def __init__(self, config: PackNetConfig, spec: Any, streams: Streams) -> None:
         super().__init__(config, spec, streams)
-        self.owner = {name: torch.zeros(p.shape, dtype=torch.int16) for name, p in self._weights()}
+        # the parameters themselves stay (checkpoints load into them): listed once, not per minibatch
+        self._weights = [(name, p) for name, p in self.net.named_parameters() if p.ndim == 2]
+        self._biases = [p for p in self.net.parameters() if p.ndim != 2]
+        self.owner = {name: torch.zeros(p.shape, dtype=torch.int16) for name, p in self._weights}
         self._trainable: dict[str, torch.Tensor] = {}
         self._nets: dict[int, nn.Module] = {}  # per task id: the network with that task's mask applied
 
-    def _weights(self) -> list[tuple[str, nn.Parameter]]:
-        return [(name, p) for name, p in self.net.named_parameters() if p.ndim == 2]
-
-    def _biases(self) -> list[nn.Parameter]:
-        return [p for p in self.net.parameters() if p.ndim != 2]
-
     def after_backward(self, ctx: LearnContext, xb: torch.Tensor, yb: torch.Tensor) -> None:
-        for name, p in self._weights():
+        for name, p in self._weights:
             p.grad.mul_(self._trainable[name])
         if self.tasks_learned > 0:
-            for p in self._biases():
+            for p in self._biases:
                 p.grad.zero_()
 
     def learn(self, ctx: LearnContext) -> None:
@@ -84,7 +81,7 @@ class PackNet(TeacherLearner):
     def _prune(self, k: int, fraction: float) -> None:
         """Task k keeps the largest (1 - fraction) of the free weights it trained, per layer;
         the rest become zero and free again."""
-        for name, p in self._weights():
+        for name, p in self._weights:
             free = self.owner[name] == FREE
             values = p[free].abs()
             n_release = int(np.floor(fraction * values.numel()))

@@ -294,7 +294,7 @@ class SB3Method(Method):
 
     def state_dict(self) -> dict[str, Any]:
         if self.model is None:
-            return {"scales": [], "policy": None}
+            return {"scales": [], "params": None}
         self._use_head(len(self.heads) - 1)
         names, variables = self.model._get_torch_save_params()
         state: dict[str, Any] = {
@@ -303,7 +303,6 @@ class SB3Method(Method):
             "variables": {n: _attr(self.model, n).detach().clone() for n in variables},
             "n_updates": int(self.model._n_updates),
             "heads": self.heads,
-            "policy": True,
         }
         if hasattr(self.model, "replay_buffer") and self._keep_buffer:  # the next task replays it
             state["buffer"] = _buffer_state(self.model.replay_buffer)
@@ -311,7 +310,7 @@ class SB3Method(Method):
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.scales = [(list(lo), list(hi)) for lo, hi in state["scales"]]
-        if state["policy"] is None:
+        if state.get("params", state.get("policy")) is None:  # no agent yet (the old ddpg's "policy": None)
             return
         # rebuild the agent on the spaces alone (they depend on no task); learn() sets the task's
         # env and hyper-parameters as usual
