@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import rich.style  # noqa: F401  (its import draws from ``random``: a library's import, not a method's draw)
 import torch
 
 from clbench import config as cfg
