@@ -17,7 +17,11 @@ tasks with the loop.  The policy evaluated is by default a behaviour clone of th
 touches it, as the policies of a real evaluation do; ``--policy still`` (tiny random weights,
 the arm hangs and touches nothing) is the case where the rollout bound is the same physics.
 
-    python benchmarks/eval_lower_bound.py [--task peg|door|pendulum|pendulum@1] [--repeats 5] [--policy cloned|still]
+    python benchmarks/eval_lower_bound.py [--task peg|door|pendulum|pendulum@1] [--repeats 5] [--policy cloned|still] [--split]
+
+``--split`` also times clbench's evaluation with two of its parts taken out, interleaved with
+the rest: the policy's normalisation (``act`` replaced by the bound's bare forward) and the
+episode's outcome (costs, judging), so the gap to the bound can be told apart.
 
 A family or sequence (``--task pendulum``) measures each of its tasks in turn.
 """
@@ -35,7 +39,7 @@ from mujoco import rollout as mujoco_rollout
 from clbench import teachers
 from clbench.errors import ClbenchError
 from clbench.evaluation import rollout
-from clbench.methods.base import LearnContext, SequenceSpec
+from clbench.methods.base import LearnContext, SequenceSpec, pad_to
 from clbench.methods.finetune import Finetune
 from clbench.methods.learner import LearnerConfig
 from clbench.registry import expand_sequence, make_task
@@ -53,6 +57,7 @@ def main() -> None:
     ap.add_argument("--policy", choices=("cloned", "still"), default="cloned",
                     help="cloned: finetune on the task's teacher data (cached or generated); still: tiny random weights")
     ap.add_argument("--epochs", type=int, default=20, help="behaviour-cloning epochs for --policy cloned")
+    ap.add_argument("--split", action="store_true", help="also time clbench without its normalisation and without the outcome")
     args = ap.parse_args()
     torch.set_num_threads(1)
     try:  # the names users type: a task, a family or a sequence (every task of it, in turn)
@@ -104,6 +109,27 @@ def measure(task_name: str, args: argparse.Namespace) -> None:
     def ours() -> None:
         rollout(method, task, 0, conds, args.state_dim, sim=sim)
 
+    replay = [pad_to(a, spec.action_dim) for a in applied]  # the policy's own actions: the same trajectories
+
+    class ForwardOnly:
+        """The bound's forward in place of ``act``: clbench without the policy's normalisation."""
+
+        def act_at(self, o: np.ndarray, task_id: int, t: int) -> np.ndarray:
+            with torch.no_grad():
+                method.net(obs)
+            return replay[t]
+
+    def ours_forward_only() -> None:
+        rollout(ForwardOnly(), task, 0, conds, args.state_dim, sim=sim)
+
+    def ours_without_outcome() -> None:
+        real = sim.outcome
+        sim.outcome = lambda: None  # the episode's costs and judging are not computed
+        try:
+            rollout(method, task, 0, conds, args.state_dim, sim=sim)
+        finally:
+            sim.outcome = real
+
     def lower_bound() -> None:
         for m, d, x in zip(models, datas, x0):
             set_physical_state(m, d, x)
@@ -136,9 +162,12 @@ def measure(task_name: str, args: argparse.Namespace) -> None:
         return state
 
     bounds = {"lower bound: mj_step loop + 1 forward/step": lower_bound, "lower bound: mujoco.rollout + 1 forward/step": lower_bound_rollout}
-    best = {name: float("inf") for name in ("clbench evaluation", *bounds)}
+    parts = {"clbench evaluation": ours}
+    if args.split:
+        parts |= {"clbench, act = the bare forward": ours_forward_only, "clbench without the outcome": ours_without_outcome}
+    best = {name: float("inf") for name in (*parts, *bounds)}
     for _ in range(args.repeats):  # interleaved, best of N
-        for name, fn in (("clbench evaluation", ours), *bounds.items()):
+        for name, fn in (*parts.items(), *bounds.items()):
             t0 = time.perf_counter()
             fn()
             best[name] = min(best[name], time.perf_counter() - t0)
@@ -170,6 +199,15 @@ def measure(task_name: str, args: argparse.Namespace) -> None:
         print(f"ratio clbench / fastest bound with identical states: {ratio:.2f} (target <= 1.2)")
     ratio = best["clbench evaluation"] / min(best[name] for name in bounds)
     print(f"ratio clbench / fastest bound of all: {ratio:.2f}")
+    if args.split and exact:
+        floor = min(best[name] for name in exact)
+        whole = best["clbench evaluation"]
+        norm = whole - best["clbench, act = the bare forward"]
+        outcome = whole - best["clbench without the outcome"]
+        rest = whole - floor - norm - outcome
+        print(f"above the bound, per control step: normalisation {norm / T * 1e6:.1f} us, outcome {outcome / T * 1e6:.1f} us, "
+              f"the batch's stepping, checks, observations and the loop {rest / T * 1e6:.1f} us "
+              f"(the bound {floor / T * 1e6:.1f} us)")
 
 
 if __name__ == "__main__":

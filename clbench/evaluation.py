@@ -42,7 +42,8 @@ def rollout(
     the rows of a run do not rebuild 81 model variants each time.
     """
     sim = sim if sim is not None else task.batch(conditions)
-    obs = sim.reset()
+    padded_by_sim = getattr(sim, "pads_observations", False)
+    obs = sim.reset(width=state_dim) if padded_by_sim else sim.reset()
     if on_step is not None:
         on_step(sim, 0)
     # a Method's act_at (the step index for policies that read the time); anything else with an
@@ -50,7 +51,7 @@ def rollout(
     act_at = getattr(method, "act_at", None) or (lambda o, i, t: method.act(o, i))
     check = not getattr(sim, "fails_non_finite_actions", False)  # the built-in batches do it themselves
     for t in range(task.horizon):
-        action = np.asarray(act_at(pad_to(obs, state_dim), task_id, t), dtype=np.float64)
+        action = np.asarray(act_at(obs if padded_by_sim else pad_to(obs, state_dim), task_id, t), dtype=np.float64)
         if action.ndim != 2 or action.shape[0] != sim.n or action.shape[1] < task.action_dim:
             raise RuntimeError(
                 f"{type(method).__name__}.act returned shape {action.shape}, expected ({sim.n}, >= {task.action_dim})"

@@ -176,6 +176,23 @@ def test_running_moments_floor_keeps_near_constant_dims_sane():
     assert float(std[2]) == 1.0 and float(mean[2]) == 0.0  # zero padding passes through
 
 
+def test_acting_standardises_into_one_buffer_with_the_same_bits():
+    """``standardise_scratch`` (acting, once per control step) gives ``standardise``'s float32
+    bits in a buffer it reuses while the batch shape stays, and a new one when it changes."""
+    from clbench.methods.learner import RunningMoments
+
+    stats = RunningMoments(4)
+    rng = np.random.default_rng(1)
+    stats.update(rng.normal(3.0, 2.0, (200, 4)))
+    x, y, z = rng.normal(0, 5, (6, 4)), rng.normal(0, 5, (6, 4)), rng.normal(0, 5, (2, 4))
+    first = stats.standardise_scratch(x)
+    assert first.dtype == torch.float32 and torch.equal(first, stats.standardise(x))
+    again = stats.standardise_scratch(y)
+    assert again is first and torch.equal(again, stats.standardise(y))  # the same buffer, overwritten
+    other = stats.standardise_scratch(z)
+    assert other.shape == (2, 4) and torch.equal(other, stats.standardise(z))
+
+
 def test_pgpl_reconstruction_reduction_scales_only_the_training_term(tmp_path: Path):
     from clbench.methods.pgpl import PGPLConfig
 

@@ -252,14 +252,14 @@ def test_returns_pay_each_live_step_once_in_order_and_judging_is_row_wise():
     sim = task.batch(conds)
     obs = [sim.reset()]
     rng = np.random.default_rng(5)
-    actions = [rng.uniform(-3, 3, (6, 1)) for _ in range(12)]
+    actions = [rng.uniform(-5, 5, (6, 1)) for _ in range(12)]  # past the +-3 Nm limit too: paid clipped
     actions[4][2] = np.nan  # row 2 fails at step 4 and earns nothing after it
     expected = np.zeros(6)
     for t, a in enumerate(actions):
         obs.append(sim.step(a))
         for i in range(6):
             if not (i == 2 and t >= 4):
-                expected[i] -= task.step_cost(conds[i], obs[-1][i], a[i])
+                expected[i] -= task.step_cost(conds[i], obs[-1][i], np.clip(a[i], -3.0, 3.0))
         if t == 6:  # read midway: what is paid stays paid
             np.testing.assert_allclose(sim.returns, expected, rtol=1e-12)
     out = sim.outcome()
@@ -268,3 +268,64 @@ def test_returns_pay_each_live_step_once_in_order_and_judging_is_row_wise():
     history = sim.observations()
     assert task.judge_batch(conds, history) == [task.judge(c, h) for c, h in zip(conds, history)]
     assert [j[1] for j in task.judge_batch(conds, history)] == list(out.score)
+
+
+def _set_speed(batch, row: int, speed: float) -> None:
+    """Write a row's angular velocity where the batch's backend will read it on the next step."""
+    if batch.backend == "rollout":
+        batch._full[row, 1 + batch.nq] = speed
+    else:
+        batch.datas[row].qvel[0] = speed
+
+
+@pytest.mark.parametrize("backend", ["rollout", "loop"])
+def test_whole_batch_checks_fail_only_unsound_rows(backend: str):
+    """The batch decides that every row is sound from one whole-batch test (the states' sum of
+    squares below 1e12); when it fails the rows are told apart.  Large but legal speeds fail
+    nobody; a row past MuJoCo's limit fails alone, at the first step and later (MuJoCo would
+    reset its data to a state that looks fine: the batch's models have that reset disabled)."""
+    from clbench.tasks.mujoco_sim import MujocoBatch
+
+    task = make_task("pendulum@0")
+    conds = task.test_conditions()[:5]
+    batch = MujocoBatch(task, conds, backend=backend)
+    batch.reset()
+    for row in range(5):
+        _set_speed(batch, row, 9e5)  # sum of squares ~4e12, every |qvel| < 1e6
+    batch.step(np.zeros((5, 1)))
+    batch.step(np.zeros((5, 1)))
+    assert batch.outcome().failure == [""] * 5
+    assert np.all(np.abs(batch.observations()[:, -1, 2]) > 8e5)
+
+    for row, at in ((1, 0), (3, 2)):
+        batch.reset()
+        for t in range(4):
+            if t == at:
+                _set_speed(batch, row, 1e11)
+            batch.step(np.zeros((5, 1)))
+        assert batch.outcome().failure == ["unstable_sim" if i == row else "" for i in range(5)]
+
+
+def test_reset_width_pads_what_the_batch_returns_only():
+    """``reset(width=w)`` returns that episode's observations padded with zeros as pad_to would;
+    the history, the returns and the judging stay those of the unpadded observations."""
+    from clbench.methods.base import pad_to
+
+    task = make_task("pendulum@1")
+    conds = task.test_conditions()[:4]
+    padded, plain = task.batch(conds), task.batch(conds)
+    rng = np.random.default_rng(2)
+    np.testing.assert_array_equal(padded.reset(width=9), pad_to(plain.reset(), 9))
+    for _ in range(5):
+        u = rng.uniform(-3, 3, (4, 1))
+        got, want = padded.step(u), plain.step(u)
+        assert got.shape == (4, 9) and got.dtype == want.dtype
+        np.testing.assert_array_equal(got, pad_to(want, 9))
+        got[:] = 7.0  # the caller's copy: the history is not touched
+    np.testing.assert_array_equal(padded.observations(), plain.observations())
+    a, b = padded.outcome(), plain.outcome()
+    np.testing.assert_array_equal(a.ret, b.ret)
+    np.testing.assert_array_equal(a.score, b.score)
+    assert padded.reset().shape == (4, 3)  # a reset without a width returns them unpadded again
+    with pytest.raises(ValueError, match="cannot pad dim 3 down to 2"):
+        padded.reset(width=2)

@@ -63,6 +63,7 @@ class RunningMoments(nn.Module):
         self.register_buffer("squares", torch.zeros(dim, dtype=torch.float64))
 
         self._cache: tuple[torch.Tensor, torch.Tensor, np.ndarray, np.ndarray] | None = None
+        self._scratch: tuple[np.ndarray, torch.Tensor] | None = None  # ``standardise_scratch``'s buffer
 
     def update(self, x: np.ndarray) -> None:
         x64 = torch.as_tensor(x, dtype=torch.float64)
@@ -92,6 +93,18 @@ class RunningMoments(nn.Module):
         _, _, mean, std = self._cached()
         z = np.subtract(x, mean, dtype=np.float32)  # x rounded to float32 first, as astype would
         return torch.from_numpy(np.divide(z, std, out=z))
+
+    def standardise_scratch(self, x: np.ndarray) -> torch.Tensor:
+        """``standardise`` into one buffer kept from call to call, returned as the same tensor each
+        time: for acting, whose forward is done with its input before the next control step."""
+        _, _, mean, std = self._cached()
+        if self._scratch is None or self._scratch[0].shape != x.shape:
+            z = np.empty(x.shape, dtype=np.float32)
+            self._scratch = (z, torch.from_numpy(z))
+        z, tensor = self._scratch
+        np.subtract(x, mean, out=z, dtype=np.float32)
+        np.divide(z, std, out=z)
+        return tensor
 
     def unstandardise(self, y: torch.Tensor) -> np.ndarray:
         """y * std + mean in float32 (numpy, as ``standardise``), returned as float64."""
@@ -212,7 +225,7 @@ class TeacherLearner(Method):
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, task_id: int) -> np.ndarray:
-        return self.y_stats.unstandardise(self.net(self.x_stats.standardise(obs)))
+        return self.y_stats.unstandardise(self.net(self.x_stats.standardise_scratch(obs)))
 
     def state_dict(self) -> dict[str, Any]:
         return {

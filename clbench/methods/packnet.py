@@ -110,7 +110,7 @@ class PackNet(TeacherLearner):
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, task_id: int) -> np.ndarray:
-        return self.y_stats.unstandardise(self._net_for(task_id)(self.x_stats.standardise(obs)))
+        return self.y_stats.unstandardise(self._net_for(task_id)(self.x_stats.standardise_scratch(obs)))
 
     def state_dict(self) -> dict[str, Any]:
         return {**super().state_dict(), "owner": dict(self.owner)}

@@ -224,7 +224,7 @@ class PGPL(Method):
         if not self.heads:  # before any task: the untrained first head's architecture, zero output
             return np.zeros((obs.shape[0], self.spec.action_dim))
         k = min(max(task_id, 0), len(self.heads) - 1)
-        mu, _ = self.vae.encode(self._x(obs, k))
+        mu, _ = self.vae.encode(self.x_stats[k].standardise_scratch(obs))
         return self.y_stats[k].unstandardise(self.heads[k](mu))
 
     @torch.no_grad()

@@ -40,6 +40,8 @@ class ArmTask(MujocoTask):
     asset: ClassVar[Path]  # the MJCF file (its sha256 is part of the fingerprint)
     base_body_name: ClassVar[str]  # the body a condition's (x, y) moves
     obs_sites: ClassVar[tuple[str, ...]]
+    # joint positions and speeds, site positions of a finite pose, their finite differences
+    finite_observations: ClassVar[bool] = True
     initial_qpos: ClassVar[np.ndarray]  # x0 = (initial_qpos, 0) at every condition
     frame_skip: ClassVar[int] = 5
     condition_labels: ClassVar[dict[str, str]] = {"x": "arm base offset x (m)", "y": "arm base offset y (m)"}

@@ -76,7 +76,9 @@ class BatchSim(Protocol):
 
     A batch whose ``step`` itself fails the rows of non-finite actions with ``nan_action`` (and
     steps the rest) sets ``fails_non_finite_actions = True``; the evaluation then leaves that
-    check to it.
+    check to it.  A batch with ``pads_observations = True`` takes ``reset(width=w)``: that
+    episode's observations come back padded with zeros to w columns (a network's input), as
+    ``pad_to`` would give them, while ``outcome`` judges the unpadded ones.
     """
 
     n: int
@@ -237,15 +239,19 @@ class MujocoTask(Task):
     HOOKS: ClassVar[tuple[str, ...]] = (
         "obs_sites", "observe_arrays", "step_cost_batch", "trajectory_cost", "observation_scale", "action_scale",
         "teacher_noise_scale", "teacher_initial_controls", "teacher_stages", "teacher_gain_model", "gps_init_gains",
-        "judge_batch",
+        "judge_batch", "finite_observations",
     )
     # Sites whose world positions ``observe_arrays`` reads (in this order); None: no vectorised
     # observation, the batch calls ``observe`` row by row (correct, slower)
     obs_sites: ClassVar[tuple[str, ...] | None] = None
+    # True when ``observe_arrays`` of any finite state with |qpos|, |qvel| < 1e6 (and a finite
+    # previous observation) is finite: the batch then tests the state alone, not each observation
+    finite_observations: ClassVar[bool] = False
 
     @abstractmethod
     def model_for(self, condition: Condition) -> Any:
-        """An ``mujoco.MjModel`` for this condition (each condition may be its own variant)."""
+        """An ``mujoco.MjModel`` for this condition (each condition may be its own variant), a
+        new one per call: ``MujocoBatch`` changes its options (it disables the automatic reset)."""
 
     @abstractmethod
     def initial_state(self, condition: Condition) -> np.ndarray:

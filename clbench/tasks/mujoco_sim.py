@@ -20,15 +20,16 @@ from clbench.tasks.base import Condition, MujocoTask, Outcome, surely_finite
 
 _STATE_LIMIT = 1e6  # |qpos|, |qvel| beyond this is a blown-up simulation
 _ALL_OK = object()  # MujocoBatch's checks: every stepped row is sound
-_MAX, _MIN = np.maximum.reduce, np.minimum.reduce
+_NO_AUTORESET = int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
 _log = logging.getLogger("clbench.mujoco")
 
 
 def _mujoco_warning(message: str) -> None:
     """MuJoCo's text warnings (a blown-up qacc, too many contacts) go to the debug log.
 
-    clbench detects those states itself from the per-data warning counters, which this does not
-    touch, and records the row as ``unstable_sim``; MuJoCo's default handler would instead print
+    clbench detects those states itself (from the state in ``MujocoBatch``, from the per-data
+    warning counters, which this does not touch, in ``control_step``) and records the row as
+    ``unstable_sim``; MuJoCo's default handler would instead print
     every one and append it to MUJOCO_LOG.TXT in the user's working directory.
     """
     _log.debug("%s", message.strip())
@@ -82,7 +83,6 @@ def clip_to_ctrlrange(model: mujoco.MjModel, u: np.ndarray) -> np.ndarray:
     return np.clip(u, lo, hi)
 
 
-_RESET_WARNING_IDS = np.array([int(w) for w in _RESET_WARNINGS])
 _TIME_QPOS_QVEL = int(
     mujoco.mjtState.mjSTATE_TIME | mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL
 )
@@ -100,17 +100,18 @@ class MujocoBatch:
       with ``nan_action`` and keeps its last observation;
     - each live row then costs ``ctrl = u``, one ``mj_step(m, d, frame_skip)`` (one Python call
       instead of ``frame_skip``, same physics) and one ``mj_getState`` of (time, qpos, qvel);
-    - a row fails with ``unstable_sim`` when MuJoCo reset its data after a bad qpos / qvel / qacc
-      (the state alone would then look fine; the reset rewinds the physics time, and at the first
-      step, where a rewind can go unseen, the warning counters are read), when (qpos, qvel) is
-      not finite or |qvel| >= 1e6, or when the observation is not finite; it keeps its last
-      observation and earns no more reward;
+    - a row fails with ``unstable_sim`` when (qpos, qvel) is not finite or |qvel| >= 1e6, or when
+      the observation is not finite (tested only if the task does not declare
+      ``finite_observations``); it keeps its last observation and earns no more reward.  The
+      batch's models have MuJoCo's automatic reset disabled, so a bad qpos / qvel / qacc stays in
+      the state where this test sees it, instead of being replaced by a fine-looking reset state;
+      a sound row's physics is the same either way;
     - rewards are minus the task's step cost of the clipped action.  The costs of an episode are
       computed together, one ``step_cost_batch`` call over every step not yet paid, when the
       returns are read (``returns``, ``outcome``): the same per-row costs, subtracted in the same
       order, without a call per control step;
-    - the common case (every row alive and within limits) is checked with one reduction per
-      test over the whole batch; only when one fails are the rows told apart.
+    - the common case (every row alive and within limits) is checked with one whole-batch
+      reduction; only when it fails are the rows told apart.
 
     The task's vectorised hooks (``MujocoTask``): with ``obs_sites`` set, the batch runs
     ``mj_kinematics`` per row (so site positions belong to the new qpos), gathers the sites'
@@ -120,11 +121,12 @@ class MujocoBatch:
     ``backend="rollout"`` steps the live rows with one ``mujoco.rollout`` call per control step
     (C loop, optional threads).  Warm starts are then reset at every control step, so results
     differ slightly from ``MujocoBatch`` (up to 7e-4 in an observation after 100 random-torque
-    steps on peg); faults are detected from the state and the physics time.  On 2 busy cores it
-    was no faster than the loop backend, which is the default.
+    steps on peg); faults are detected from the state as with the loop.  On 2 busy cores it was
+    no faster than the loop backend, which is the default.
     """
 
     fails_non_finite_actions = True  # BatchSim: ``step`` marks them, the evaluation need not
+    pads_observations = True  # BatchSim: ``reset(width=...)``
 
     def __init__(
         self, task: MujocoTask, conditions: list[Condition], backend: str = "loop", nthread: int = 0
@@ -138,14 +140,17 @@ class MujocoBatch:
             raise ValueError("a batch needs at least one condition")
         self.backend = backend
         self.models = [task.model_for(c) for c in self.conditions]
+        for m in self.models:  # a bad state stays visible to the checks (see the class docstring)
+            m.opt.disableflags |= _NO_AUTORESET
+        self._initial_states = [task.initial_state(c) for c in self.conditions]  # a condition's x0 is fixed
         self._datas = [mujoco.MjData(m) for m in self.models]
         self._datas_stale = False  # rollout backend without sites: MjData synced only when read
         m0 = self.models[0]
         self.nq, self.nv, self.nu = m0.nq, m0.nv, m0.nu
-        self._dt = m0.opt.timestep  # read once: each access through the binding builds an object
         self._lo = np.stack([m.actuator_ctrlrange[:, 0] for m in self.models])
         self._hi = np.stack([m.actuator_ctrlrange[:, 1] for m in self.models])
         sites = task.obs_sites
+        self._finite_obs = bool(task.finite_observations)
         self._vector_obs = sites is not None
         self._needs_sites = bool(sites)  # site positions to gather after each step
         self._site_ids = (
@@ -159,17 +164,14 @@ class MujocoBatch:
         self._phys = np.zeros((self.n, 1 + self.nq + self.nv))
         self._all_sites = np.zeros((self.n, m0.nsite, 3))
         self._no_sites = np.zeros((self.n, 0))
-        self._warn = np.zeros((self.n, len(self._datas[0].warning.number)), dtype=np.int64)
-        self._warn0 = np.zeros_like(self._warn)
-        autoreset_off = int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
-        self._check_warnings = any(m.opt.disableflags & autoreset_off for m in self.models)
         self._t = 0
         self._obs: list[np.ndarray] = []  # one (n, state_dim) array per time step
         self._returns = np.zeros(self.n)
-        # steps whose costs are not yet in _returns: (observations, clipped actions, paying rows
+        # steps whose costs are not yet in _returns: (observations, actions clipped from below, paying rows
         # or None for all)
         self._unpaid: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]] = []
         self._failure = [""] * self.n
+        self._padding: np.ndarray | None = None  # zeros that pad returned observations (reset's width)
         self._alive = np.ones(self.n, dtype=bool)
         self._all_alive = True
         self._every = np.arange(self.n)
@@ -181,12 +183,19 @@ class MujocoBatch:
             self._pool = rollout.Rollout(nthread=self._nthread)
             self._rdatas = [mujoco.MjData(m0) for _ in range(max(1, self._nthread))]
             self._nstate = mujoco.mj_stateSize(m0, _FULL)
-            self._full = np.zeros((self.n, self._nstate))
+            fs = task.frame_skip
+            # every substep's full state of a step; the last substep's is the batch's state and the
+            # next step's start (mujoco.rollout copies a strided start before it writes)
+            self._substeps = np.zeros((self.n, fs, self._nstate))
+            self._full = self._substeps[:, -1]
+            self._control = np.zeros((self.n, fs, self.nu))
+            self._hi_substeps = self._hi[:, None, :]  # the upper clip, broadcast over the substeps
             # the full physics state begins with (time, qpos, qvel): a view, not a second copy
             self._phys = self._full[:, : 1 + self.nq + self.nv]
-            fs = task.frame_skip
-            self._rollout_buffers = (np.zeros((self.n, fs, self.nu)), np.empty((self.n, fs, self._nstate)))
         self._q, self._v = self._phys[:, 1 : 1 + self.nq], self._phys[:, 1 + self.nq :]  # views, fixed buffers
+        # every row's stepped states in one flat view (with the rollout backend, every substep's
+        # full state: a test of them all bounds the last)
+        self._flat_state = (self._substeps if backend == "rollout" else self._phys).reshape(-1)
         self._views = [
             (m, d, d.ctrl, d.site_xpos, self._phys[i], self._all_sites[i])
             for i, (m, d) in enumerate(zip(self.models, self._datas))
@@ -239,7 +248,9 @@ class MujocoBatch:
         )
 
     # -- BatchSim --------------------------------------------------------------------------
-    def reset(self) -> np.ndarray:
+    def reset(self, width: int | None = None) -> np.ndarray:
+        """The initial observations; with ``width``, this episode's observations are returned
+        padded with zeros to that many columns (the copy each step makes anyway does it)."""
         self._returns[:] = 0.0
         self._unpaid = []
         self._failure = [""] * self.n
@@ -247,9 +258,8 @@ class MujocoBatch:
         self._all_alive = True
         self._t = 0
         self._datas_stale = False
-        for i, (cond, model, data) in enumerate(zip(self.conditions, self.models, self._datas)):
-            set_physical_state(model, data, self.task.initial_state(cond))
-            self._warn0[i] = data.warning.number
+        for i, (x0, model, data) in enumerate(zip(self._initial_states, self.models, self._datas)):
+            set_physical_state(model, data, x0)
             if self.backend == "rollout":  # _phys is a view of the full state's first columns
                 mujoco.mj_getState(model, data, self._full[i], _FULL)
                 if self._needs_sites:
@@ -258,7 +268,16 @@ class MujocoBatch:
                 self._read_row(i)
         first = self._observe_rows(np.arange(self.n), None)
         self._obs = [first]
-        return first.copy()
+        extra = 0 if width is None else width - first.shape[1]
+        if extra < 0:
+            raise ValueError(f"cannot pad dim {first.shape[1]} down to {width}")
+        self._padding = np.zeros((self.n, extra)) if extra else None
+        return self._returned(first)
+
+    def _returned(self, obs: np.ndarray) -> np.ndarray:
+        """What the caller gets of a step's observations: a copy (the history keeps the array),
+        padded when ``reset`` was given a width."""
+        return obs.copy() if self._padding is None else np.concatenate((obs, self._padding), axis=1)
 
     def step(self, action: np.ndarray) -> np.ndarray:
         action = np.asarray(action, dtype=np.float64)
@@ -274,15 +293,17 @@ class MujocoBatch:
             rows = np.flatnonzero(self._alive)
         out = prev
         if rows.size:
-            u = np.minimum(np.maximum(action, self._lo), self._hi)  # np.clip's values, one call less
+            # np.clip's values in two calls, the second writing where the stepping reads (the
+            # costs take this step's actions clipped the same way when they are paid)
+            raised = np.maximum(action, self._lo)
             if self.backend == "rollout":
-                ok = self._step_rollout(rows, u)
+                ok = self._step_rollout(rows, raised)
             else:
-                ok = self._step_loop(rows, u)
+                ok = self._step_loop(rows, np.minimum(raised, self._hi))
             obs = self._observe_rows(rows, prev)
-            if ok is _ALL_OK and rows.size == self.n and surely_finite(obs):
+            if ok is _ALL_OK and rows.size == self.n and (self._finite_obs or surely_finite(obs)):
                 out = obs
-                self._unpaid.append((obs, u, None))
+                self._unpaid.append((obs, raised, None))
             else:
                 ok = (np.ones(rows.size, dtype=bool) if ok is _ALL_OK else ok) & np.isfinite(obs).all(axis=1)
                 good, failed = rows[ok], rows[~ok]
@@ -291,16 +312,14 @@ class MujocoBatch:
                 if failed.size:
                     self.mark_failure(failed, "unstable_sim")
                 if good.size:
-                    self._unpaid.append((out, u, good))
+                    self._unpaid.append((out, raised, good))
         self._obs.append(out)
         self._t += 1
-        return out.copy()
+        return self._returned(out)
 
-    def _step_loop(self, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
+    def _step_loop(self, rows: np.ndarray, u: np.ndarray) -> np.ndarray | object:
         fs = self.task.frame_skip
         step, get_state, kin, copyto = mujoco.mj_step, mujoco.mj_getState, mujoco.mj_kinematics, np.copyto
-        t_before = self._take(self._phys, rows)[:, 0].copy()
-        check_warnings = self._check_warnings or self._t == 0
         needs_sites, views, us = self._vector_obs and self._site_ids.size > 0, self._views, list(u)
         for i in rows.tolist():
             m, d, ctrl, site_src, phys_row, site_dst = views[i]
@@ -310,24 +329,18 @@ class MujocoBatch:
             if needs_sites:
                 kin(m, d)
                 copyto(site_dst, site_src)
-            if check_warnings:
-                self._warn[i] = d.warning.number
-        advanced = self._take(self._phys, rows)[:, 0] - t_before
-        if check_warnings:
-            new = np.any(self._warn[rows][:, _RESET_WARNING_IDS] > self._warn0[rows][:, _RESET_WARNING_IDS], axis=1)
-        else:
-            new = None
-        return self._checked(rows, advanced, new)
+        return self._checked(rows)
 
-    def _step_rollout(self, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
+    def _step_rollout(self, rows: np.ndarray, raised: np.ndarray) -> np.ndarray | object:
+        """``raised``: the actions clipped from below; the upper clip writes every substep's control."""
         fs = self.task.frame_skip
         everyone = rows.size == self.n
         start = self._full if everyone else np.ascontiguousarray(self._full[rows])
-        if everyone:  # buffers reused from step to step
-            control, state = self._rollout_buffers
-            np.copyto(control, u[:, None, :])
+        if everyone:  # buffers reused from step to step; the states land where the next step starts
+            control, state = self._control, self._substeps
+            np.minimum(raised[:, None, :], self._hi_substeps, out=control)
         else:
-            control = np.repeat(u[rows][:, None, :], fs, axis=1)
+            control = np.repeat(np.minimum(raised, self._hi)[rows][:, None, :], fs, axis=1)
             state = np.empty((rows.size, fs, self._nstate))
         # no sensor data is read; a chunk size only matters with threads
         self._pool.rollout(
@@ -336,40 +349,32 @@ class MujocoBatch:
             chunk_size=max(1, rows.size // (4 * self._nthread)) if self._nthread else None,
         )
         final = state[:, -1]
-        advanced = final[:, 0] - start[:, 0]
-        if everyone:  # self._phys is a view of the first columns
-            np.copyto(self._full, final)
-        else:
+        if not everyone:  # (with everyone, they are there already)
             self._full[rows] = final
         if self._vector_obs and not self._needs_sites:  # observations come from _phys alone
             self._datas_stale = True
-            return self._checked(rows, advanced, None)
+            return self._checked(rows)
         for k, i in enumerate(rows):
             m, d, _, site_src, _, site_dst = self._views[i]
             mujoco.mj_setState(m, d, final[k], _FULL)
             if self._vector_obs:
                 mujoco.mj_kinematics(m, d)
                 np.copyto(site_dst, site_src)
-        return self._checked(rows, advanced, None)
+        return self._checked(rows)
 
-    def _checked(self, rows: np.ndarray, advanced: np.ndarray, reset_warned: np.ndarray | None) -> np.ndarray | object:
-        """Which stepped rows are sound: (qpos, qvel) finite, |qvel| < 1e6, the physics time
-        ``advanced`` by one control step to within dt / 2 (MuJoCo's automatic reset after a bad
-        qpos / qvel / qacc rewinds it), no reset warning.
+    def _checked(self, rows: np.ndarray) -> np.ndarray | object:
+        """Which stepped rows are sound: (qpos, qvel) finite and |qvel| < 1e6.
 
-        ``_ALL_OK`` when every row is, decided by whole-batch reductions (|qpos|, |qvel| < 1e6
-        implies the first two); only otherwise are rows told apart.  NaN compares False.
+        ``_ALL_OK`` when every row is, decided by one whole-batch test: the sum of squares of
+        every row's stepped state (the physics time too, which is small) below 1e12, which bounds
+        each |qpos|, |qvel| below 1e6 and is NaN or inf if any entry is not finite.  Only when it
+        fails are the rows told apart.
         """
-        p = self._take(self._phys, rows)[:, 1:]
-        step, half_dt = self.task.frame_skip * self._dt, 0.5 * self._dt
-        if (_MAX(p, axis=None) < _STATE_LIMIT and _MIN(p, axis=None) > -_STATE_LIMIT
-                and _MIN(advanced, axis=None) > step - half_dt  # time only moves on by dt or rewinds
-                and (reset_warned is None or not reset_warned.any())):
+        if rows.size == self.n and np.dot(self._flat_state, self._flat_state) < _STATE_LIMIT * _STATE_LIMIT:
             return _ALL_OK
-        finite = np.isfinite(p).all(axis=1)
-        calm = np.abs(p[:, self.nq :]).max(axis=1, initial=0.0) < _STATE_LIMIT
-        ok = finite & calm & (np.abs(advanced - step) < half_dt)
-        return ok if reset_warned is None else ok & ~reset_warned
+        p = self._phys[rows]
+        finite = np.isfinite(p[:, 1:]).all(axis=1)
+        return finite & (np.abs(p[:, 1 + self.nq :]).max(axis=1, initial=0.0) < _STATE_LIMIT)
 
     @property
     def returns(self) -> np.ndarray:
@@ -383,7 +388,8 @@ class MujocoBatch:
         if not self._unpaid:
             return
         obs = np.concatenate([o for o, _, _ in self._unpaid])
-        u = np.concatenate([a for _, a, _ in self._unpaid])
+        k = len(self._unpaid)  # the actions were kept clipped from below only: clip them above
+        u = np.minimum(np.concatenate([a for _, a, _ in self._unpaid]).reshape(k, self.n, self.nu), self._hi).reshape(k * self.n, self.nu)
         with np.errstate(all="ignore"):  # the rows that do not pay may hold NaN actions
             costs = np.asarray(self.task.step_cost_batch(self.conditions * len(self._unpaid), obs, u), dtype=np.float64)
         costs = costs.reshape(len(self._unpaid), self.n)
@@ -410,8 +416,9 @@ class MujocoBatch:
         return Outcome.from_judgements(judged, self._failure, self.returns)
 
     def observations(self) -> np.ndarray:
-        """All observations so far, shape (n, t+1, state_dim)."""
-        return np.stack(self._obs, axis=1)
+        """All observations so far, shape (n, t+1, state_dim) (a view of one step-major copy:
+        one concatenation of the steps, not a stack of a hundred)."""
+        return np.concatenate(self._obs).reshape(len(self._obs), self.n, -1).transpose(1, 0, 2)
 
     def close(self) -> None:
         if self._pool is not None:

@@ -193,6 +193,7 @@ class PendulumTask(MujocoTask):
         return np.array([condition.params["theta0"], condition.params.get("omega0", 0.0)], dtype=np.float64)
 
     obs_sites: ClassVar[tuple[str, ...]] = ()  # MujocoBatch's vectorised path: no sites needed
+    finite_observations: ClassVar[bool] = True  # cos, sin and the velocity of a finite state
 
     def observe(self, model: Any, data: Any, prev_obs: np.ndarray | None) -> np.ndarray:
         return self.observe_arrays(data.qpos[None], data.qvel[None], np.zeros((1, 0)), None)[0]
