@@ -71,8 +71,15 @@ def test_task_aware_hands_true_ids(tmp_path: Path):
     assert res.metrics["task_aware"] is True and res.metrics["task_id_accuracy"] is None
 
 
+def _default_sigint() -> None:
+    # a suite started in the background of a non-interactive shell passes SIGINT on ignored, and
+    # Python then installs no Ctrl-C handler: the child gets the disposition a terminal's has
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _cli(args: list[str]) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "clbench", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen([sys.executable, "-m", "clbench", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_sigint)
 
 
 KILL_ARGS = ["--method", "finetune", "--seq", SEQ, "--seed", "3", "--quiet", "--no-record", "--set", "epochs=60", "--set", "protocol.eval_limit=8"]
