@@ -196,9 +196,9 @@ def measure(task_name: str, args: argparse.Namespace) -> None:
     exact = [name for name in bounds if same[name] == 0.0]
     if exact:  # the lower bound is the fastest stepping that reproduces clbench's trajectories
         ratio = best["clbench evaluation"] / min(best[name] for name in exact)
-        print(f"ratio clbench / fastest bound with identical states: {ratio:.2f} (target <= 1.2)")
+        print(f"ratio clbench / fastest bound with identical states: {ratio:.3f} (target <= 1.2)")
     ratio = best["clbench evaluation"] / min(best[name] for name in bounds)
-    print(f"ratio clbench / fastest bound of all: {ratio:.2f}")
+    print(f"ratio clbench / fastest bound of all: {ratio:.3f}")
     if args.split and exact:
         floor = min(best[name] for name in exact)
         whole = best["clbench evaluation"]

@@ -50,13 +50,12 @@ def rollout(
     # ``act(obs, task_id)``, as the fault tests' stand-ins, through that
     act_at = getattr(method, "act_at", None) or (lambda o, i, t: method.act(o, i))
     check = not getattr(sim, "fails_non_finite_actions", False)  # the built-in batches do it themselves
+    n, action_dim = sim.n, task.action_dim
     for t in range(task.horizon):
         action = np.asarray(act_at(obs if padded_by_sim else pad_to(obs, state_dim), task_id, t), dtype=np.float64)
-        if action.ndim != 2 or action.shape[0] != sim.n or action.shape[1] < task.action_dim:
-            raise RuntimeError(
-                f"{type(method).__name__}.act returned shape {action.shape}, expected ({sim.n}, >= {task.action_dim})"
-            )
-        action = action[:, : task.action_dim]
+        if action.ndim != 2 or action.shape[0] != n or action.shape[1] < action_dim:
+            raise RuntimeError(f"{type(method).__name__}.act returned shape {action.shape}, expected ({n}, >= {action_dim})")
+        action = action[:, :action_dim]
         if check and not surely_finite(action):
             bad = ~np.isfinite(action).all(axis=1)
             sim.mark_failure(np.flatnonzero(bad), "nan_action")

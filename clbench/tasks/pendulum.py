@@ -199,14 +199,9 @@ class PendulumTask(MujocoTask):
         return self.observe_arrays(data.qpos[None], data.qvel[None], np.zeros((1, 0)), None)[0]
 
     def observe_arrays(self, qpos: np.ndarray, qvel: np.ndarray, sites: np.ndarray, prev_obs: np.ndarray | None) -> np.ndarray:
-        """[cos theta, sin theta, theta_dot] for every row at once (written in place: a call per
-        control step)."""
-        theta = qpos[:, 0]
-        obs = np.empty((theta.shape[0], 3))
-        np.cos(theta, out=obs[:, 0])
-        np.sin(theta, out=obs[:, 1])
-        obs[:, 2] = qvel[:, 0]
-        return obs
+        """[cos theta, sin theta, theta_dot] for every row at once (a call per control step:
+        three numpy calls)."""
+        return np.concatenate((np.cos(qpos), np.sin(qpos), qvel), axis=1)
 
     def batch(self, conditions: list[Condition]) -> MujocoBatch:
         # Contact-free, so mujoco.rollout's reset of warm starts at each call changes nothing
