@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 from types import SimpleNamespace
@@ -190,7 +191,10 @@ def test_acting_standardises_into_one_buffer_with_the_same_bits():
     again = stats.standardise_scratch(y)
     assert again is first and torch.equal(again, stats.standardise(y))  # the same buffer, overwritten
     other = stats.standardise_scratch(z)
-    assert other.shape == (2, 4) and torch.equal(other, stats.standardise(z))
+    assert other is not first and other.shape == (2, 4) and torch.equal(other, stats.standardise(z))
+    twin = copy.deepcopy(stats)  # a copy's buffer is its own, and its tensor still shows it
+    np.testing.assert_array_equal(twin.standardise_scratch(x).numpy(), stats.standardise(x).numpy())
+    assert torch.equal(stats.standardise_scratch(z), other)
 
 
 def test_pgpl_reconstruction_reduction_scales_only_the_training_term(tmp_path: Path):

@@ -280,10 +280,10 @@ def _set_speed(batch, row: int, speed: float) -> None:
 
 @pytest.mark.parametrize("backend", ["rollout", "loop"])
 def test_whole_batch_checks_fail_only_unsound_rows(backend: str):
-    """The batch decides that every row is sound from one whole-batch test (the states' sum of
-    squares below 1e12); when it fails the rows are told apart.  Large but legal speeds fail
-    nobody; a row past MuJoCo's limit fails alone, at the first step and later (MuJoCo would
-    reset its data to a state that looks fine: the batch's models have that reset disabled)."""
+    """The batch decides that every row is sound from two whole-batch tests (the states' sum of
+    squares below 1e12, the earliest row time one control step on); when either fails the rows
+    are told apart.  Large but legal speeds fail nobody; a row MuJoCo reset (its state looks fine,
+    its time rewound) fails alone, at the first step and later, and keeps a finite state."""
     from clbench.tasks.mujoco_sim import MujocoBatch
 
     task = make_task("pendulum@0")
@@ -297,13 +297,14 @@ def test_whole_batch_checks_fail_only_unsound_rows(backend: str):
     assert batch.outcome().failure == [""] * 5
     assert np.all(np.abs(batch.observations()[:, -1, 2]) > 8e5)
 
-    for row, at in ((1, 0), (3, 2)):
+    for row, at in ((1, 0), (3, 2)):  # past MuJoCo's limit: it resets that row's data in that step
         batch.reset()
         for t in range(4):
             if t == at:
                 _set_speed(batch, row, 1e11)
             batch.step(np.zeros((5, 1)))
         assert batch.outcome().failure == ["unstable_sim" if i == row else "" for i in range(5)]
+        assert np.isfinite(batch.datas[row].qpos).all() and np.isfinite(batch.datas[row].qvel).all()
 
 
 def test_reset_width_pads_what_the_batch_returns_only():

@@ -72,6 +72,13 @@ class RunningMoments(nn.Module):
         self.squares += (x64**2).sum(0)
         self._cache = None
 
+    def __getstate__(self) -> dict[str, Any]:
+        """A copy or pickle makes its own acting buffer: the array and its tensor, copied apart,
+        would no longer share memory."""
+        state = self.__dict__.copy()
+        state["_scratch"] = None
+        return state
+
     def _load_from_state_dict(self, *args: Any, **kwargs: Any) -> None:
         self._cache = None
         super()._load_from_state_dict(*args, **kwargs)

@@ -250,12 +250,12 @@ class MujocoTask(Task):
 
     @abstractmethod
     def model_for(self, condition: Condition) -> Any:
-        """An ``mujoco.MjModel`` for this condition (each condition may be its own variant), a
-        new one per call: ``MujocoBatch`` changes its options (it disables the automatic reset)."""
+        """An ``mujoco.MjModel`` for this condition (each condition may be its own variant)."""
 
     @abstractmethod
     def initial_state(self, condition: Condition) -> np.ndarray:
-        """Physical initial state x0 = concat(qpos, qvel) for this condition."""
+        """Physical initial state x0 = concat(qpos, qvel) for this condition: a function of the
+        condition alone (a batch computes it once, at its construction)."""
 
     @abstractmethod
     def observe(self, model: Any, data: Any, prev_obs: np.ndarray | None) -> np.ndarray:

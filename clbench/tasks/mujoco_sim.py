@@ -20,16 +20,15 @@ from clbench.tasks.base import Condition, MujocoTask, Outcome, surely_finite
 
 _STATE_LIMIT = 1e6  # |qpos|, |qvel| beyond this is a blown-up simulation
 _ALL_OK = object()  # MujocoBatch's checks: every stepped row is sound
-_NO_AUTORESET = int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
+_MIN = np.minimum.reduce
 _log = logging.getLogger("clbench.mujoco")
 
 
 def _mujoco_warning(message: str) -> None:
     """MuJoCo's text warnings (a blown-up qacc, too many contacts) go to the debug log.
 
-    clbench detects those states itself (from the state in ``MujocoBatch``, from the per-data
-    warning counters, which this does not touch, in ``control_step``) and records the row as
-    ``unstable_sim``; MuJoCo's default handler would instead print
+    clbench detects those states itself from the per-data warning counters, which this does not
+    touch, and records the row as ``unstable_sim``; MuJoCo's default handler would instead print
     every one and append it to MUJOCO_LOG.TXT in the user's working directory.
     """
     _log.debug("%s", message.strip())
@@ -83,6 +82,7 @@ def clip_to_ctrlrange(model: mujoco.MjModel, u: np.ndarray) -> np.ndarray:
     return np.clip(u, lo, hi)
 
 
+_RESET_WARNING_IDS = np.array([int(w) for w in _RESET_WARNINGS])
 _TIME_QPOS_QVEL = int(
     mujoco.mjtState.mjSTATE_TIME | mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL
 )
@@ -100,18 +100,20 @@ class MujocoBatch:
       with ``nan_action`` and keeps its last observation;
     - each live row then costs ``ctrl = u``, one ``mj_step(m, d, frame_skip)`` (one Python call
       instead of ``frame_skip``, same physics) and one ``mj_getState`` of (time, qpos, qvel);
-    - a row fails with ``unstable_sim`` when (qpos, qvel) is not finite or |qvel| >= 1e6, or when
-      the observation is not finite (tested only if the task does not declare
-      ``finite_observations``); it keeps its last observation and earns no more reward.  The
-      batch's models have MuJoCo's automatic reset disabled, so a bad qpos / qvel / qacc stays in
-      the state where this test sees it, instead of being replaced by a fine-looking reset state;
-      a sound row's physics is the same either way;
+    - a row fails with ``unstable_sim`` when MuJoCo reset its data after a bad qpos / qvel / qacc
+      (the state alone would then look fine; the reset rewinds the physics time, and at the first
+      step, where a rewind can go unseen, the warning counters are read), when ``mujoco.rollout``
+      stopped it early (it freezes a row at its first warning: its time falls behind), when
+      (qpos, qvel) is not finite or |qvel| >= 1e6, or when the observation is not finite (tested
+      only if the task does not declare ``finite_observations``); it keeps its last observation
+      and earns no more reward;
     - rewards are minus the task's step cost of the clipped action.  The costs of an episode are
       computed together, one ``step_cost_batch`` call over every step not yet paid, when the
       returns are read (``returns``, ``outcome``): the same per-row costs, subtracted in the same
       order, without a call per control step;
-    - the common case (every row alive and within limits) is checked with one whole-batch
-      reduction; only when it fails are the rows told apart.
+    - the common case (every row alive and within limits) is checked with two whole-batch
+      reductions (a sum of squares of every row's state, the earliest row time); only when one
+      fails are the rows told apart.
 
     The task's vectorised hooks (``MujocoTask``): with ``obs_sites`` set, the batch runs
     ``mj_kinematics`` per row (so site positions belong to the new qpos), gathers the sites'
@@ -121,8 +123,8 @@ class MujocoBatch:
     ``backend="rollout"`` steps the live rows with one ``mujoco.rollout`` call per control step
     (C loop, optional threads).  Warm starts are then reset at every control step, so results
     differ slightly from ``MujocoBatch`` (up to 7e-4 in an observation after 100 random-torque
-    steps on peg); faults are detected from the state as with the loop.  On 2 busy cores it was
-    no faster than the loop backend, which is the default.
+    steps on peg); faults are detected from the state and the physics time.  On 2 busy cores it
+    was no faster than the loop backend, which is the default.
     """
 
     fails_non_finite_actions = True  # BatchSim: ``step`` marks them, the evaluation need not
@@ -140,13 +142,14 @@ class MujocoBatch:
             raise ValueError("a batch needs at least one condition")
         self.backend = backend
         self.models = [task.model_for(c) for c in self.conditions]
-        for m in self.models:  # a bad state stays visible to the checks (see the class docstring)
-            m.opt.disableflags |= _NO_AUTORESET
-        self._initial_states = [task.initial_state(c) for c in self.conditions]  # a condition's x0 is fixed
+        self._initial_states = [task.initial_state(c) for c in self.conditions]  # a function of the condition
         self._datas = [mujoco.MjData(m) for m in self.models]
         self._datas_stale = False  # rollout backend without sites: MjData synced only when read
         m0 = self.models[0]
         self.nq, self.nv, self.nu = m0.nq, m0.nv, m0.nu
+        self._dt = m0.opt.timestep  # read once: each access through the binding builds an object
+        if any(m.opt.timestep != self._dt for m in self.models):  # the rows' shared clock needs one
+            raise ValueError(f"task {task.name!r}: the rows of a batch must share one timestep")
         self._lo = np.stack([m.actuator_ctrlrange[:, 0] for m in self.models])
         self._hi = np.stack([m.actuator_ctrlrange[:, 1] for m in self.models])
         sites = task.obs_sites
@@ -164,6 +167,10 @@ class MujocoBatch:
         self._phys = np.zeros((self.n, 1 + self.nq + self.nv))
         self._all_sites = np.zeros((self.n, m0.nsite, 3))
         self._no_sites = np.zeros((self.n, 0))
+        self._warn = np.zeros((self.n, len(self._datas[0].warning.number)), dtype=np.int64)
+        self._warn0 = np.zeros_like(self._warn)
+        autoreset_off = int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
+        self._check_warnings = any(m.opt.disableflags & autoreset_off for m in self.models)
         self._t = 0
         self._obs: list[np.ndarray] = []  # one (n, state_dim) array per time step
         self._returns = np.zeros(self.n)
@@ -193,6 +200,7 @@ class MujocoBatch:
             # the full physics state begins with (time, qpos, qvel): a view, not a second copy
             self._phys = self._full[:, : 1 + self.nq + self.nv]
         self._q, self._v = self._phys[:, 1 : 1 + self.nq], self._phys[:, 1 + self.nq :]  # views, fixed buffers
+        self._times = self._phys[:, 0]
         # every row's stepped states in one flat view (with the rollout backend, every substep's
         # full state: a test of them all bounds the last)
         self._flat_state = (self._substeps if backend == "rollout" else self._phys).reshape(-1)
@@ -265,6 +273,7 @@ class MujocoBatch:
                 if self._needs_sites:
                     np.copyto(self._all_sites[i], data.site_xpos)  # mj_forward computed them
             else:
+                self._warn0[i] = data.warning.number  # the loop's reset-warning baseline
                 self._read_row(i)
         first = self._observe_rows(np.arange(self.n), None)
         self._obs = [first]
@@ -296,10 +305,11 @@ class MujocoBatch:
             # np.clip's values in two calls, the second writing where the stepping reads (the
             # costs take this step's actions clipped the same way when they are paid)
             raised = np.maximum(action, self._lo)
+            clock = float(self._times[rows[0]])  # every live row's physics time (they step together)
             if self.backend == "rollout":
-                ok = self._step_rollout(rows, raised)
+                ok = self._step_rollout(rows, raised, clock)
             else:
-                ok = self._step_loop(rows, np.minimum(raised, self._hi))
+                ok = self._step_loop(rows, np.minimum(raised, self._hi), clock)
             obs = self._observe_rows(rows, prev)
             if ok is _ALL_OK and rows.size == self.n and (self._finite_obs or surely_finite(obs)):
                 out = obs
@@ -317,9 +327,10 @@ class MujocoBatch:
         self._t += 1
         return self._returned(out)
 
-    def _step_loop(self, rows: np.ndarray, u: np.ndarray) -> np.ndarray | object:
+    def _step_loop(self, rows: np.ndarray, u: np.ndarray, clock: float) -> np.ndarray | object:
         fs = self.task.frame_skip
         step, get_state, kin, copyto = mujoco.mj_step, mujoco.mj_getState, mujoco.mj_kinematics, np.copyto
+        check_warnings = self._check_warnings or self._t == 0
         needs_sites, views, us = self._vector_obs and self._site_ids.size > 0, self._views, list(u)
         for i in rows.tolist():
             m, d, ctrl, site_src, phys_row, site_dst = views[i]
@@ -329,9 +340,15 @@ class MujocoBatch:
             if needs_sites:
                 kin(m, d)
                 copyto(site_dst, site_src)
-        return self._checked(rows)
+            if check_warnings:
+                self._warn[i] = d.warning.number
+        if check_warnings:
+            new = np.any(self._warn[rows][:, _RESET_WARNING_IDS] > self._warn0[rows][:, _RESET_WARNING_IDS], axis=1)
+        else:
+            new = None
+        return self._checked(rows, clock, new)
 
-    def _step_rollout(self, rows: np.ndarray, raised: np.ndarray) -> np.ndarray | object:
+    def _step_rollout(self, rows: np.ndarray, raised: np.ndarray, clock: float) -> np.ndarray | object:
         """``raised``: the actions clipped from below; the upper clip writes every substep's control."""
         fs = self.task.frame_skip
         everyone = rows.size == self.n
@@ -353,28 +370,39 @@ class MujocoBatch:
             self._full[rows] = final
         if self._vector_obs and not self._needs_sites:  # observations come from _phys alone
             self._datas_stale = True
-            return self._checked(rows)
+            return self._checked(rows, clock, None)
         for k, i in enumerate(rows):
             m, d, _, site_src, _, site_dst = self._views[i]
             mujoco.mj_setState(m, d, final[k], _FULL)
             if self._vector_obs:
                 mujoco.mj_kinematics(m, d)
                 np.copyto(site_dst, site_src)
-        return self._checked(rows)
+        return self._checked(rows, clock, None)
 
-    def _checked(self, rows: np.ndarray) -> np.ndarray | object:
-        """Which stepped rows are sound: (qpos, qvel) finite and |qvel| < 1e6.
+    def _checked(self, rows: np.ndarray, clock: float, reset_warned: np.ndarray | None) -> np.ndarray | object:
+        """Which stepped rows are sound: (qpos, qvel) finite, |qvel| < 1e6, the physics time
+        advanced from ``clock`` by one control step to within dt / 2 (MuJoCo's automatic reset
+        after a bad qpos / qvel / qacc rewinds it; ``mujoco.rollout`` leaves a row it stopped
+        behind), no reset warning.
 
-        ``_ALL_OK`` when every row is, decided by one whole-batch test: the sum of squares of
-        every row's stepped state (the physics time too, which is small) below 1e12, which bounds
-        each |qpos|, |qvel| below 1e6 and is NaN or inf if any entry is not finite.  Only when it
-        fails are the rows told apart.
+        Live rows share one physics time: all start at 0 and take the same steps of one timestep,
+        and a row whose time fell behind is dead.  ``_ALL_OK`` when every row is sound, decided by
+        two whole-batch tests: the sum of squares of every row's stepped state (the time too,
+        which is small) below 1e12, which bounds each |qpos|, |qvel| below 1e6 and is NaN or inf
+        if any entry is not finite; and the earliest row time.  Only when one fails are the rows
+        told apart.  NaN compares False.
         """
-        if rows.size == self.n and np.dot(self._flat_state, self._flat_state) < _STATE_LIMIT * _STATE_LIMIT:
+        step, half_dt = self.task.frame_skip * self._dt, 0.5 * self._dt
+        if (rows.size == self.n
+                and np.dot(self._flat_state, self._flat_state) < _STATE_LIMIT * _STATE_LIMIT
+                and _MIN(self._times) > clock + step - half_dt  # time only moves on by dt or falls behind
+                and (reset_warned is None or not reset_warned.any())):
             return _ALL_OK
         p = self._phys[rows]
         finite = np.isfinite(p[:, 1:]).all(axis=1)
-        return finite & (np.abs(p[:, 1 + self.nq :]).max(axis=1, initial=0.0) < _STATE_LIMIT)
+        calm = np.abs(p[:, 1 + self.nq :]).max(axis=1, initial=0.0) < _STATE_LIMIT
+        ok = finite & calm & (np.abs(p[:, 0] - clock - step) < half_dt)
+        return ok if reset_warned is None else ok & ~reset_warned
 
     @property
     def returns(self) -> np.ndarray:
@@ -416,9 +444,9 @@ class MujocoBatch:
         return Outcome.from_judgements(judged, self._failure, self.returns)
 
     def observations(self) -> np.ndarray:
-        """All observations so far, shape (n, t+1, state_dim) (a view of one step-major copy:
-        one concatenation of the steps, not a stack of a hundred)."""
-        return np.concatenate(self._obs).reshape(len(self._obs), self.n, -1).transpose(1, 0, 2)
+        """All observations so far, shape (n, t+1, state_dim), C-contiguous (one concatenation
+        of the steps and one transposing copy: faster than stacking a hundred arrays)."""
+        return np.ascontiguousarray(np.concatenate(self._obs).reshape(len(self._obs), self.n, -1).transpose(1, 0, 2))
 
     def close(self) -> None:
         if self._pool is not None:
@@ -430,7 +458,8 @@ class MujocoConditionEnv(gym.Env):
     """A Gymnasium env for one condition of a ``MujocoTask``; episodes truncate at the horizon.
 
     Reward is minus the task's running cost; ``info['success']`` is set on the last step.
-    Seeds only matter for tasks with random initial states; the task conditions are fixed.
+    A condition fixes the initial state, so ``reset``'s seed changes nothing but Gymnasium's own
+    generator.
     """
 
     metadata = {"render_modes": []}
