@@ -174,7 +174,7 @@ class MujocoBatch:
         self._t = 0
         self._obs: list[np.ndarray] = []  # one (n, state_dim) array per time step
         self._returns = np.zeros(self.n)
-        # steps whose costs are not yet in _returns: (observations, actions clipped from below, paying rows
+        # steps whose costs are not yet in _returns: (observations, actions as kept, paying rows
         # or None for all)
         self._unpaid: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]] = []
         self._failure = [""] * self.n
@@ -195,8 +195,10 @@ class MujocoBatch:
             # next step's start (mujoco.rollout copies a strided start before it writes)
             self._substeps = np.zeros((self.n, fs, self._nstate))
             self._full = self._substeps[:, -1]
-            self._control = np.zeros((self.n, fs, self.nu))
-            self._hi_substeps = self._hi[:, None, :]  # the upper clip, broadcast over the substeps
+            # MuJoCo clamps each control to its range itself (the same value np.clip gives): the
+            # rollout can take the actions as they are, and the costs clip them when paid
+            clamp_off = int(mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL)
+            self._mujoco_clamps = all(m.actuator_ctrllimited.all() and not m.opt.disableflags & clamp_off for m in self.models)
             # the full physics state begins with (time, qpos, qvel): a view, not a second copy
             self._phys = self._full[:, : 1 + self.nq + self.nv]
         self._q, self._v = self._phys[:, 1 : 1 + self.nq], self._phys[:, 1 + self.nq :]  # views, fixed buffers
@@ -302,18 +304,18 @@ class MujocoBatch:
             rows = np.flatnonzero(self._alive)
         out = prev
         if rows.size:
-            # np.clip's values in two calls, the second writing where the stepping reads (the
-            # costs take this step's actions clipped the same way when they are paid)
-            raised = np.maximum(action, self._lo)
             clock = float(self._times[rows[0]])  # every live row's physics time (they step together)
+            # kept: this step's actions for the costs, which clip them to the control range when
+            # they are paid (np.clip's values; clipping twice changes nothing)
             if self.backend == "rollout":
-                ok = self._step_rollout(rows, raised, clock)
+                ok, kept = self._step_rollout(rows, action, clock)
             else:
-                ok = self._step_loop(rows, np.minimum(raised, self._hi), clock)
+                kept = np.minimum(np.maximum(action, self._lo), self._hi)  # np.clip's values, one call less
+                ok = self._step_loop(rows, kept, clock)
             obs = self._observe_rows(rows, prev)
             if ok is _ALL_OK and rows.size == self.n and (self._finite_obs or surely_finite(obs)):
                 out = obs
-                self._unpaid.append((obs, raised, None))
+                self._unpaid.append((obs, kept, None))
             else:
                 ok = (np.ones(rows.size, dtype=bool) if ok is _ALL_OK else ok) & np.isfinite(obs).all(axis=1)
                 good, failed = rows[ok], rows[~ok]
@@ -322,7 +324,7 @@ class MujocoBatch:
                 if failed.size:
                     self.mark_failure(failed, "unstable_sim")
                 if good.size:
-                    self._unpaid.append((out, raised, good))
+                    self._unpaid.append((out, kept, good))
         self._obs.append(out)
         self._t += 1
         return self._returned(out)
@@ -348,16 +350,19 @@ class MujocoBatch:
             new = None
         return self._checked(rows, clock, new)
 
-    def _step_rollout(self, rows: np.ndarray, raised: np.ndarray, clock: float) -> np.ndarray | object:
-        """``raised``: the actions clipped from below; the upper clip writes every substep's control."""
+    def _step_rollout(self, rows: np.ndarray, action: np.ndarray, clock: float) -> tuple[np.ndarray | object, np.ndarray]:
+        """Step ``rows``; returns their soundness and the step's actions kept for the costs (every
+        row's, a view of this step's own control array when every row steps)."""
         fs = self.task.frame_skip
         everyone = rows.size == self.n
         start = self._full if everyone else np.ascontiguousarray(self._full[rows])
-        if everyone:  # buffers reused from step to step; the states land where the next step starts
-            control, state = self._control, self._substeps
-            np.minimum(raised[:, None, :], self._hi_substeps, out=control)
+        if everyone:  # the states land where the next step starts
+            u = action if self._mujoco_clamps else np.minimum(np.maximum(action, self._lo), self._hi)
+            control, state = u[:, None, :].repeat(fs, axis=1), self._substeps
+            kept = control[:, 0]
         else:
-            control = np.repeat(np.minimum(raised, self._hi)[rows][:, None, :], fs, axis=1)
+            kept = np.minimum(np.maximum(action, self._lo), self._hi)
+            control = np.repeat(kept[rows][:, None, :], fs, axis=1)
             state = np.empty((rows.size, fs, self._nstate))
         # no sensor data is read; a chunk size only matters with threads
         self._pool.rollout(
@@ -370,14 +375,14 @@ class MujocoBatch:
             self._full[rows] = final
         if self._vector_obs and not self._needs_sites:  # observations come from _phys alone
             self._datas_stale = True
-            return self._checked(rows, clock, None)
+            return self._checked(rows, clock, None), kept
         for k, i in enumerate(rows):
             m, d, _, site_src, _, site_dst = self._views[i]
             mujoco.mj_setState(m, d, final[k], _FULL)
             if self._vector_obs:
                 mujoco.mj_kinematics(m, d)
                 np.copyto(site_dst, site_src)
-        return self._checked(rows, clock, None)
+        return self._checked(rows, clock, None), kept
 
     def _checked(self, rows: np.ndarray, clock: float, reset_warned: np.ndarray | None) -> np.ndarray | object:
         """Which stepped rows are sound: (qpos, qvel) finite, |qvel| < 1e6, the physics time
@@ -416,8 +421,9 @@ class MujocoBatch:
         if not self._unpaid:
             return
         obs = np.concatenate([o for o, _, _ in self._unpaid])
-        k = len(self._unpaid)  # the actions were kept clipped from below only: clip them above
-        u = np.minimum(np.concatenate([a for _, a, _ in self._unpaid]).reshape(k, self.n, self.nu), self._hi).reshape(k * self.n, self.nu)
+        k = len(self._unpaid)  # the kept actions, clipped to the control range (again, for some)
+        kept = np.concatenate([a for _, a, _ in self._unpaid]).reshape(k, self.n, self.nu)
+        u = np.minimum(np.maximum(kept, self._lo), self._hi).reshape(k * self.n, self.nu)
         with np.errstate(all="ignore"):  # the rows that do not pay may hold NaN actions
             costs = np.asarray(self.task.step_cost_batch(self.conditions * len(self._unpaid), obs, u), dtype=np.float64)
         costs = costs.reshape(len(self._unpaid), self.n)
