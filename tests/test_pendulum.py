@@ -193,8 +193,9 @@ def test_cost_expansion_matches_finite_differences():
 
 
 def test_pendulum_rollout_backend_equals_the_loop_and_syncs_mjdata_when_read():
-    """The pendulum steps through mujoco.rollout (contact-free: warm starts don't matter); its
-    MjData are synced only when read, and must then hold the same state as the loop's."""
+    """The pendulum steps through mujoco.rollout (contact-free: warm starts don't matter) with
+    the actions unclipped (MuJoCo clamps them); its states and returns equal the loop's, which
+    clips them itself, and its MjData are synced only when read, to the loop's state."""
     from clbench.tasks.mujoco_sim import MujocoBatch
 
     task = make_task("pendulum@2")
@@ -203,9 +204,11 @@ def test_pendulum_rollout_backend_equals_the_loop_and_syncs_mjdata_when_read():
     assert fast.backend == "rollout"
     rng = np.random.default_rng(3)
     fast.reset(), loop.reset()
+    assert fast._mujoco_clamps  # past the +-3 Nm limit, MuJoCo's own clamp must give the loop's clip
     for _ in range(40):
-        u = rng.uniform(-3, 3, (len(conds), 1))
+        u = rng.uniform(-5, 5, (len(conds), 1))
         np.testing.assert_array_equal(fast.step(u), loop.step(u))
+    np.testing.assert_array_equal(fast.returns, loop.returns)
     for m, a, b in zip(loop.models, fast.datas, loop.datas):
         np.testing.assert_array_equal(a.qpos, b.qpos)
         np.testing.assert_array_equal(a.qvel, b.qvel)
