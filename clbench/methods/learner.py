@@ -97,21 +97,21 @@ class RunningMoments(nn.Module):
     def standardise(self, x: np.ndarray) -> torch.Tensor:
         """(x - mean) / std in float32, as torch would compute it, but in numpy: acting does this
         once per control step, and each torch op on a small array costs ~15 us, numpy's ~2 us."""
+        return torch.from_numpy(self._standardised_into(x, np.empty(x.shape, dtype=np.float32)))
+
+    def _standardised_into(self, x: np.ndarray, z: np.ndarray) -> np.ndarray:
         _, _, mean, std = self._cached()
-        z = np.subtract(x, mean, dtype=np.float32)  # x rounded to float32 first, as astype would
-        return torch.from_numpy(np.divide(z, std, out=z))
+        np.subtract(x, mean, out=z, dtype=np.float32)  # x rounded to float32 first, as astype would
+        return np.divide(z, std, out=z)
 
     def standardise_scratch(self, x: np.ndarray) -> torch.Tensor:
         """``standardise`` into one buffer kept from call to call, returned as the same tensor each
         time: for acting, whose forward is done with its input before the next control step."""
-        _, _, mean, std = self._cached()
         if self._scratch is None or self._scratch[0].shape != x.shape:
             z = np.empty(x.shape, dtype=np.float32)
             self._scratch = (z, torch.from_numpy(z))
-        z, tensor = self._scratch
-        np.subtract(x, mean, out=z, dtype=np.float32)
-        np.divide(z, std, out=z)
-        return tensor
+        self._standardised_into(x, self._scratch[0])
+        return self._scratch[1]
 
     def unstandardise(self, y: torch.Tensor) -> np.ndarray:
         """y * std + mean in float32 (numpy, as ``standardise``), returned as float64."""

@@ -229,6 +229,10 @@ class MujocoBatch:
             mujoco.mj_kinematics(m, d)
             np.copyto(site_dst, site_src)
 
+    def _clipped(self, actions: np.ndarray) -> np.ndarray:
+        """Actions (..., n, nu) clipped to each row's control range: np.clip's values, one call less."""
+        return np.minimum(np.maximum(actions, self._lo), self._hi)
+
     def _take(self, array: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """``array[rows]``, without the copy when ``rows`` is every row (the common case)."""
         return array if rows.size == self.n else array[rows]
@@ -310,7 +314,7 @@ class MujocoBatch:
             if self.backend == "rollout":
                 ok, kept = self._step_rollout(rows, action, clock)
             else:
-                kept = np.minimum(np.maximum(action, self._lo), self._hi)  # np.clip's values, one call less
+                kept = self._clipped(action)
                 ok = self._step_loop(rows, kept, clock)
             obs = self._observe_rows(rows, prev)
             if ok is _ALL_OK and rows.size == self.n and (self._finite_obs or surely_finite(obs)):
@@ -357,11 +361,11 @@ class MujocoBatch:
         everyone = rows.size == self.n
         start = self._full if everyone else np.ascontiguousarray(self._full[rows])
         if everyone:  # the states land where the next step starts
-            u = action if self._mujoco_clamps else np.minimum(np.maximum(action, self._lo), self._hi)
+            u = action if self._mujoco_clamps else self._clipped(action)
             control, state = u[:, None, :].repeat(fs, axis=1), self._substeps
             kept = control[:, 0]
         else:
-            kept = np.minimum(np.maximum(action, self._lo), self._hi)
+            kept = self._clipped(action)
             control = np.repeat(kept[rows][:, None, :], fs, axis=1)
             state = np.empty((rows.size, fs, self._nstate))
         # no sensor data is read; a chunk size only matters with threads
@@ -423,10 +427,10 @@ class MujocoBatch:
         obs = np.concatenate([o for o, _, _ in self._unpaid])
         k = len(self._unpaid)  # the kept actions, clipped to the control range (again, for some)
         kept = np.concatenate([a for _, a, _ in self._unpaid]).reshape(k, self.n, self.nu)
-        u = np.minimum(np.maximum(kept, self._lo), self._hi).reshape(k * self.n, self.nu)
+        u = self._clipped(kept).reshape(k * self.n, self.nu)
         with np.errstate(all="ignore"):  # the rows that do not pay may hold NaN actions
-            costs = np.asarray(self.task.step_cost_batch(self.conditions * len(self._unpaid), obs, u), dtype=np.float64)
-        costs = costs.reshape(len(self._unpaid), self.n)
+            costs = np.asarray(self.task.step_cost_batch(self.conditions * k, obs, u), dtype=np.float64)
+        costs = costs.reshape(k, self.n)
         if any(paying is not None for _, _, paying in self._unpaid):
             pays = np.ones(costs.shape, dtype=bool)
             for k, (_, _, paying) in enumerate(self._unpaid):
