@@ -147,19 +147,19 @@ def measure(task_name: str, args: argparse.Namespace) -> None:
     scratch = [mujoco.MjData(models[0])]
 
     def lower_bound_rollout() -> np.ndarray:
-        """The same physics in C: one mujoco.rollout call per control step for all rows."""
-        state = np.empty((n, nstate))
+        """The same physics in C: one mujoco.rollout call per control step for all rows, each step
+        starting from the last substep's states where the previous call wrote them (as clbench)."""
+        out = np.empty((n, fs, nstate))
+        state = out[:, -1]
         for k, (m, d, x) in enumerate(zip(models, datas, x0)):
             set_physical_state(m, d, x)
             mujoco.mj_getState(m, d, state[k], full)
-        out = np.empty((n, fs, nstate))
         for t in range(T):
             with torch.no_grad():
                 method.net(obs)
-            ctrl = np.ascontiguousarray(np.repeat(controls[t][:, None, :], fs, axis=1))
+            ctrl = controls[t][:, None, :].repeat(fs, axis=1)
             pool.rollout(models, scratch, state, ctrl, skip_checks=True, nstep=fs, state=out)
-            state = np.ascontiguousarray(out[:, -1])
-        return state
+        return state.copy()
 
     bounds = {"lower bound: mj_step loop + 1 forward/step": lower_bound, "lower bound: mujoco.rollout + 1 forward/step": lower_bound_rollout}
     parts = {"clbench evaluation": ours}

@@ -46,15 +46,19 @@ def rollout(
     obs = sim.reset(width=state_dim) if padded_by_sim else sim.reset()
     if on_step is not None:
         on_step(sim, 0)
-    # a Method's act_at (the step index for policies that read the time); anything else with an
-    # ``act(obs, task_id)``, as the fault tests' stand-ins, through that
-    act_at = getattr(method, "act_at", None) or (lambda o, i, t: method.act(o, i))
+    # a Method's act_at when it reads the step index (the GPS methods' time-varying policies),
+    # else ``act`` (the fault tests' stand-ins have only that)
+    act_at = getattr(method, "act_at", None)
+    reads_time = act_at is not None and getattr(type(method), "act_at", None) is not Method.act_at
+    act = None if reads_time else method.act
     check = not getattr(sim, "fails_non_finite_actions", False)  # the built-in batches do it themselves
     n, action_dim = sim.n, task.action_dim
     for t in range(task.horizon):
-        action = np.asarray(act_at(obs if padded_by_sim else pad_to(obs, state_dim), task_id, t), dtype=np.float64)
-        if action.ndim != 2 or action.shape[0] != n or action.shape[1] < action_dim:
-            raise RuntimeError(f"{type(method).__name__}.act returned shape {action.shape}, expected ({n}, >= {action_dim})")
+        policy_input = obs if padded_by_sim else pad_to(obs, state_dim)
+        action = np.asarray(act_at(policy_input, task_id, t) if reads_time else act(policy_input, task_id), dtype=np.float64)
+        shape = action.shape
+        if len(shape) != 2 or shape[0] != n or shape[1] < action_dim:
+            raise RuntimeError(f"{type(method).__name__}.act returned shape {shape}, expected ({n}, >= {action_dim})")
         action = action[:, :action_dim]
         if check and not surely_finite(action):
             bad = ~np.isfinite(action).all(axis=1)

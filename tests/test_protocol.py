@@ -162,6 +162,43 @@ def test_crafted_pickle_checkpoint_is_refused(tmp_path: Path):
     assert not (tmp_path / "pwned").exists()
 
 
+def test_the_evaluation_calls_act_at_only_when_a_policy_reads_the_time():
+    """A method whose class overrides ``act_at`` gets every step's index; one that only has
+    ``act`` (or inherits the base ``act_at``) is called through ``act``; a stand-in with only
+    ``act_at`` is called through it."""
+    from clbench.evaluation import rollout
+    from clbench.methods.base import Method
+    from clbench.registry import make_task
+
+    task = make_task("pendulum@0")
+    conds = task.test_conditions()[:3]
+    calls: list[object] = []
+
+    class Timed:
+        def act(self, obs, task_id):
+            calls.append("act")
+            return np.zeros((obs.shape[0], 1))
+
+        def act_at(self, obs, task_id, t):
+            calls.append(t)
+            return self.act(obs, task_id)
+
+    class Plain(Timed):
+        act_at = Method.act_at  # the base class's: a Method that does not read the time
+
+    class OnlyAtTime:
+        def act_at(self, obs, task_id, t):
+            calls.append(t)
+            return np.zeros((obs.shape[0], 1))
+
+    for policy, expected in ((Timed(), [x for t in range(task.horizon) for x in (t, "act")]),
+                             (Plain(), ["act"] * task.horizon),
+                             (OnlyAtTime(), list(range(task.horizon)))):
+        calls.clear()
+        rollout(policy, task, 0, conds, task.state_dim)
+        assert calls == expected
+
+
 def test_nan_actions_fail_the_episode_and_the_run_goes_on(tmp_path: Path):
     from clbench.evaluation import rollout
     from clbench.registry import make_task

@@ -230,9 +230,11 @@ class TeacherLearner(Method):
             ctx.log("train/policy_loss", float(total) / steps_per_epoch, first_epoch + epoch)
             ctx.progress(epoch + 1, epochs)
 
-    @torch.no_grad()
     def act(self, obs: np.ndarray, task_id: int) -> np.ndarray:
-        return self.y_stats.unstandardise(self.net(self.x_stats.standardise_scratch(obs)))
+        # a with-block, not the decorator: one control step's call, and the decorator adds two
+        # frames and a new context object per call
+        with torch.no_grad():
+            return self.y_stats.unstandardise(self.net(self.x_stats.standardise_scratch(obs)))
 
     def state_dict(self) -> dict[str, Any]:
         return {

@@ -108,9 +108,9 @@ class PackNet(TeacherLearner):
             self._nets[task_id] = net
         return self._nets[task_id]
 
-    @torch.no_grad()
     def act(self, obs: np.ndarray, task_id: int) -> np.ndarray:
-        return self.y_stats.unstandardise(self._net_for(task_id)(self.x_stats.standardise_scratch(obs)))
+        with torch.no_grad():  # (a with-block, as ``TeacherLearner.act``)
+            return self.y_stats.unstandardise(self._net_for(task_id)(self.x_stats.standardise_scratch(obs)))
 
     def state_dict(self) -> dict[str, Any]:
         return {**super().state_dict(), "owner": dict(self.owner)}

@@ -219,13 +219,13 @@ class PGPL(Method):
             self.rec_losses.append(float(self.vae.reconstruction_loss(x).mean()))
             self.primitive_means.append(self.vae.encode(x)[0].mean(0).tolist())
 
-    @torch.no_grad()
     def act(self, obs: np.ndarray, task_id: int) -> np.ndarray:
         if not self.heads:  # before any task: the untrained first head's architecture, zero output
             return np.zeros((obs.shape[0], self.spec.action_dim))
         k = min(max(task_id, 0), len(self.heads) - 1)
-        mu, _ = self.vae.encode(self.x_stats[k].standardise_scratch(obs))
-        return self.y_stats[k].unstandardise(self.heads[k](mu))
+        with torch.no_grad():  # (a with-block, as ``TeacherLearner.act``)
+            mu, _ = self.vae.encode(self.x_stats[k].standardise_scratch(obs))
+            return self.y_stats[k].unstandardise(self.heads[k](mu))
 
     @torch.no_grad()
     def probe_loss(self, probe: np.ndarray, candidate: int) -> float:

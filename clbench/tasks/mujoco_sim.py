@@ -112,8 +112,9 @@ class MujocoBatch:
       returns are read (``returns``, ``outcome``): the same per-row costs, subtracted in the same
       order, without a call per control step;
     - the common case (every row alive and within limits) is checked with two whole-batch
-      reductions (a sum of squares of every row's state, the earliest row time); only when one
-      fails are the rows told apart.
+      reductions (a sum of squares of every row's state, the earliest row time against the
+      rows' shared clock, ``t`` control steps from 0); only when one fails are the rows told
+      apart.
 
     The task's vectorised hooks (``MujocoTask``): with ``obs_sites`` set, the batch runs
     ``mj_kinematics`` per row (so site positions belong to the new qpos), gathers the sites'
@@ -150,6 +151,8 @@ class MujocoBatch:
         self._dt = m0.opt.timestep  # read once: each access through the binding builds an object
         if any(m.opt.timestep != self._dt for m in self.models):  # the rows' shared clock needs one
             raise ValueError(f"task {task.name!r}: the rows of a batch must share one timestep")
+        self._step_time = task.frame_skip * self._dt  # one control step of physics time
+        self._action_shape = (self.n, self.nu)
         self._lo = np.stack([m.actuator_ctrlrange[:, 0] for m in self.models])
         self._hi = np.stack([m.actuator_ctrlrange[:, 1] for m in self.models])
         sites = task.obs_sites
@@ -241,15 +244,15 @@ class MujocoBatch:
         """Observations of ``rows`` from the state already in their data."""
         if self._vector_obs:
             if rows.size == self.n:
-                q, v = self._q, self._v
+                q, v, before = self._q, self._v, prev
             else:
                 p = self._phys[rows]
-                q, v = p[:, 1 : 1 + self.nq], p[:, 1 + self.nq :]
+                q, v, before = p[:, 1 : 1 + self.nq], p[:, 1 + self.nq :], None if prev is None else prev[rows]
             if self._site_ids.size:
                 sites = self._take(self._all_sites, rows)[:, self._site_ids].reshape(rows.size, 3 * self._site_ids.size)
             else:
                 sites = self._no_sites if rows.size == self.n else np.zeros((rows.size, 0))
-            obs = np.asarray(self.task.observe_arrays(q, v, sites, None if prev is None else self._take(prev, rows)), dtype=np.float64)
+            obs = np.asarray(self.task.observe_arrays(q, v, sites, before), dtype=np.float64)
             # q and v may be views of the batch's own buffers now: the history must not alias them
             if obs.base is not None and (np.may_share_memory(obs, self._phys) or np.may_share_memory(obs, self._all_sites)):
                 obs = obs.copy()
@@ -296,8 +299,8 @@ class MujocoBatch:
 
     def step(self, action: np.ndarray) -> np.ndarray:
         action = np.asarray(action, dtype=np.float64)
-        if action.shape != (self.n, self.nu):
-            raise ValueError(f"action must have shape {(self.n, self.nu)}, got {action.shape}")
+        if action.shape != self._action_shape:
+            raise ValueError(f"action must have shape {self._action_shape}, got {action.shape}")
         prev = self._obs[-1]
         if self._all_alive and surely_finite(action):  # the common case, without row bookkeeping
             rows = self._every
@@ -308,7 +311,9 @@ class MujocoBatch:
             rows = np.flatnonzero(self._alive)
         out = prev
         if rows.size:
-            clock = float(self._times[rows[0]])  # every live row's physics time (they step together)
+            # every live row's physics time: all start at 0 and take the same steps together (a
+            # product, not the rows' accumulated sum, which _checked allows half a timestep)
+            clock = self._t * self._step_time
             # kept: this step's actions for the costs, which clip them to the control range when
             # they are paid (np.clip's values; clipping twice changes nothing)
             if self.backend == "rollout":
@@ -401,7 +406,7 @@ class MujocoBatch:
         if any entry is not finite; and the earliest row time.  Only when one fails are the rows
         told apart.  NaN compares False.
         """
-        step, half_dt = self.task.frame_skip * self._dt, 0.5 * self._dt
+        step, half_dt = self._step_time, 0.5 * self._dt
         if (rows.size == self.n
                 and np.dot(self._flat_state, self._flat_state) < _STATE_LIMIT * _STATE_LIMIT
                 and _MIN(self._times) > clock + step - half_dt  # time only moves on by dt or falls behind
