@@ -21,7 +21,12 @@ the arm hangs and touches nothing) is the case where the rollout bound is the sa
 
 ``--split`` also times clbench's evaluation with two of its parts taken out, interleaved with
 the rest: the policy's normalisation (``act`` replaced by the bound's bare forward) and the
-episode's outcome (costs, judging), so the gap to the bound can be told apart.
+episode's outcome (costs, judging), so the gap to the bound can be told apart.  For a task
+stepped by ``mujoco.rollout`` that observes from the state alone (the pendulum) it also times a
+hand-fused loop: the bound plus only the numpy work an evaluation cannot skip (the policy's
+standardising in and out, the control array, the two whole-batch soundness reductions, the
+observation and its padding), with no checks of the actions, no bookkeeping and no outcome:
+the floor of a per-step pass in numpy.
 
 A family or sequence (``--task pendulum``) measures each of its tasks in turn.
 """
@@ -161,10 +166,40 @@ def measure(task_name: str, args: argparse.Namespace) -> None:
             pool.rollout(models, scratch, state, ctrl, skip_checks=True, nstep=fs, state=out)
         return state.copy()
 
+    def hand_fused() -> np.ndarray:
+        """The rollout bound plus the per-step numpy work no evaluation can skip, in one loop."""
+        out = np.zeros((n, fs, nstate))
+        state, flat = out[:, -1], out.reshape(-1)
+        for k, (m, d, x) in enumerate(zip(models, datas, x0)):
+            set_physical_state(m, d, x)
+            mujoco.mj_getState(m, d, state[k], full)
+        nq = models[0].nq
+        q, v, times = state[:, 1 : 1 + nq], state[:, 1 + nq : 1 + nq + models[0].nv], state[:, 0]
+        _, _, x_mean, x_std = method.x_stats._cached()
+        _, _, y_mean, y_std = method.y_stats._cached()
+        z = np.empty((n, args.state_dim), dtype=np.float32)
+        z_tensor = torch.from_numpy(z)
+        padding = np.zeros((n, args.state_dim - task.state_dim))
+        seen = task.observe_arrays(q, v, np.zeros((n, 0)), None)
+        for _ in range(T):
+            np.subtract(np.concatenate((seen, padding), axis=1), x_mean, out=z, dtype=np.float32)
+            np.divide(z, x_std, out=z)
+            with torch.no_grad():
+                y = method.net(z_tensor)
+            a = np.multiply(y.numpy(), y_std)
+            np.add(a, y_mean, out=a)
+            ctrl = a.astype(np.float64)[:, None, : task.action_dim].repeat(fs, axis=1)
+            pool.rollout(models, scratch, state, ctrl, skip_checks=True, nstep=fs, state=out)
+            assert np.dot(flat, flat) < 1e12 and np.minimum.reduce(times) > 0.0
+            seen = task.observe_arrays(q, v, np.zeros((n, 0)), seen)
+        return state.copy()
+
     bounds = {"lower bound: mj_step loop + 1 forward/step": lower_bound, "lower bound: mujoco.rollout + 1 forward/step": lower_bound_rollout}
     parts = {"clbench evaluation": ours}
     if args.split:
         parts |= {"clbench, act = the bare forward": ours_forward_only, "clbench without the outcome": ours_without_outcome}
+        if getattr(sim, "backend", "") == "rollout" and task.obs_sites is not None and not task.obs_sites:
+            parts["hand-fused loop (the floor of a numpy pass)"] = hand_fused
     best = {name: float("inf") for name in (*parts, *bounds)}
     for _ in range(args.repeats):  # interleaved, best of N
         for name, fn in (*parts.items(), *bounds.items()):
@@ -208,6 +243,11 @@ def measure(task_name: str, args: argparse.Namespace) -> None:
         print(f"above the bound, per control step: normalisation {norm / T * 1e6:.1f} us, outcome {outcome / T * 1e6:.1f} us, "
               f"the batch's stepping, checks, observations and the loop {rest / T * 1e6:.1f} us "
               f"(the bound {floor / T * 1e6:.1f} us)")
+    fused = "hand-fused loop (the floor of a numpy pass)"
+    if args.split and exact and fused in best:
+        gap = float(np.max(np.abs(hand_fused()[:, 1 : 1 + nq + nv] - reference)))
+        print(f"ratio hand-fused loop / fastest bound with identical states: {best[fused] / floor:.3f} "
+              f"(final state vs clbench: max |diff| {gap:.1e})")
 
 
 if __name__ == "__main__":

@@ -130,12 +130,16 @@ def test_the_readme_plugin_runs_as_written(tmp_path: Path, isolated_cache: Path)
 
 @pytest.mark.slow
 @pytest.mark.integration
-def test_the_readme_sb3_snippet_runs_as_written(isolated_cache: Path):
+def test_the_readme_sb3_snippet_runs_as_written(isolated_cache: Path, tmp_path: Path):
     (code,) = [b for b in re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S) if "SAC(" in b]
     # one torch thread, as clbench runs: SB3's default of every core is 20x slower on a shared machine
-    env = dict(os.environ, CLBENCH_CACHE=str(isolated_cache), PYTHONWARNINGS="error::UserWarning", OMP_NUM_THREADS="1")
+    # SB3's default logger, which the snippet keeps, makes a log folder: in the test's own directory
+    logs = tmp_path / "sb3-logs"
+    env = dict(os.environ, CLBENCH_CACHE=str(isolated_cache), PYTHONWARNINGS="error::UserWarning", OMP_NUM_THREADS="1",
+               SB3_LOGDIR=str(logs))
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]  # both checkers pass without a warning
+    assert logs.is_dir()  # SB3 logged there, not to a new SB3-<date> folder in the temp dir
 
 
 @pytest.mark.parametrize("code", [
