@@ -151,14 +151,20 @@ def measure(task_name: str, args: argparse.Namespace) -> None:
     nstate = mujoco.mj_stateSize(models[0], full)
     scratch = [mujoco.MjData(models[0])]
 
-    def lower_bound_rollout() -> np.ndarray:
-        """The same physics in C: one mujoco.rollout call per control step for all rows, each step
-        starting from the last substep's states where the previous call wrote them (as clbench)."""
-        out = np.empty((n, fs, nstate))
+    def substeps_from_x0() -> tuple[np.ndarray, np.ndarray]:
+        """Every substep's full state of a step (mujoco.rollout's output) and its last substep's
+        view, set to the initial states: each step starts where the previous call wrote them."""
+        out = np.zeros((n, fs, nstate))
         state = out[:, -1]
         for k, (m, d, x) in enumerate(zip(models, datas, x0)):
             set_physical_state(m, d, x)
             mujoco.mj_getState(m, d, state[k], full)
+        return out, state
+
+    def lower_bound_rollout() -> np.ndarray:
+        """The same physics in C: one mujoco.rollout call per control step for all rows, each step
+        starting from the last substep's states where the previous call wrote them (as clbench)."""
+        out, state = substeps_from_x0()
         for t in range(T):
             with torch.no_grad():
                 method.net(obs)
@@ -168,15 +174,11 @@ def measure(task_name: str, args: argparse.Namespace) -> None:
 
     def hand_fused() -> np.ndarray:
         """The rollout bound plus the per-step numpy work no evaluation can skip, in one loop."""
-        out = np.zeros((n, fs, nstate))
-        state, flat = out[:, -1], out.reshape(-1)
-        for k, (m, d, x) in enumerate(zip(models, datas, x0)):
-            set_physical_state(m, d, x)
-            mujoco.mj_getState(m, d, state[k], full)
-        nq = models[0].nq
+        out, state = substeps_from_x0()
+        flat, nq = out.reshape(-1), models[0].nq
         q, v, times = state[:, 1 : 1 + nq], state[:, 1 + nq : 1 + nq + models[0].nv], state[:, 0]
-        _, _, x_mean, x_std = method.x_stats._cached()
-        _, _, y_mean, y_std = method.y_stats._cached()
+        x_mean, x_std = (s.numpy() for s in method.x_stats.mean_std())
+        y_mean, y_std = (s.numpy() for s in method.y_stats.mean_std())
         z = np.empty((n, args.state_dim), dtype=np.float32)
         z_tensor = torch.from_numpy(z)
         padding = np.zeros((n, args.state_dim - task.state_dim))

@@ -379,12 +379,12 @@ class MujocoBatch:
             skip_checks=True, nstep=fs, state=state,
             chunk_size=max(1, rows.size // (4 * self._nthread)) if self._nthread else None,
         )
-        final = state[:, -1]
         if not everyone:  # (with everyone, they are there already)
-            self._full[rows] = final
+            self._full[rows] = state[:, -1]
         if self._vector_obs and not self._needs_sites:  # observations come from _phys alone
             self._datas_stale = True
             return self._checked(rows, clock, None), kept
+        final = state[:, -1]
         for k, i in enumerate(rows):
             m, d, _, site_src, _, site_dst = self._views[i]
             mujoco.mj_setState(m, d, final[k], _FULL)
@@ -438,10 +438,10 @@ class MujocoBatch:
         costs = costs.reshape(k, self.n)
         if any(paying is not None for _, _, paying in self._unpaid):
             pays = np.ones(costs.shape, dtype=bool)
-            for k, (_, _, paying) in enumerate(self._unpaid):
+            for step, (_, _, paying) in enumerate(self._unpaid):
                 if paying is not None:
-                    pays[k] = False
-                    pays[k, paying] = True
+                    pays[step] = False
+                    pays[step, paying] = True
             costs = np.where(pays, costs, 0.0)  # r - 0.0 is r, bit for bit
         # r - c_1 - c_2 - ... in that order for every row at once (accumulate is sequential)
         self._returns[:] = np.subtract.accumulate(np.vstack([self._returns[None], costs]), axis=0)[-1]
