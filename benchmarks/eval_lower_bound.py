@@ -177,8 +177,9 @@ def measure(task_name: str, args: argparse.Namespace) -> None:
         out, state = substeps_from_x0()
         flat, nq = out.reshape(-1), models[0].nq
         q, v, times = state[:, 1 : 1 + nq], state[:, 1 + nq : 1 + nq + models[0].nv], state[:, 0]
-        x_mean, x_std = (s.numpy() for s in method.x_stats.mean_std())
-        y_mean, y_std = (s.numpy() for s in method.y_stats.mean_std())
+        # the statistics tiled to the batch's shapes: one inner loop per numpy call, not one per row
+        x_mean, x_std = (np.broadcast_to(s.numpy(), (n, args.state_dim)).copy() for s in method.x_stats.mean_std())
+        y_mean, y_std = (np.broadcast_to(s.numpy(), (n, spec.action_dim)).copy() for s in method.y_stats.mean_std())
         z = np.empty((n, args.state_dim), dtype=np.float32)
         z_tensor = torch.from_numpy(z)
         padding = np.zeros((n, args.state_dim - task.state_dim))

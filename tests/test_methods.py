@@ -178,23 +178,38 @@ def test_running_moments_floor_keeps_near_constant_dims_sane():
 
 
 def test_acting_standardises_into_one_buffer_with_the_same_bits():
-    """``standardise_scratch`` (acting, once per control step) gives ``standardise``'s float32
-    bits in a buffer it reuses while the batch shape stays, and a new one when it changes."""
-    from clbench.methods.learner import RunningMoments
+    """``act_standardised`` (acting, once per control step) gives the bits of ``standardise``,
+    the forward and ``unstandardise`` in turn (which broadcast the statistics; acting tiles them),
+    through a buffer kept per batch shape, made anew when the statistics change and never shared
+    by a copy."""
+    from clbench.methods.learner import RunningMoments, act_standardised
 
-    stats = RunningMoments(4)
     rng = np.random.default_rng(1)
-    stats.update(rng.normal(3.0, 2.0, (200, 4)))
+    x_stats, y_stats = RunningMoments(4), RunningMoments(3)
+    x_stats.update(rng.normal(3.0, 2.0, (200, 4)))
+    y_stats.update(rng.normal(-1.0, 0.5, (200, 3)))
+    net = torch.nn.Linear(4, 3)
     x, y, z = rng.normal(0, 5, (6, 4)), rng.normal(0, 5, (6, 4)), rng.normal(0, 5, (2, 4))
-    first = stats.standardise_scratch(x)
-    assert first.dtype == torch.float32 and torch.equal(first, stats.standardise(x))
-    again = stats.standardise_scratch(y)
-    assert again is first and torch.equal(again, stats.standardise(y))  # the same buffer, overwritten
-    other = stats.standardise_scratch(z)
-    assert other is not first and other.shape == (2, 4) and torch.equal(other, stats.standardise(z))
-    twin = copy.deepcopy(stats)  # a copy's buffer is its own, and its tensor still shows it
-    np.testing.assert_array_equal(twin.standardise_scratch(x).numpy(), stats.standardise(x).numpy())
-    assert torch.equal(stats.standardise_scratch(z), other)
+
+    def reference(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return y_stats.unstandardise(net(x_stats.standardise(obs)))
+
+    first = act_standardised(net, x_stats, y_stats, x)
+    assert first.dtype == np.float64 and np.array_equal(first, reference(x))
+    buffer = x_stats.acting_buffer(x.shape)
+    assert np.array_equal(buffer[1].numpy(), x_stats.standardise(x).numpy())  # the step's input is in it
+    assert buffer[2].shape == buffer[3].shape == x.shape  # the statistics tiled to the batch's shape
+    assert np.array_equal(act_standardised(net, x_stats, y_stats, y), reference(y))
+    assert x_stats.acting_buffer(y.shape) is buffer  # the same buffer, overwritten
+    assert np.array_equal(act_standardised(net, x_stats, y_stats, z), reference(z))
+    assert x_stats.acting_buffer(z.shape)[0].shape == (2, 4)  # a new batch shape, a new buffer
+    twin = copy.deepcopy(x_stats)  # a copy's buffer is its own, and its tensor still shows its array
+    assert twin.acting_buffer(z.shape) is not x_stats.acting_buffer(z.shape)
+    assert np.array_equal(act_standardised(net, twin, y_stats, x), reference(x))
+    x_stats.update(rng.normal(-4.0, 1.0, (50, 4)))  # new statistics: the next step uses them
+    assert np.array_equal(act_standardised(net, x_stats, y_stats, x), reference(x))
+    assert not np.array_equal(reference(x), first)
 
 
 def test_pgpl_reconstruction_reduction_scales_only_the_training_term(tmp_path: Path):

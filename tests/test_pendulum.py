@@ -204,7 +204,7 @@ def test_pendulum_rollout_backend_equals_the_loop_and_syncs_mjdata_when_read():
     assert fast.backend == "rollout"
     rng = np.random.default_rng(3)
     fast.reset(), loop.reset()
-    assert fast._mujoco_clamps  # past the +-3 Nm limit, MuJoCo's own clamp must give the loop's clip
+    assert fast._raw_control  # past the +-3 Nm limit, MuJoCo's own clamp must give the loop's clip
     for _ in range(40):
         u = rng.uniform(-5, 5, (len(conds), 1))
         np.testing.assert_array_equal(fast.step(u), loop.step(u))
@@ -271,6 +271,52 @@ def test_returns_pay_each_live_step_once_in_order_and_judging_is_row_wise():
     history = sim.observations()
     assert task.judge_batch(conds, history) == [task.judge(c, h) for c, h in zip(conds, history)]
     assert [j[1] for j in task.judge_batch(conds, history)] == list(out.score)
+
+
+@pytest.mark.parametrize("name", ["pendulum@1", "peg"])
+def test_an_episode_scored_in_one_call_has_the_bits_of_the_step_by_step_path(name: str):
+    """An evaluation's episode (every row alive, nothing paid) is scored by one
+    ``episode_costs_and_judgements`` call (the pendulum's own, sharing its angles; the peg's the
+    default): its returns, scores and extras equal, bit for bit, those of an episode whose returns
+    were read midway, which pays step by step and judges with ``judge_batch``."""
+    task = make_task(name)
+    conds = task.test_conditions()[:7]
+    rng = np.random.default_rng(11)
+    lo, hi = task.model_for(conds[0]).actuator_ctrlrange.T
+    actions = [rng.uniform(1.5 * lo, 1.5 * hi, (7, task.action_dim)) for _ in range(15)]  # clipped when paid
+    outcomes = []
+    for read_midway in (False, True):
+        sim = task.batch(conds)
+        sim.reset()
+        for t, a in enumerate(actions):
+            sim.step(a)
+            if read_midway and t == 9:
+                sim.returns  # noqa: B018 (pays the first ten steps)
+        outcomes.append(sim.outcome())
+    whole, stepwise = outcomes
+    assert np.any(whole.ret != 0.0) and whole.ret.tobytes() == stepwise.ret.tobytes()
+    assert whole.score.tobytes() == stepwise.score.tobytes() and np.array_equal(whole.success, stepwise.success)
+    assert whole.extras.keys() == stepwise.extras.keys()
+    assert all(whole.extras[k].tobytes() == stepwise.extras[k].tobytes() for k in whole.extras)
+
+
+def test_the_rollout_batch_fails_infinite_actions_and_steps_huge_finite_ones():
+    """The rollout backend tests its control array (the actions unclipped, MuJoCo clamps them)
+    by one sum: an infinite action fails its row with ``nan_action`` though MuJoCo would clamp
+    it, while finite actions far past the limits are stepped as the clamped ones; the other rows
+    are untouched either way."""
+    task = make_task("pendulum@1")
+    conds = task.test_conditions()[:4]
+    sim, ref = task.batch(conds), task.batch(conds)
+    sim.reset(), ref.reset()
+    huge = np.array([[1e200], [-1e300], [0.5], [2.0]])
+    np.testing.assert_array_equal(sim.step(huge), ref.step(np.clip(huge, -3.0, 3.0)))
+    np.testing.assert_array_equal(sim.returns, ref.returns)
+    assert sim.outcome().failure == [""] * 4
+    infinite = np.array([[0.1], [np.inf], [-0.2], [0.3]])
+    after = sim.step(infinite)
+    np.testing.assert_array_equal(np.delete(after, 1, axis=0), np.delete(ref.step(infinite.clip(-3, 3)), 1, axis=0))
+    assert sim.outcome().failure == ["", "nan_action", "", ""]
 
 
 def _set_speed(batch, row: int, speed: float) -> None:

@@ -17,6 +17,7 @@ accumulating (counts and sums only, no data), ``none`` switches it off.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -63,7 +64,8 @@ class RunningMoments(nn.Module):
         self.register_buffer("squares", torch.zeros(dim, dtype=torch.float64))
 
         self._cache: tuple[torch.Tensor, torch.Tensor, np.ndarray, np.ndarray] | None = None
-        self._scratch: tuple[np.ndarray, torch.Tensor] | None = None  # ``standardise_scratch``'s buffer
+        # ``acting_buffer``'s, one per batch shape
+        self._acting: dict[tuple[int, ...], tuple[np.ndarray, torch.Tensor, np.ndarray, np.ndarray]] = {}
 
     def update(self, x: np.ndarray) -> None:
         x64 = torch.as_tensor(x, dtype=torch.float64)
@@ -71,16 +73,18 @@ class RunningMoments(nn.Module):
         self.total += x64.sum(0)
         self.squares += (x64**2).sum(0)
         self._cache = None
+        self._acting = {}
 
     def __getstate__(self) -> dict[str, Any]:
         """A copy or pickle makes its own acting buffer: the array and its tensor, copied apart,
         would no longer share memory."""
         state = self.__dict__.copy()
-        state["_scratch"] = None
+        state["_acting"] = {}
         return state
 
     def _load_from_state_dict(self, *args: Any, **kwargs: Any) -> None:
         self._cache = None
+        self._acting = {}
         super()._load_from_state_dict(*args, **kwargs)
 
     def _cached(self) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, np.ndarray]:
@@ -104,14 +108,19 @@ class RunningMoments(nn.Module):
         np.subtract(x, mean, out=z, dtype=np.float32)  # x rounded to float32 first, as astype would
         return np.divide(z, std, out=z)
 
-    def standardise_scratch(self, x: np.ndarray) -> torch.Tensor:
-        """``standardise`` into one buffer kept from call to call, returned as the same tensor each
-        time: for acting, whose forward is done with its input before the next control step."""
-        if self._scratch is None or self._scratch[0].shape != x.shape:
-            z = np.empty(x.shape, dtype=np.float32)
-            self._scratch = (z, torch.from_numpy(z))
-        self._standardised_into(x, self._scratch[0])
-        return self._scratch[1]
+    def acting_buffer(self, shape: tuple[int, ...]) -> tuple[np.ndarray, torch.Tensor, np.ndarray, np.ndarray]:
+        """(z, the tensor sharing z's memory, mean, std): for acting on batches of ``shape``, one
+        buffer to standardise into, kept from call to call (its forward is done with z before the
+        next control step), and the statistics as float32 arrays of that shape: the same
+        elementwise arithmetic as broadcasting them, in one inner loop instead of one per row
+        (for a policy's outputs only the statistics are read)."""
+        buffer = self._acting.get(shape)
+        if buffer is None:
+            _, _, mean, std = self._cached()
+            z = np.empty(shape, dtype=np.float32)
+            buffer = (z, torch.from_numpy(z), np.broadcast_to(mean, shape).copy(), np.broadcast_to(std, shape).copy())
+            self._acting[shape] = buffer
+        return buffer
 
     def unstandardise(self, y: torch.Tensor) -> np.ndarray:
         """y * std + mean in float32 (numpy, as ``standardise``), returned as float64."""
@@ -127,6 +136,26 @@ class RunningMoments(nn.Module):
         std = torch.sqrt(var)
         std = torch.where(std > 1e-6, std.clamp_min(self.STD_FLOOR), torch.ones_like(std))
         return mean.float(), std.float()
+
+
+def act_standardised(
+    forward: Callable[[torch.Tensor], torch.Tensor], x_stats: RunningMoments, y_stats: RunningMoments, obs: np.ndarray
+) -> np.ndarray:
+    """One control step of a policy that acts in standardised units: ``forward`` of
+    (obs - mean) / std, then y * std + mean, in float32 with ``standardise`` and
+    ``unstandardise``'s bits, returned as float64.  A call per control step, so it runs in one
+    frame, and against statistics tiled to the batch (``acting_buffer``): broadcasting a
+    (dim,) row over a batch makes numpy run one inner loop per row, which cost 5-10 us a step
+    on a 50-row grid."""
+    z, z_in, x_mean, x_std = x_stats.acting_buffer(obs.shape)
+    np.copyto(z, obs, casting="same_kind")  # obs rounded to float32 first, as astype would
+    np.subtract(z, x_mean, out=z)
+    np.divide(z, x_std, out=z)
+    with torch.no_grad():  # a with-block, not the decorator: two frames and a context object less
+        y = forward(z_in).numpy()
+    _, _, y_mean, y_std = y_stats.acting_buffer(y.shape)
+    out = np.multiply(y, y_std)
+    return np.add(out, y_mean, out=out).astype(np.float64)
 
 
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -231,10 +260,7 @@ class TeacherLearner(Method):
             ctx.progress(epoch + 1, epochs)
 
     def act(self, obs: np.ndarray, task_id: int) -> np.ndarray:
-        # a with-block, not the decorator: one control step's call, and the decorator adds two
-        # frames and a new context object per call
-        with torch.no_grad():
-            return self.y_stats.unstandardise(self.net(self.x_stats.standardise_scratch(obs)))
+        return act_standardised(self.net, self.x_stats, self.y_stats, obs)
 
     def state_dict(self) -> dict[str, Any]:
         return {

@@ -24,7 +24,7 @@ from torch import nn
 
 from clbench.errors import ClbenchError
 from clbench.methods.base import LearnContext
-from clbench.methods.learner import LearnerConfig, TeacherLearner
+from clbench.methods.learner import LearnerConfig, TeacherLearner, act_standardised
 from clbench.registry import register_method
 from clbench.seeding import Streams
 
@@ -109,8 +109,7 @@ class PackNet(TeacherLearner):
         return self._nets[task_id]
 
     def act(self, obs: np.ndarray, task_id: int) -> np.ndarray:
-        with torch.no_grad():  # (a with-block, as ``TeacherLearner.act``)
-            return self.y_stats.unstandardise(self._net_for(task_id)(self.x_stats.standardise_scratch(obs)))
+        return act_standardised(self._net_for(task_id), self.x_stats, self.y_stats, obs)
 
     def state_dict(self) -> dict[str, Any]:
         return {**super().state_dict(), "owner": dict(self.owner)}

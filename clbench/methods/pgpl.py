@@ -38,7 +38,7 @@ import torch
 from torch import nn
 
 from clbench.methods.base import LearnContext, Method, MethodConfig, SequenceSpec
-from clbench.methods.learner import RunningMoments
+from clbench.methods.learner import RunningMoments, act_standardised
 from clbench.methods.optim import FusedAdam
 from clbench.nets import linear, mlp
 from clbench.registry import register_method
@@ -223,9 +223,8 @@ class PGPL(Method):
         if not self.heads:  # before any task: the untrained first head's architecture, zero output
             return np.zeros((obs.shape[0], self.spec.action_dim))
         k = min(max(task_id, 0), len(self.heads) - 1)
-        with torch.no_grad():  # (a with-block, as ``TeacherLearner.act``)
-            mu, _ = self.vae.encode(self.x_stats[k].standardise_scratch(obs))
-            return self.y_stats[k].unstandardise(self.heads[k](mu))
+        head, encode = self.heads[k], self.vae.encode
+        return act_standardised(lambda z: head(encode(z)[0]), self.x_stats[k], self.y_stats[k], obs)
 
     @torch.no_grad()
     def probe_loss(self, probe: np.ndarray, candidate: int) -> float:

@@ -239,7 +239,7 @@ class MujocoTask(Task):
     HOOKS: ClassVar[tuple[str, ...]] = (
         "obs_sites", "observe_arrays", "step_cost_batch", "trajectory_cost", "observation_scale", "action_scale",
         "teacher_noise_scale", "teacher_initial_controls", "teacher_stages", "teacher_gain_model", "gps_init_gains",
-        "judge_batch", "finite_observations",
+        "judge_batch", "episode_costs_and_judgements", "finite_observations",
     )
     # Sites whose world positions ``observe_arrays`` reads (in this order); None: no vectorised
     # observation, the batch calls ``observe`` row by row (correct, slower)
@@ -275,6 +275,19 @@ class MujocoTask(Task):
         """``judge`` of n episodes at once, ``obs`` of shape (n, T+1, state_dim); override with a
         vectorised version that gives the same values."""
         return [self.judge(c, o) for c, o in zip(conditions, obs)]
+
+    def episode_costs_and_judgements(
+        self, conditions: list[Condition], obs: np.ndarray, actions: np.ndarray
+    ) -> tuple[np.ndarray, list[tuple[bool, float, dict[str, float]]]]:
+        """A whole episode of n rows scored in one call: every step's cost, shape (T, n), and
+        ``judge_batch`` of the episode.  ``obs`` is time-major, (T+1, n, state_dim), ``actions``
+        (T, n, nu) as clipped; step t's cost is ``step_cost_batch`` of ``obs[t + 1]`` and
+        ``actions[t]``.  A task whose costs and judging share work (the pendulum's angles)
+        overrides it with the same values."""
+        steps, n = actions.shape[:2]
+        flat_obs, flat_actions = obs[1:].reshape(steps * n, -1), actions.reshape(steps * n, -1)
+        costs = np.asarray(self.step_cost_batch(conditions * steps, flat_obs, flat_actions), dtype=np.float64)
+        return costs.reshape(steps, n), self.judge_batch(conditions, np.ascontiguousarray(obs.transpose(1, 0, 2)))
 
     def observation_scale(self) -> tuple[np.ndarray, np.ndarray] | None:
         """A (centre, scale) per observation dim declared from the task's geometry and units, so

@@ -10,6 +10,7 @@ variant: conditions move bodies (``body_pos``), so a grid of 81 conditions is 81
 from __future__ import annotations
 
 import logging
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -110,7 +111,8 @@ class MujocoBatch:
     - rewards are minus the task's step cost of the clipped action.  The costs of an episode are
       computed together, one ``step_cost_batch`` call over every step not yet paid, when the
       returns are read (``returns``, ``outcome``): the same per-row costs, subtracted in the same
-      order, without a call per control step;
+      order, without a call per control step; an evaluation's episode (every row alive, nothing
+      paid before ``outcome``) is costed and judged by one ``episode_costs_and_judgements`` call;
     - the common case (every row alive and within limits) is checked with two whole-batch
       reductions (a sum of squares of every row's state, the earliest row time against the
       rows' shared clock, ``t`` control steps from 0); only when one fails are the rows told
@@ -181,11 +183,12 @@ class MujocoBatch:
         # or None for all)
         self._unpaid: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]] = []
         self._failure = [""] * self.n
-        self._padding: np.ndarray | None = None  # zeros that pad returned observations (reset's width)
+        self._padded: tuple[int, int] | None = None  # the shape returned observations are padded to (reset's width)
         self._alive = np.ones(self.n, dtype=bool)
         self._all_alive = True
         self._every = np.arange(self.n)
         self._pool: Any = None
+        self._raw_control = False
         if backend == "rollout":
             from mujoco import rollout
 
@@ -201,7 +204,9 @@ class MujocoBatch:
             # MuJoCo clamps each control to its range itself (the same value np.clip gives): the
             # rollout can take the actions as they are, and the costs clip them when paid
             clamp_off = int(mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL)
-            self._mujoco_clamps = all(m.actuator_ctrllimited.all() and not m.opt.disableflags & clamp_off for m in self.models)
+            # (step's control array then holds the actions as they are)
+            self._raw_control = all(m.actuator_ctrllimited.all() and not m.opt.disableflags & clamp_off for m in self.models)
+            self._control_ones = np.ones(self.n * fs * self.nu)
             # the full physics state begins with (time, qpos, qvel): a view, not a second copy
             self._phys = self._full[:, : 1 + self.nq + self.nv]
         self._q, self._v = self._phys[:, 1 : 1 + self.nq], self._phys[:, 1 + self.nq :]  # views, fixed buffers
@@ -289,20 +294,30 @@ class MujocoBatch:
         extra = 0 if width is None else width - first.shape[1]
         if extra < 0:
             raise ValueError(f"cannot pad dim {first.shape[1]} down to {width}")
-        self._padding = np.zeros((self.n, extra)) if extra else None
+        self._padded = (self.n, width) if extra else None
         return self._returned(first)
 
     def _returned(self, obs: np.ndarray) -> np.ndarray:
         """What the caller gets of a step's observations: a copy (the history keeps the array),
-        padded when ``reset`` was given a width."""
-        return obs.copy() if self._padding is None else np.concatenate((obs, self._padding), axis=1)
+        padded with zeros when ``reset`` was given a width (zeros, then the observations: one
+        call less than concatenating a block of zeros)."""
+        if self._padded is None:
+            return obs.copy()
+        out = np.zeros(self._padded)
+        out[:, : obs.shape[1]] = obs
+        return out
 
     def step(self, action: np.ndarray) -> np.ndarray:
         action = np.asarray(action, dtype=np.float64)
         if action.shape != self._action_shape:
             raise ValueError(f"action must have shape {self._action_shape}, got {action.shape}")
         prev = self._obs[-1]
-        if self._all_alive and surely_finite(action):  # the common case, without row bookkeeping
+        # with the rollout backend and MuJoCo's own clamp the control array holds the actions as
+        # they are: their sum as one BLAS dot with ones (contiguous) is the cheaper finiteness test
+        control = action[:, None, :].repeat(self.task.frame_skip, axis=1) if self._raw_control else None
+        if self._all_alive and (  # the common case, without row bookkeeping
+            surely_finite(action) if control is None else math.isfinite(float(np.dot(control.reshape(-1), self._control_ones)))
+        ):
             rows = self._every
         else:
             bad = np.flatnonzero(self._alive & ~np.isfinite(action).all(axis=1))
@@ -317,7 +332,7 @@ class MujocoBatch:
             # kept: this step's actions for the costs, which clip them to the control range when
             # they are paid (np.clip's values; clipping twice changes nothing)
             if self.backend == "rollout":
-                ok, kept = self._step_rollout(rows, action, clock)
+                ok, kept = self._step_rollout(rows, action, clock, control)
             else:
                 kept = self._clipped(action)
                 ok = self._step_loop(rows, kept, clock)
@@ -359,16 +374,19 @@ class MujocoBatch:
             new = None
         return self._checked(rows, clock, new)
 
-    def _step_rollout(self, rows: np.ndarray, action: np.ndarray, clock: float) -> tuple[np.ndarray | object, np.ndarray]:
+    def _step_rollout(
+        self, rows: np.ndarray, action: np.ndarray, clock: float, control: np.ndarray | None
+    ) -> tuple[np.ndarray | object, np.ndarray]:
         """Step ``rows``; returns their soundness and the step's actions kept for the costs (every
-        row's, a view of this step's own control array when every row steps)."""
+        row's, a view of this step's own control array when every row steps).  ``control`` is
+        the step's control array of unclipped actions if ``step`` built it."""
         fs = self.task.frame_skip
         everyone = rows.size == self.n
         start = self._full if everyone else np.ascontiguousarray(self._full[rows])
         if everyone:  # the states land where the next step starts
-            u = action if self._mujoco_clamps else self._clipped(action)
-            control, state = u[:, None, :].repeat(fs, axis=1), self._substeps
-            kept = control[:, 0]
+            if control is None:  # MuJoCo does not clamp these controls itself
+                control = self._clipped(action)[:, None, :].repeat(fs, axis=1)
+            state, kept = self._substeps, control[:, 0]
         else:
             kept = self._clipped(action)
             control = np.repeat(kept[rows][:, None, :], fs, axis=1)
@@ -430,12 +448,10 @@ class MujocoBatch:
         if not self._unpaid:
             return
         obs = np.concatenate([o for o, _, _ in self._unpaid])
-        k = len(self._unpaid)  # the kept actions, clipped to the control range (again, for some)
-        kept = np.concatenate([a for _, a, _ in self._unpaid]).reshape(k, self.n, self.nu)
-        u = self._clipped(kept).reshape(k * self.n, self.nu)
+        u = self._unpaid_actions().reshape(-1, self.nu)
         with np.errstate(all="ignore"):  # the rows that do not pay may hold NaN actions
-            costs = np.asarray(self.task.step_cost_batch(self.conditions * k, obs, u), dtype=np.float64)
-        costs = costs.reshape(k, self.n)
+            costs = np.asarray(self.task.step_cost_batch(self.conditions * len(self._unpaid), obs, u), dtype=np.float64)
+        costs = costs.reshape(len(self._unpaid), self.n)
         if any(paying is not None for _, _, paying in self._unpaid):
             pays = np.ones(costs.shape, dtype=bool)
             for step, (_, _, paying) in enumerate(self._unpaid):
@@ -443,7 +459,16 @@ class MujocoBatch:
                     pays[step] = False
                     pays[step, paying] = True
             costs = np.where(pays, costs, 0.0)  # r - 0.0 is r, bit for bit
-        # r - c_1 - c_2 - ... in that order for every row at once (accumulate is sequential)
+        self._subtract_in_order(costs)
+
+    def _unpaid_actions(self) -> np.ndarray:
+        """The unpaid steps' kept actions, (k, n, nu), clipped to the control range (again, for
+        some: clipping twice changes nothing)."""
+        return self._clipped(np.concatenate([a for _, a, _ in self._unpaid]).reshape(len(self._unpaid), self.n, self.nu))
+
+    def _subtract_in_order(self, costs: np.ndarray) -> None:
+        """returns - c_1 - c_2 - ... for the (k, n) costs of the unpaid steps, in that order for
+        every row at once (accumulate is sequential); they are paid then."""
         self._returns[:] = np.subtract.accumulate(np.vstack([self._returns[None], costs]), axis=0)[-1]
         self._unpaid = []
 
@@ -455,7 +480,18 @@ class MujocoBatch:
             self._all_alive = False
 
     def outcome(self) -> Outcome:
-        judged = self.task.judge_batch(self.conditions, self.observations())
+        """The episode's judgement and returns.  When every row paid for every step and no step
+        is paid yet (an evaluation's episode), one ``episode_costs_and_judgements`` call scores
+        the whole episode; otherwise the unpaid steps are paid (``returns``) and the rows judged
+        by ``judge_batch``: the same values."""
+        k = len(self._unpaid)
+        if k and k == len(self._obs) - 1 and all(paying is None for _, _, paying in self._unpaid):
+            history = np.concatenate(self._obs).reshape(k + 1, self.n, -1)
+            with np.errstate(all="ignore"):
+                costs, judged = self.task.episode_costs_and_judgements(self.conditions, history, self._unpaid_actions())
+            self._subtract_in_order(np.asarray(costs, dtype=np.float64))
+        else:
+            judged = self.task.judge_batch(self.conditions, self.observations())
         return Outcome.from_judgements(judged, self._failure, self.returns)
 
     def observations(self) -> np.ndarray:

@@ -286,12 +286,24 @@ class PendulumTask(MujocoTask):
         """Success: |theta_T| < ``success_angle`` and |theta_dot_T| < ``success_velocity``; score
         |theta_T|; extras the final speed and the closest approach to upright."""
         obs = np.asarray(obs)
-        theta = np.arctan2(obs[:, :, 1], obs[:, :, 0])
-        final_angle, final_velocity = np.abs(theta[:, -1]), np.abs(obs[:, -1, 2])
+        return self._judged(np.arctan2(obs[:, :, 1], obs[:, :, 0]), obs[:, -1, 2])
+
+    def _judged(self, theta: np.ndarray, final_velocity: np.ndarray) -> list[tuple[bool, float, dict[str, float]]]:
+        """``judge_batch`` from every row's angles (n, T+1) and final angular velocities (n,)."""
+        final_angle, final_velocity = np.abs(theta[:, -1]), np.abs(final_velocity)
         closest = np.min(np.abs(theta), axis=1)
         ok = (final_angle < self.cfg.success_angle) & (final_velocity < self.cfg.success_velocity)
         return [(bool(k), float(a), {"final_velocity": float(v), "min_angle": float(c)})
                 for k, a, v, c in zip(ok, final_angle, final_velocity, closest)]
+
+    def episode_costs_and_judgements(
+        self, conditions: list[Condition], obs: np.ndarray, actions: np.ndarray
+    ) -> tuple[np.ndarray, list[tuple[bool, float, dict[str, float]]]]:
+        """The step costs and the judging from one ``arctan2`` of every observation (its most
+        expensive part, which each would compute again), with their values."""
+        theta = np.arctan2(obs[:, :, 1], obs[:, :, 0])  # (T+1, n)
+        costs = 0.5 * self.cfg.w_u * np.sum(actions**2, axis=2) + self._state_cost(theta[1:], obs[1:, :, 2])
+        return costs, self._judged(theta.T, obs[-1, :, 2])
 
 
 # -- registration ----------------------------------------------------------------------------
