@@ -487,7 +487,7 @@ class MujocoBatch:
         k = len(self._unpaid)
         if k and k == len(self._obs) - 1 and all(paying is None for _, _, paying in self._unpaid):
             history = np.concatenate(self._obs).reshape(k + 1, self.n, -1)
-            with np.errstate(all="ignore"):
+            with np.errstate(all="ignore"):  # as ``_pay``: the same warnings, or none
                 costs, judged = self.task.episode_costs_and_judgements(self.conditions, history, self._unpaid_actions())
             self._subtract_in_order(np.asarray(costs, dtype=np.float64))
         else:

@@ -231,8 +231,11 @@ class PendulumTask(MujocoTask):
         return float(self.step_cost_batch([condition], np.asarray(obs)[None], np.asarray(action, dtype=np.float64)[None])[0])
 
     def step_cost_batch(self, conditions: list[Condition], obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        theta = np.arctan2(obs[:, 1], obs[:, 0])
-        return 0.5 * self.cfg.w_u * np.sum(actions**2, axis=1) + self._state_cost(theta, obs[:, 2])
+        return self._step_costs(np.arctan2(obs[:, 1], obs[:, 0]), obs[:, 2], actions)
+
+    def _step_costs(self, theta: np.ndarray, omega: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Step costs from the angles and speeds the steps led to and their actions (..., nu)."""
+        return 0.5 * self.cfg.w_u * np.sum(actions**2, axis=-1) + self._state_cost(theta, omega)
 
     def cost_expansion(
         self, condition: Condition, states: np.ndarray, controls: np.ndarray
@@ -302,8 +305,7 @@ class PendulumTask(MujocoTask):
         """The step costs and the judging from one ``arctan2`` of every observation (its most
         expensive part, which each would compute again), with their values."""
         theta = np.arctan2(obs[:, :, 1], obs[:, :, 0])  # (T+1, n)
-        costs = 0.5 * self.cfg.w_u * np.sum(actions**2, axis=2) + self._state_cost(theta[1:], obs[1:, :, 2])
-        return costs, self._judged(theta.T, obs[-1, :, 2])
+        return self._step_costs(theta[1:], obs[1:, :, 2], actions), self._judged(theta.T, obs[-1, :, 2])
 
 
 # -- registration ----------------------------------------------------------------------------
