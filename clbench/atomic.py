@@ -34,6 +34,11 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, target)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        if exc.filename is None:  # name the file the CLI's one-line message reports
+            exc.filename = str(target)
+        raise
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

@@ -93,9 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--task-aware", action="store_true")
 
     rep = sub.add_parser("reproduce", help="reproduce a seed paper's table (writes leaderboards/)")
-    rep.add_argument("target", help="pgpl-table2, pgpl-table1, pgpl-sweep, smtgps-table2, smtgps-table3, smtgps-fig4")
+    rep.add_argument("target", help="pgpl-table2, pgpl-sweep, pgpl-table1, smtgps-table2, smtgps-table3, smtgps-fig4, baselines-sweep, baselines-peg-door, tasks, baselines-pendulum")
     rep.add_argument("--seeds", default=None, help="START:STOP or a comma list (default: the target's budget, 0:5 for the papers' tables)")
     rep.add_argument("--methods", default=None, help="only these methods of the target (comma list)")
+    rep.add_argument("--seq", action="append", default=None, help="only the runs on tasks of this sequence (repeatable)")
     rep.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                      help="passed to every run; the report then says it is not the paper's budget")
     rep.add_argument("--runs", type=Path, default=Path("runs"), help="root of the run dirs (default runs/)")
@@ -110,6 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--perturb", action="append", default=[], metavar="KEY=VALUE",
                     help="mass, damping, friction, gain (scales; 1 = none), obs_noise (std), action_delay (steps); repeatable, applied together")
     ev.add_argument("--after-task", type=int, default=None, help="only the row after this task (0-based; default every row)")
+    ev.add_argument("--force", action="store_true", help="replace an evaluation of the same perturbation made before")
 
     view = sub.add_parser("view", help="open a run's recording in the rerun viewer")
     view.add_argument("run", type=Path)
@@ -187,14 +189,22 @@ def _cmd_run(args: argparse.Namespace) -> int:
         with reporter:
             result = execute(run, reporter)
     except KeyboardInterrupt:
-        sys.stderr.write(
-            f"clbench: interrupted; finished tasks are checkpointed. Resume with:\n"
-            f"  clbench run --method {args.method} --seq {args.seq} --seed {args.seed} --out {args.out}"
-            + "".join(f" --set {o}" for o in args.overrides) + " --resume\n"
-        )
+        sys.stderr.write(f"clbench: interrupted; finished tasks are checkpointed. Resume with:\n  {resume_command(args)}\n")
         return 130
     print_summary(result)
     return 0
+
+
+def resume_command(args: argparse.Namespace) -> str:
+    """The command that continues the interrupted run ``args`` describe: every flag that makes
+    the run (and how it is shown) as given, ``--force`` turned into ``--resume``."""
+    import shlex
+
+    words = ["clbench", "run", "--method", args.method, "--seq", args.seq, "--seed", str(args.seed), "--out", str(args.out)]
+    for item in args.overrides:
+        words += ["--set", item]
+    words += ["--task-aware"] * args.task_aware + ["--quiet"] * args.quiet + ([] if args.record else ["--no-record"])
+    return shlex.join([*words, "--resume"])
 
 
 def _cmd_list() -> int:
@@ -209,10 +219,10 @@ def _cmd_list() -> int:
                 extra = f" -> {','.join(entry.value)}" if title == "sequences" else ""
                 source = "" if entry.source == "clbench" else f" [{entry.source}]"
                 print(f"  {entry.name:<16} {entry.description}{extra}{source}")
-    clashes = [line for registry in (TASKS, SEQUENCES, METHODS) for line in registry.clashes()]
-    for line in clashes:
-        print(f"clbench: error: {line}", file=sys.stderr)
-    return 2 if clashes else 0
+    for registry in (TASKS, SEQUENCES, METHODS):
+        for line in registry.clashes():
+            print(f"clbench: warning: {line}", file=sys.stderr)
+    return 0
 
 
 def _cmd_teacher(args: argparse.Namespace) -> int:
@@ -338,7 +348,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         print(f"{r.request.method} {r.request.seq} seed {r.request.seed}: average success {r.average_success:.3f} [{state}]", flush=True)
 
     report = reproduce(args.target, None if args.seeds is None else sw.parse_seeds(args.seeds), args.runs, args.leaderboards, tuple(args.overrides), methods,
-                       args.executor, args.workers, done, replace=args.replace)
+                       args.executor, args.workers, done, replace=args.replace,
+                       sequences=tuple(args.seq) if args.seq else None)
     print(report.read_text())
     print(f"wrote {report}")
     return 0
@@ -348,7 +359,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from clbench.robustness import evaluate, parse_perturbations
 
     perturb = parse_perturbations(args.perturb)
-    out = evaluate(args.run, perturb, args.after_task, message=print)
+    out = evaluate(args.run, perturb, args.after_task, message=print, force=args.force)
     print(f"wrote {out}")
     return 0
 

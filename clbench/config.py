@@ -4,9 +4,13 @@ Keys are namespaced by what they configure: a bare key (``epochs``) belongs to t
 ``task.KEY`` to the tasks, ``teacher.KEY`` to the teachers and ``protocol.KEY`` to the loop.
 ``KEY@TASK=VALUE`` restricts a value to one task of the sequence (``epochs@door=150``).  Values
 are parsed by the field's type and checked against the field's ``min`` / ``max`` / ``gt``
-metadata (each element of a tuple; ``min_len`` bounds its length), so a typo or a nonsensical
-value is caught before anything is written.  A field that is itself a config dataclass (the
-teacher's ``mdgps`` settings) is reached with a dotted key: ``teacher.mdgps.kl_step=0.5``.
+metadata (each element of a tuple; ``min_len`` and ``max_len`` bound its length), so a typo or a
+nonsensical value is caught before anything is written.  No list key is unbounded: a tuple
+without ``max_len`` has at most ``DEFAULT_MAX_LEN`` (16) entries, and since every layer size is
+at most 4096 a tuple of ints is also held to ``max_weights`` (default 2**26, 256 MB of float32)
+summed products of neighbouring entries, so ``hidden`` cannot ask for absurd memory.  A field
+that is itself a config dataclass (the teacher's ``mdgps`` settings) is reached with a dotted
+key: ``teacher.mdgps.kl_step=0.5``.
 One set of settings used by several configs is declared once and shared with
 ``shared_field`` (the MDGPS settings of the teachers and the GPS methods).
 """
@@ -23,6 +27,8 @@ from typing import Any
 from clbench.errors import ClbenchError, did_you_mean
 
 NAMESPACES = ("task", "teacher", "protocol")
+DEFAULT_MAX_LEN = 16  # entries of a tuple field that sets no max_len
+DEFAULT_MAX_WEIGHTS = 2**26  # sum of a * b over neighbouring entries of an int tuple without max_weights
 
 
 @dataclass(frozen=True)
@@ -143,16 +149,26 @@ def coerce(cls: type, key: str, raw: str, where: str, prefix: str = "") -> Any:
 
 
 def check_value(where: str, key: str, value: Any, meta: Any, raw: str | None = None) -> None:
-    """Raise a ClbenchError if ``value`` breaks the field metadata's min / max / gt / choices / min_len.
+    """Raise a ClbenchError if ``value`` breaks the field metadata's min / max / gt / choices /
+    min_len / max_len / max_weights.
 
-    The numeric bounds of a tuple field hold for each of its elements.
+    The numeric bounds of a tuple field hold for each of its elements; its length and, for ints,
+    the weights between neighbouring layers are bounded by default (module doc).
     """
     shown = raw if raw is not None else repr(value)
     if isinstance(value, tuple):
         if len(value) < meta.get("min_len", 0):
             raise ClbenchError(f"{where} key {key!r} must have at least {meta['min_len']} element(s), got {shown or repr(shown)}")
+        most = meta.get("max_len", DEFAULT_MAX_LEN)
+        if len(value) > most:
+            raise ClbenchError(f"{where} key {key!r} has {len(value)} entries; at most {most} allowed")
         for element in value:
             _check_number(where, key, element, meta, shown, " (each element)")
+        if all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+            weights, limit = sum(a * b for a, b in zip(value, value[1:])), meta.get("max_weights", DEFAULT_MAX_WEIGHTS)
+            if weights > limit:
+                raise ClbenchError(f"{where} key {key!r} asks for {weights} weights between neighbouring layers; "
+                                   f"at most {limit} allowed, got {shown}")
     else:
         _check_number(where, key, value, meta, shown, "")
     if "choices" in meta and value not in meta["choices"]:
@@ -181,6 +197,12 @@ def validate(config: Any, where: str) -> None:
 
 def _type_name(typ: Any) -> str:
     return getattr(typ, "__name__", str(typ))
+
+
+def parse_value(typ: Any, raw: str) -> Any:
+    """``raw`` read as a value of type ``typ`` the way ``--set`` reads it (ValueError or
+    TypeError if it is not one), for keywords checked like ``--set`` values outside a config."""
+    return _parse(typ, raw)
 
 
 def _parse(typ: Any, raw: str) -> Any:

@@ -8,15 +8,23 @@ present already with other metrics is refused (the same seed and config must giv
 numbers; ``replace=True`` overwrites the old row).  ``aggregate`` gives
 the mean with a bootstrap CI and rliable's interquartile mean with stratified-bootstrap CIs,
 both with fixed random states so published numbers regenerate exactly.
+
+Every column is declared once in ``TABLE``, with what its cells may hold (kind, range, where
+they may be empty).  ``read`` holds a board to it, and ``publish`` its new rows, so a NaN, a
+rate above 1, a run twice or a board of an unknown schema is one line naming its row and
+column, never a number shown.
 """
 
 from __future__ import annotations
 
 import hashlib
+import io
 import json
+import math
 import tempfile
 import warnings
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,52 +33,98 @@ import pandas as pd
 from filelock import FileLock
 
 from clbench import metrics, runs
-from clbench.atomic import write_csv
+from clbench.atomic import csv_bytes, write_csv
 from clbench.errors import ClbenchError
 
-SCHEMA_VERSION = 5
-# column -> meaning (the README's schema table is generated from this)
-COLUMNS: dict[str, str] = {
-    "sequence": "task names joined by commas, in learning order",
-    "method": "method name",
-    "setting": "continual, or 'upper_bound' for batch reference methods (not continual)",
-    "task_aware": "True if the true task id was handed to the method",
-    "seed": "run seed",
-    "average_success": "mean success over all tasks after the last task",
-    "episodes": "test episodes behind average_success (every task's final evaluation; n/a: a row older than schema 3)",
-    "average_success_wilson_lo": "lower end of the 95 % Wilson interval of average_success from those episodes",
-    "average_success_wilson_hi": "upper end of that interval",
-    "forgetting": "mean of R[after j][j] - R[after last][j] over j < T-1 (empty for one task)",
-    "max_forgetting": "mean of max_{l<T-1} R[after l][j] - R[after last][j] over j < T-1 (Chaudhry et al. 2018; empty for one task)",
-    "bwt": "backward transfer, -forgetting (GEM form; empty for one task)",
-    "forward_transfer": "mean of R[after j-1][j] - R[init][j] over j >= 1 (GEM form; empty for one task)",
-    "task_id_accuracy": "fraction of correct task inferences (empty if the method infers none)",
-    "final_success": "JSON object task -> success after the last task",
-    "wall_time_s": "learning plus evaluation time of the run, seconds (teacher data excluded)",
-    "teacher_time_s": "time spent loading or making the teacher datasets, seconds (n/a: a row older than schema 4)",
-    "learn_time_s": "time spent learning, seconds (n/a: a row older than schema 4)",
-    "eval_time_s": "time spent evaluating, seconds (n/a: a row older than schema 4)",
-    "clbench": "clbench version",
-    "mujoco": "mujoco version",
-    "torch": "torch version",
-    "numpy": "numpy version",
-    "metaworld": "metaworld version (empty if absent)",
-    "robosuite": "robosuite version (empty if absent)",
-    "git_commit": "commit of the clbench checkout that made the run",
-    "plugins": "JSON object distribution -> version of the plugins that provided the method or a task ({} for none; n/a: a row older than schema 4)",
-    "teachers": "JSON object task -> SHA-256 of the teacher dataset it learned from (n/a: a row older than schema 2)",
-    "config_hash": "hash of the resolved configuration (seed excluded)",
-    "overrides": "JSON list of the run's --set values, how its configuration differs from the defaults (n/a: a row older than schema 4)",
-    "run_id": "sequence/method/seed<k>-<config_hash>",
-    "robustness": "JSON object perturbation -> {control, perturbed}: average success after the last task from the run's "
-                  "`clbench evaluate --perturb` results ({} for none; n/a: a row older than schema 5)",
-    "schema": "leaderboard schema version",
-}
+SCHEMA_VERSION = 6
+RATE = (0.0, 1.0)  # a success rate or an accuracy
+DIFFERENCE = (-1.0, 1.0)  # a difference of two rates (forgetting, transfer)
+NON_NEGATIVE = (0.0, math.inf)  # counts, seeds, seconds
+
+
+@dataclass(frozen=True)
+class Column:
+    """One leaderboard column: what it means, what a cell may hold, and the schema that added it.
+
+    ``kind``: ``text``, ``choice`` (one of ``choices``), ``flag`` (True or False), ``integer`` or
+    ``number`` (finite, inside ``range``), ``json_object`` / ``json_list``, ``rates`` (a JSON
+    object task -> rate of the row's sequence) or ``robustness`` (a JSON object name ->
+    {control, perturbed} rates).  ``empty``: where the cell may be empty: ``never``, ``always``,
+    ``one_task`` (a one-task sequence) or ``no_episodes`` (a row without episodes); any column
+    may be empty in a row of a schema older than the column's ``added_in``.  ``within``: the
+    columns of the cell's interval (lo <= value <= hi)."""
+
+    name: str
+    help: str
+    kind: str = "text"
+    range: tuple[float, float] | None = None
+    empty: str = "never"
+    added_in: int = 1
+    choices: tuple[str, ...] = ()
+    within: tuple[str, str] | None = None
+
+
+_CI = "average_success_ci95"
+TABLE: tuple[Column, ...] = (
+    Column("sequence", "task names joined by commas, in learning order"),
+    Column("method", "method name"),
+    Column("setting", "continual, or 'upper_bound' for batch reference methods (not continual)", "choice",
+           choices=("continual", "upper_bound")),
+    Column("task_aware", "True if the true task id was handed to the method", "flag"),
+    Column("seed", "run seed", "integer", NON_NEGATIVE),
+    Column("average_success", "mean success over all tasks after the last task", "number", RATE, within=(f"{_CI}_lo", f"{_CI}_hi")),
+    Column("episodes", "test episodes behind average_success, every task's final evaluation summed "
+                       "(empty: a run that recorded none; n/a: a row older than schema 3)", "integer", NON_NEGATIVE,
+           empty="always", added_in=3),
+    Column(f"{_CI}_lo", "lower end of the 95 % interval of average_success: each task's Wilson interval from its "
+                        "episodes, combined by MOVER (Newcombe 1998; Zou & Donner 2008; metrics.average_success_interval) "
+                        "(n/a: a row older than schema 6 not migrated by scripts/migrate_boards.py)", "number", RATE,
+           empty="no_episodes", added_in=6),
+    Column(f"{_CI}_hi", "upper end of that interval", "number", RATE, empty="no_episodes", added_in=6),
+    Column("forgetting", "mean of R[after j][j] - R[after last][j] over j < T-1 (empty for one task)", "number", DIFFERENCE,
+           empty="one_task"),
+    Column("max_forgetting", "mean of max_{l<T-1} R[after l][j] - R[after last][j] over j < T-1 (Chaudhry et al. 2018; "
+                             "empty for one task)", "number", DIFFERENCE, empty="one_task"),
+    Column("bwt", "backward transfer, -forgetting (GEM form; empty for one task)", "number", DIFFERENCE, empty="one_task"),
+    Column("forward_transfer", "mean of R[after j-1][j] - R[init][j] over j >= 1 (GEM form; empty for one task)", "number",
+           DIFFERENCE, empty="one_task"),
+    Column("task_id_accuracy", "fraction of correct task inferences (empty if the method infers none)", "number", RATE,
+           empty="always"),
+    Column("final_success", "JSON object task -> success after the last task", "rates"),
+    Column("wall_time_s", "learning plus evaluation time of the run, seconds (teacher data excluded)", "number", NON_NEGATIVE),
+    Column("teacher_time_s", "time spent loading or making the teacher datasets, seconds (n/a: a row older than schema 4)",
+           "number", NON_NEGATIVE, added_in=4),
+    Column("learn_time_s", "time spent learning, seconds (n/a: a row older than schema 4)", "number", NON_NEGATIVE, added_in=4),
+    Column("eval_time_s", "time spent evaluating, seconds (n/a: a row older than schema 4)", "number", NON_NEGATIVE, added_in=4),
+    Column("clbench", "clbench version", empty="always"),
+    Column("mujoco", "mujoco version", empty="always"),
+    Column("torch", "torch version", empty="always"),
+    Column("numpy", "numpy version", empty="always"),
+    Column("metaworld", "metaworld version (empty if absent)", empty="always"),
+    Column("robosuite", "robosuite version (empty if absent)", empty="always"),
+    Column("git_commit", "commit of the clbench checkout that made the run", empty="always"),
+    Column("plugins", "JSON object distribution -> version of the plugins that provided the method or a task ({} for none; "
+                      "n/a: a row older than schema 4)", "json_object", empty="always", added_in=4),
+    Column("teachers", "JSON object task -> SHA-256 of the teacher dataset it learned from (n/a: a row older than schema 2)",
+           "json_object", added_in=2),
+    Column("config_hash", "hash of the resolved configuration (seed excluded)"),
+    Column("overrides", "JSON list of the run's --set values, how its configuration differs from the defaults "
+                        "(n/a: a row older than schema 4)", "json_list", empty="always", added_in=4),
+    Column("run_id", "sequence/method/seed<k>-<config_hash>"),
+    Column("robustness", "JSON object perturbation -> {control, perturbed}: average success after the last task from the run's "
+                         "`clbench evaluate --perturb` results ({} for none; n/a: a row older than schema 5)", "robustness",
+           added_in=5),
+    Column("schema", "leaderboard schema version of the clbench that published the row", "integer", (1, SCHEMA_VERSION)),
+)
+# column -> meaning
+COLUMNS: dict[str, str] = {c.name: c.help for c in TABLE}
 AGGREGATED = ("average_success", "forgetting", "bwt", "forward_transfer", "task_id_accuracy")
 # the schema version that added each column after version 1: older CSVs show it as n/a
-ADDED_IN: dict[str, int] = {"teachers": 2, "episodes": 3, "average_success_wilson_lo": 3, "average_success_wilson_hi": 3,
-                            "plugins": 4, "teacher_time_s": 4, "learn_time_s": 4, "eval_time_s": 4, "overrides": 4,
-                            "robustness": 5}
+ADDED_IN: dict[str, int] = {c.name: c.added_in for c in TABLE if c.added_in > 1}
+# columns of older schemas whose meaning a later one changed: dropped when a board of rows older than
+# that version is read (schema 5's Wilson interval of all final episodes pooled, another number than
+# the average success when the tasks' test sets differ in size); scripts/migrate_boards.py converts
+REMOVED_IN: dict[str, int] = {"average_success_wilson_lo": 6, "average_success_wilson_hi": 6}
 NOT_AVAILABLE = "n/a"
 
 
@@ -99,7 +153,9 @@ def row_from_run(path: Path) -> dict[str, Any]:
         raise ClbenchError(f"{path} is not a clbench run directory")
     if not runs.is_finished(path):
         raise ClbenchError(f"{path} is not finished (no metrics.json); resume it first")
-    m = _run_json(path, runs.METRICS, dict)
+    from clbench import integrity
+
+    m = integrity.verify_finished(path)  # the manifest's hashes, and metrics.json against grids.csv
     missing = [k for k in RUN_METRICS if k not in m]
     if missing:
         raise ClbenchError(f"{path / runs.METRICS} is damaged (no {', '.join(missing)}); rerun with --resume to rebuild it")
@@ -115,6 +171,7 @@ def row_from_run(path: Path) -> dict[str, Any]:
             raise ClbenchError(f"{path / 'timing.json'} is damaged (no phases with seconds)") from None
     wall = phase_seconds["learn"] + phase_seconds["eval"]
     tasks = list(m["sequence"])
+    ci = _average_success_ci(m, path / runs.METRICS)
     row = {
         "sequence": ",".join(tasks),
         "method": m["method"],
@@ -123,8 +180,8 @@ def row_from_run(path: Path) -> dict[str, Any]:
         "seed": int(m["seed"]),
         "average_success": m["average_success"],
         "episodes": int(sum(m["episodes_per_task"])) if "episodes_per_task" in m else None,
-        "average_success_wilson_lo": m["average_success_wilson95"][0] if "average_success_wilson95" in m else None,
-        "average_success_wilson_hi": m["average_success_wilson95"][1] if "average_success_wilson95" in m else None,
+        "average_success_ci95_lo": ci[0],
+        "average_success_ci95_hi": ci[1],
         "forgetting": m["forgetting"],
         "max_forgetting": m["max_forgetting"],
         "bwt": m["bwt"],
@@ -153,10 +210,25 @@ def row_from_run(path: Path) -> dict[str, Any]:
     return row
 
 
+def _average_success_ci(m: dict[str, Any], where: Path) -> tuple[float | None, float | None]:
+    """The 95 % interval of a run's average success from its per-task final rates and episode
+    counts (so a run made before the interval was recorded gets it too); none without counts."""
+    if "episodes_per_task" not in m:
+        return None, None
+    try:
+        return metrics.average_success_interval(m["final_success_per_task"], m["episodes_per_task"])
+    except (TypeError, ValueError):
+        raise ClbenchError(f"{where} is damaged (final_success_per_task and episodes_per_task do not match); "
+                           "rerun with --resume to rebuild it") from None
+
+
 def _robustness(path: Path, last_task: str) -> dict[str, dict[str, float]]:
     """Each finished perturbed evaluation of the run that covers its last row."""
     out = {}
+    from clbench import integrity
+
     for f in sorted((path / "robustness").glob("*/robustness.json")):
+        integrity.verify_manifest(f.parent, (f.name,))
         r = _run_json(f.parent, f.name, dict)
         if r.get("rows") and r["rows"][-1] == last_task:
             out[f.parent.name] = {"control": float(r["control_average"]), "perturbed": float(r["perturbed_average"])}
@@ -180,42 +252,127 @@ def _run_json(run_dir: Path, name: str, kind: type) -> Any:
 
 
 # columns that hold numbers (or are empty / n/a)
-NUMERIC = ("seed", "average_success", "episodes", "average_success_wilson_lo", "average_success_wilson_hi", "forgetting",
-           "max_forgetting", "bwt", "forward_transfer", "task_id_accuracy", "wall_time_s", "teacher_time_s",
-           "learn_time_s", "eval_time_s", "schema")
+NUMERIC = tuple(c.name for c in TABLE if c.kind in ("integer", "number"))
+_EMPTY_WHEN = {"one_task": " (only a one-task sequence leaves it empty)",
+               "no_episodes": " (only a row without episodes leaves it empty)", "never": ""}
 
 
-def _check_cells(frame: pd.DataFrame, path: Path) -> None:
-    """Every numeric cell a number and every final_success a JSON object, else one line naming
-    the first bad cell (a CSV row number as a spreadsheet shows it: the header is row 1)."""
-    for col in NUMERIC:
-        values = frame[col]
-        blank = values.isna() | values.astype(str).str.strip().isin(["", NOT_AVAILABLE])
-        bad = ~blank & pd.to_numeric(values.where(~blank), errors="coerce").isna()
-        if bad.any():
-            k = int(np.flatnonzero(bad.to_numpy())[0])
-            raise ClbenchError(f"{path}: row {k + 2}, column {col} holds {values.iloc[k]!r}, not a number")
-    for k, cell in enumerate(frame["final_success"]):
+def _blank(cell: str) -> bool:
+    return cell.strip() in ("", NOT_AVAILABLE)
+
+
+def _finite_json(cell: str) -> Any:
+    """A cell's JSON value; ValueError if it is not JSON or holds NaN or infinity."""
+    def refuse(constant: str) -> None:
+        raise ValueError(constant)
+
+    return json.loads(cell, parse_constant=refuse)
+
+
+def _is_rate(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value <= 1.0
+
+
+def _problem(col: Column, cell: str, tasks: list[str]) -> str | None:
+    """What is wrong with the non-empty ``cell`` of ``col`` in a row of ``tasks`` (None if nothing)."""
+    if col.kind in ("integer", "number"):
         try:
-            ok = isinstance(json.loads(str(cell)), dict)
+            value = float(cell)
         except ValueError:
-            ok = False
-        if not ok:
-            raise ClbenchError(f"{path}: row {k + 2}, column final_success holds {cell!r}, not a JSON object")
-
-
-def read(path: Path) -> pd.DataFrame:
-    """A leaderboard CSV, checked against the schema (an empty frame if the file is absent).
-    A CSV of an older schema version reads too: the columns added since show as n/a."""
-    path = Path(path)
-    if not path.exists():
-        return pd.DataFrame(columns=list(COLUMNS))
+            return "not a number"
+        if not math.isfinite(value):
+            return "not a finite number"
+        if col.kind == "integer" and not value.is_integer():
+            return "not an integer"
+        lo, hi = col.range or (-math.inf, math.inf)
+        if value < lo:
+            return "negative" if lo == 0.0 and hi == math.inf else f"below {lo:g}, outside [{lo:g}, {hi:g}]"
+        return f"above {hi:g}, outside [{lo:g}, {hi:g}]" if value > hi else None
+    if col.kind == "choice":
+        return None if cell in col.choices else f"not one of {', '.join(col.choices)}"
+    if col.kind == "flag":
+        return None if cell.lower() in ("true", "false") else "not True or False"
+    if col.kind == "text":
+        return None
     try:
-        frame = pd.read_csv(path, dtype={"git_commit": str, "config_hash": str, "run_id": str, "teachers": str})
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        raise ClbenchError(f"{path} is not a readable leaderboard CSV ({type(exc).__name__})") from None
-    versions = pd.to_numeric(frame["schema"], errors="coerce") if "schema" in frame.columns else None
-    oldest = int(versions.min()) if versions is not None and versions.notna().all() and len(versions) else SCHEMA_VERSION
+        value = _finite_json(cell)
+    except ValueError:
+        return "not JSON (or JSON with NaN or infinity)"
+    if col.kind == "json_list":
+        return None if isinstance(value, list) else "not a JSON list"
+    if not isinstance(value, dict):
+        return "not a JSON object"
+    if col.kind == "rates":
+        if sorted(value) != sorted(tasks):
+            return f"not one rate for each task of the sequence ({', '.join(tasks)})"
+        bad = next((k for k, v in value.items() if not _is_rate(v)), None)
+        return None if bad is None else f"the success of {bad} is {value[bad]!r}, not a rate in [0, 1]"
+    if col.kind == "robustness":
+        bad = next((k for k, v in value.items() if not isinstance(v, dict) or not all(_is_rate(v.get(e)) for e in ("control", "perturbed"))), None)
+        return None if bad is None else f"{bad} has no control and perturbed rates in [0, 1]"
+    return None
+
+
+def _schemas(raw: pd.DataFrame, path: Path) -> list[int]:
+    """Each row's schema version: an integer from 1 to SCHEMA_VERSION, else one line naming the row."""
+    out = []
+    for k, cell in enumerate(raw["schema"]):
+        try:
+            value = float(cell)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and value.is_integer() and value >= 1):
+            raise ClbenchError(f"{path}: row {k + 2}, column schema holds {cell!r}: not a schema version (1 to {SCHEMA_VERSION})")
+        if value > SCHEMA_VERSION:
+            raise ClbenchError(f"{path}: row {k + 2}, column schema holds {cell!r}: made by a newer clbench "
+                               f"(this one reads schemas 1 to {SCHEMA_VERSION}); upgrade clbench to read it")
+        out.append(int(value))
+    return out
+
+
+def _validate(raw: pd.DataFrame, path: Path, where: Callable[[int], str], unique: bool = True) -> None:
+    """Every cell of ``raw`` (a board as text) inside its column's declaration in ``TABLE`` (its
+    kind, range and where it may be empty), every value inside its interval, and (``unique``)
+    every run once; else one line naming the file, the row (``where``) and the column."""
+    seen: dict[tuple[str, str], int] = {}
+    for k, rec in enumerate(raw.to_dict("records")):
+        schema = int(float(rec["schema"]))
+        tasks = str(rec["sequence"]).split(",")
+        for col in TABLE:
+            cell = str(rec[col.name]).strip()
+            if _blank(cell):
+                if (col.added_in > schema or col.empty == "always" or (col.empty == "one_task" and len(tasks) == 1)
+                        or (col.empty == "no_episodes" and _blank(str(rec["episodes"])))):
+                    continue
+                raise ClbenchError(f"{path}: {where(k)}, column {col.name} is empty{_EMPTY_WHEN[col.empty]}")
+            problem = _problem(col, cell, tasks)
+            if problem:
+                raise ClbenchError(f"{path}: {where(k)}, column {col.name} holds {cell!r}: {problem}")
+        for col in (c for c in TABLE if c.within):
+            ends = [str(rec[e]).strip() for e in col.within]
+            if all(_blank(e) for e in ends):
+                continue
+            for name, end in zip(col.within, ends):
+                if _blank(end):
+                    raise ClbenchError(f"{path}: {where(k)}, column {name} is empty, the other end of the interval is not")
+            (lo, hi), value = (float(e) for e in ends), float(rec[col.name])
+            if lo > hi:
+                raise ClbenchError(f"{path}: {where(k)}, column {col.within[0]} holds {lo:g}, above {col.within[1]} {hi:g}")
+            if not lo - 1e-9 <= value <= hi + 1e-9:  # the CSV keeps 10 significant digits
+                raise ClbenchError(f"{path}: {where(k)}, column {col.name} holds {value:g}, outside its interval "
+                                   f"[{lo:g}, {hi:g}] ({', '.join(col.within)})")
+        key = (str(rec["run_id"]), str(rec["config_hash"]))
+        if unique and key in seen:
+            raise ClbenchError(f"{path}: {where(k)}, column run_id holds {key[0]!r} (config {key[1]}), "
+                               f"the run of {where(seen[key])}: a run is one row")
+        seen.setdefault(key, k)
+
+
+def _conform(frame: pd.DataFrame, schemas: list[int], path: Path) -> pd.DataFrame:
+    """``frame`` with the columns of this schema: those added after every row's schema as n/a,
+    those whose meaning changed after every row's schema dropped; else one line."""
+    oldest, newest = (min(schemas), max(schemas)) if schemas else (0, 0)
+    frame = frame.drop(columns=[c for c, since in REMOVED_IN.items() if c in frame.columns and newest < since])
     for col, since in ADDED_IN.items():
         if col not in frame.columns and oldest < since:
             frame[col] = NOT_AVAILABLE
@@ -224,9 +381,31 @@ def read(path: Path) -> pd.DataFrame:
     if missing or extra:
         what = f"missing {', '.join(missing)}" if missing else f"unexpected {', '.join(extra)}"
         raise ClbenchError(f"{path} does not have the leaderboard schema v{SCHEMA_VERSION} ({what})")
-    frame = frame[list(COLUMNS)]
-    _check_cells(frame, path)
-    return frame
+    return frame[list(COLUMNS)]
+
+
+def _as_text(data: bytes) -> pd.DataFrame:
+    """A CSV with every cell as its text (no NaN: an empty cell is '', a 'nan' cell is 'nan')."""
+    return pd.read_csv(io.BytesIO(data), dtype=str, keep_default_na=False)
+
+
+def read(path: Path) -> pd.DataFrame:
+    """A leaderboard CSV, validated against ``TABLE`` (an empty frame if the file is absent): a
+    bad cell, an unknown schema version or a run twice is one line naming its row and column.
+    A CSV of an older schema version reads too: the columns added since show as n/a."""
+    path = Path(path)
+    if not path.exists():
+        return pd.DataFrame(columns=list(COLUMNS))
+    try:
+        data = path.read_bytes()
+        raw = _as_text(data)
+        frame = pd.read_csv(io.BytesIO(data), dtype={"git_commit": str, "config_hash": str, "run_id": str, "teachers": str})
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise ClbenchError(f"{path} is not a readable leaderboard CSV ({type(exc).__name__})") from None
+    schemas = _schemas(raw, path) if "schema" in raw.columns else []
+    raw = _conform(raw, schemas, path)
+    _validate(raw, path, lambda k: f"row {k + 2}")  # a row as a spreadsheet numbers it: the header is row 1
+    return _conform(frame, schemas, path)
 
 
 # the columns that are a run's result: equal seed and config must give equal values
@@ -259,9 +438,13 @@ def _result_differences(old: pd.Series, new: dict[str, Any]) -> list[str]:
 def publish(run_dirs: Iterable[Path], path: Path, replace: bool = False) -> int:
     """Add the runs' rows to the leaderboard at ``path``; returns how many rows were new or
     replaced.  A row already present with the same results is skipped; one with other results
-    is an error unless ``replace``."""
-    new_rows = [row_from_run(Path(d)) for d in run_dirs]  # validate all before locking
+    is an error unless ``replace``; a row outside ``TABLE`` is an error before anything is written."""
+    run_dirs = [Path(d) for d in run_dirs]
+    new_rows = [row_from_run(d) for d in run_dirs]  # validate all before locking
     path = Path(path)
+    if new_rows:  # a row the board would refuse to read is refused before it is written
+        _validate(_as_text(csv_bytes(pd.DataFrame(new_rows, columns=list(COLUMNS)))), path,
+                  lambda k: f"the row of run {run_dirs[k]}", unique=False)
     for parent in (path.parent, *path.parent.parents):
         if parent.exists():
             if not parent.is_dir():
@@ -303,7 +486,8 @@ def publish(run_dirs: Iterable[Path], path: Path, replace: bool = False) -> int:
 
 
 def aggregate(frame: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
-    """Per (sequence, method, setting, config): mean + 90 % bootstrap CI and IQM + stratified CI."""
+    """Per (sequence, method, setting, config): mean + 90 % bootstrap CI and IQM + stratified CI
+    across seeds, and the episodes with the episode-level 95 % interval of the mean (``_episode_ci``)."""
     from rliable import library as rly
     from rliable import metrics as rmetrics
 
@@ -327,15 +511,22 @@ def aggregate(frame: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
             rec.update({col: mean, f"{col}_lo": np.nan if few else lo, f"{col}_hi": np.nan if few else hi})
             if col == "average_success":
                 per_task = np.array([list(json.loads(s).values()) for s in rows["final_success"]], float)
-                with warnings.catch_warnings():  # rliable 1.2 hands arch the RandomState arch now deprecates
-                    warnings.filterwarnings("ignore", category=FutureWarning, module="arch")
-                    point, ci = rly.get_interval_estimates(
-                        {"m": per_task}, lambda x: np.array([rmetrics.aggregate_iqm(x)]),
-                        reps=2000, confidence_interval_size=0.90, random_state=np.random.RandomState(seed),  # rliable 1.2's API
-                    )
+                # rliable 1.2's stratified bootstrap draws from numpy's global state whatever random_state
+                # it is given: seed that state for the call and put the caller's back
+                saved = np.random.get_state()
+                try:
+                    np.random.seed(seed)
+                    with warnings.catch_warnings():  # rliable 1.2 hands arch the RandomState arch now deprecates
+                        warnings.filterwarnings("ignore", category=FutureWarning, module="arch")
+                        point, ci = rly.get_interval_estimates(
+                            {"m": per_task}, lambda x: np.array([rmetrics.aggregate_iqm(x)]),
+                            reps=2000, confidence_interval_size=0.90, random_state=np.random.RandomState(seed),
+                        )
+                finally:
+                    np.random.set_state(saved)
                 rec.update(iqm=float(point["m"][0]), iqm_lo=np.nan if few else float(ci["m"][0][0]),
                            iqm_hi=np.nan if few else float(ci["m"][1][0]))
-        rec.update(_pooled_wilson(rows))
+        rec.update(_episode_ci(rows))
         out.append(rec)
     return pd.DataFrame(out)
 
@@ -357,15 +548,18 @@ def _label(frame: pd.DataFrame, rows: pd.DataFrame) -> str:
     return f"{method} ({', '.join(values)})" if values else f"{method} (defaults)"
 
 
-def _pooled_wilson(rows: pd.DataFrame) -> dict[str, float]:
-    """The 95 % Wilson interval of the success rate over every seed's final episodes pooled
-    (NaN when a row predates schema 3): episode noise, beside the seed CI's run-to-run spread."""
+def _episode_ci(rows: pd.DataFrame) -> dict[str, float]:
+    """The final test episodes of every seed, and the 95 % interval of the mean of the seeds'
+    average successes from those episodes alone (beside the seed CI's run-to-run spread): the
+    rows' intervals combined by MOVER (``metrics.mover_mean``), the same as MOVER over every
+    seed's tasks' Wilson intervals at once.  NaN when a row has no episodes or no interval."""
     n = pd.to_numeric(rows["episodes"], errors="coerce")
-    rate = pd.to_numeric(rows["average_success"], errors="coerce")
-    if n.isna().any() or rate.isna().any() or not len(rows):
-        return {"wilson_lo": np.nan, "wilson_hi": np.nan, "episodes": np.nan}
-    lo, hi = metrics.wilson_interval(float(np.rint(rate * n).sum()), int(n.sum()))
-    return {"wilson_lo": lo, "wilson_hi": hi, "episodes": int(n.sum())}
+    ends = [pd.to_numeric(rows[c], errors="coerce") for c in ("average_success", "average_success_ci95_lo", "average_success_ci95_hi")]
+    episodes = float(n.sum()) if len(rows) and n.notna().all() else np.nan
+    if not len(rows) or any(e.isna().any() for e in ends):
+        return {"episodes": episodes, "episode_ci95_lo": np.nan, "episode_ci95_hi": np.nan}
+    lo, hi = metrics.mover_mean(*(e.to_numpy(float) for e in ends))
+    return {"episodes": episodes, "episode_ci95_lo": lo, "episode_ci95_hi": hi}
 
 
 def _cell(value: Any) -> str:
@@ -404,18 +598,19 @@ def render_markdown(frame: pd.DataFrame, robustness: bool = False) -> str:
     extra = robustness_cells(frame, agg) if robustness else None
     tasks = [c.split(":", 1)[1] for c in agg.columns if c.startswith("final:")]
     lines = [
-        "| sequence | method | setting | seeds | average success (90 % CI) | episodes (95 % Wilson) | IQM (90 % CI) | forgetting | BWT | FWT | task-ID acc. |"
-        + "".join(f" {t} |" for t in tasks),
-        "|---|---|---|---|---|---|---|---|---|---|---|" + "---|" * len(tasks),
+        "| sequence | method | setting | seeds | average success (90 % CI) | episode 95 % CI | episodes | IQM (90 % CI) "
+        "| forgetting | BWT | FWT | task-ID acc. |" + "".join(f" {t} |" for t in tasks),
+        "|---|---|---|---|---|---|---|---|---|---|---|---|" + "---|" * len(tasks),
     ]
     if extra is not None:
         lines = [lines[0] + " robustness: control -> perturbed |", lines[1] + "---|"]
     for k, (_, r) in enumerate(agg.iterrows()):
         tid = "" if pd.isna(r["task_id_accuracy"]) else f"{r['task_id_accuracy']:.3f}"
-        wilson = "n/a" if pd.isna(r["wilson_lo"]) else f"{int(r['episodes'])} [{r['wilson_lo']:.3f}, {r['wilson_hi']:.3f}]"
+        episode_ci = "n/a" if pd.isna(r["episode_ci95_lo"]) else f"[{r['episode_ci95_lo']:.3f}, {r['episode_ci95_hi']:.3f}]"
+        episodes = "n/a" if pd.isna(r["episodes"]) else f"{int(r['episodes'])}"
         lines.append(
             f"| {r['sequence']} | {r['label']} | {r['setting']}{' (task-aware)' if r['task_aware'] else ''} | {r['seeds']} "
-            f"| {_with_ci(r['average_success'], r['average_success_lo'], r['average_success_hi'], r['seeds'])} | {wilson} "
+            f"| {_with_ci(r['average_success'], r['average_success_lo'], r['average_success_hi'], r['seeds'])} | {episode_ci} | {episodes} "
             f"| {_with_ci(r['iqm'], r['iqm_lo'], r['iqm_hi'], r['seeds'])} "
             f"| {_cell(r['forgetting'])} | {_cell(r['bwt'])} | {_cell(r['forward_transfer'])} | {tid} |"
             + "".join(f" {_cell(r.get(f'final:{t}'))} |" for t in tasks)
@@ -467,7 +662,11 @@ def render(directory: Path) -> tuple[Path, Path]:
     found = boards(directory)
     if not found:
         raise ClbenchError(f"no leaderboard CSVs in {directory}")
-    md = ["# clbench leaderboards", "", "Mean with a 90 % bootstrap CI and rliable's IQM with a stratified-bootstrap 90 % CI, across seeds (fixed random state 0). UB = batch upper bound, not a continual method.", ""]
+    md = ["# clbench leaderboards", "",
+          "Mean with a 90 % bootstrap CI and rliable's IQM with a stratified-bootstrap 90 % CI, across seeds (fixed random state 0). "
+          "Episode 95 % CI: the interval of that mean from the test episodes' noise alone (each task's Wilson interval, "
+          "combined over tasks and seeds by MOVER); episodes: the final test episodes of all seeds. "
+          "UB = batch upper bound, not a continual method.", ""]
     body = []
     for stem, frame in found.items():
         if frame.empty:

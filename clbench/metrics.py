@@ -4,9 +4,18 @@ R has one row per evaluation point — row 0 is ``init`` (before any training) a
 "after learning task i" — and one column per task.  Keeping the init row inside R means forward
 transfer needs no side channel.  The conventions (the README's Metrics section) are echoed in
 ``conventions()`` so every metrics.json says which ones it used.
+
+The 95 % interval of the average success A = mean_j p_j combines the tasks' Wilson intervals
+(l_j, u_j) by MOVER (Newcombe 1998; Zou & Donner 2008): A - sqrt(sum_j (p_j - l_j)^2) / T and
+A + sqrt(sum_j (u_j - p_j)^2) / T.  It is the interval of A itself, whatever the tasks' test-set
+sizes (pooling every episode estimates another number when they differ), and it is closed form
+and deterministic, stays in [0, 1], always contains A and is Wilson's for one task; where every
+task's rate is 0 or 1 it is wider than the pooled interval, so it errs on the safe side.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -88,10 +97,35 @@ def wilson_interval(successes: float, n: int, z: float = 1.959964) -> tuple[floa
     return float(max(0.0, centre - half)), float(min(1.0, centre + half))
 
 
+def mover_mean(values: Sequence[float], lows: Sequence[float], highs: Sequence[float]) -> tuple[float, float]:
+    """The interval of the mean of independent rates from each one's own interval, by MOVER
+    (Newcombe 1998; Zou & Donner 2008): each end moves from the mean by the root sum of squares
+    of the rates' distances to their own ends.  Rates outside their interval count as at its
+    end, so the result always contains the mean; it stays in [0, 1] because it lies between
+    the mean of the lows and the mean of the highs.  NaN if any end is NaN."""
+    v, lo, hi = (np.asarray(x, float) for x in (values, lows, highs))
+    if v.size == 0 or np.isnan(lo).any() or np.isnan(hi).any():
+        return float("nan"), float("nan")
+    mean = float(np.mean(v))
+    below = float(np.sqrt(np.sum(np.clip(v - lo, 0.0, None) ** 2))) / v.size
+    above = float(np.sqrt(np.sum(np.clip(hi - v, 0.0, None) ** 2))) / v.size
+    return max(0.0, mean - below), min(1.0, mean + above)
+
+
+def average_success_interval(rates: Sequence[float], episodes: Sequence[int]) -> tuple[float, float]:
+    """The 95 % interval of the average success, the mean of per-task success rates each
+    from ``episodes[j]`` test episodes: the tasks' Wilson intervals combined by ``mover_mean``."""
+    p, n = np.asarray(rates, float), np.asarray(episodes, int)
+    if p.shape != n.shape:
+        raise ValueError(f"{p.size} rates but {n.size} episode counts")
+    cells = [wilson_interval(float(np.rint(r * k)), int(k)) for r, k in zip(p, n)]
+    return mover_mean(p, [c[0] for c in cells], [c[1] for c in cells])
+
+
 def success_intervals(R: np.ndarray, episodes: list[int]) -> dict[str, object]:
-    """Wilson intervals of every success rate of a run: each R entry (task j from
-    ``episodes[j]`` test episodes), each task's final success, and the average success
-    (all final episodes pooled)."""
+    """95 % intervals of every success rate of a run: Wilson's for each R entry (task j from
+    ``episodes[j]`` test episodes) and each task's final success, and for the average success
+    ``average_success_interval``."""
     R = _check(R)
     n = np.asarray(episodes, int)
     wins = np.rint(R * n)  # a rate is a count of successes out of n
@@ -100,7 +134,7 @@ def success_intervals(R: np.ndarray, episodes: list[int]) -> dict[str, object]:
         "episodes_per_task": n.tolist(),
         "R_wilson95": cells,
         "final_success_wilson95": cells[-1],
-        "average_success_wilson95": list(wilson_interval(float(wins[-1].sum()), int(n.sum()))),
+        "average_success_ci95": list(average_success_interval(R[-1], n.tolist())),
     }
 
 
@@ -154,7 +188,10 @@ def conventions() -> dict[str, str]:
                           "rows after tasks before j count, the init row does not; null for one task",
         "bwt": "-forgetting (GEM form); null for one task",
         "forward_transfer": "R[after j-1][j] - R[init][j], mean over j >= 1 (GEM form); null for one task",
-        "wilson95": "95 % Wilson score interval of a success rate from its test episodes (average: all final episodes pooled)",
+        "wilson95": "95 % Wilson score interval (Wilson 1927) of a success rate (an R cell, a task's final success) from its test episodes",
+        "average_success_ci95": "95 % interval of average_success: the tasks' final Wilson intervals (l_j, u_j) combined by MOVER "
+                                "(Newcombe 1998; Zou & Donner 2008), A - sqrt(sum_j (p_j - l_j)^2) / T to "
+                                "A + sqrt(sum_j (u_j - p_j)^2) / T; Wilson's for one task",
         "task_id_accuracy": "over evaluated pairs (after i, task j <= i) of task-agnostic runs",
         "ci": "percentile bootstrap of the mean across seeds, 90 %, 10000 resamples, seed 0",
     }
@@ -163,7 +200,7 @@ def conventions() -> dict[str, str]:
 def summarize(R: np.ndarray, true_ids: np.ndarray | None = None, inferred: np.ndarray | None = None,
               episodes: list[int] | None = None) -> dict:
     """All single-run metrics of section 4 as plain floats (for metrics.json); with the number
-    of test episodes per task, the Wilson interval of every success rate too."""
+    of test episodes per task, the 95 % interval of every success rate too."""
     R = _check(R)
     out = {
         "average_success": average_success(R),

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import json
 import pickle
 import time
 import warnings
@@ -27,7 +28,7 @@ import torch
 
 from clbench import config as cfg
 from clbench import data as datamod
-from clbench import metrics, runs, seeding, teachers
+from clbench import integrity, metrics, runs, seeding, teachers
 from clbench.atomic import atomic_write_bytes, atomic_write_text, write_csv, write_json
 from clbench.errors import ClbenchError
 from clbench.evaluation import Evaluation, probe, rollout
@@ -36,7 +37,8 @@ from clbench.registry import METHODS, expand_sequence, make_task, plugins_behind
 from clbench.tasks.base import Task
 from clbench.tasks.view import TaskView
 
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2  # 2: the run's identity and its start files' hashes
+START_FILES = (runs.CONFIG, runs.VERSIONS, runs.TEACHERS)
 MAX_SEED = 2**63  # torch generators take 64-bit seeds
 
 
@@ -260,11 +262,23 @@ def _checkpoint_path(run_dir: Path, index: int) -> Path:
     return run_dir / runs.CHECKPOINTS / f"after-task-{index}.pt"
 
 
+def _identity(run: ResolvedRun) -> dict[str, Any]:
+    """What a checkpoint must share with the run that loads it (the config hash leaves out the seed)."""
+    return {"config_hash": run.config_hash, "seed": run.request.seed, "method_name": run.request.method,
+            "sequence": list(run.task_names), "task_aware": run.request.task_aware}
+
+
+def _start_files(run: ResolvedRun) -> dict[str, str | None]:
+    """The SHA-256 of each file written when the run started (None: absent)."""
+    return {name: integrity.sha256_file(run.path / name) if (run.path / name).is_file() else None for name in START_FILES}
+
+
 def save_checkpoint(run: ResolvedRun, index: int, method: Method, results: EvaluationRecords) -> None:
     payload = {
         "format": CHECKPOINT_FORMAT,
-        "config_hash": run.config_hash,
+        **_identity(run),
         "task_index": index,
+        "start_files": _start_files(run),
         "method": method.state_dict(),
         "results": dataclasses.asdict(results),
     }
@@ -283,20 +297,50 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
         raise ClbenchError(f"checkpoint {path} refused: it is not a plain-data checkpoint ({str(exc).splitlines()[0]})") from None
     except Exception as exc:  # truncated zip, bad magic, ...
         raise ClbenchError(f"checkpoint {path} is corrupted or truncated ({type(exc).__name__}); delete it or rerun with --force") from None
+    if isinstance(payload, dict) and isinstance(payload.get("format"), int) and payload["format"] < CHECKPOINT_FORMAT:
+        raise ClbenchError(f"checkpoint {path} was written by an older clbench (format {payload['format']}, now "
+                           f"{CHECKPOINT_FORMAT}); rerun with --force")
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT or "method" not in payload:
         raise ClbenchError(f"checkpoint {path} is not a clbench checkpoint of format {CHECKPOINT_FORMAT}")
     return payload
 
 
+def checkpoint_of(run: ResolvedRun, index: int) -> dict[str, Any]:
+    """Checkpoint ``index`` of ``run``, refused in one line when it was written by another run
+    (another seed, method, sequence or configuration) or for another task."""
+    path = _checkpoint_path(run.path, index)
+    payload = load_checkpoint(path)
+    if payload.get("task_index") != index:
+        raise ClbenchError(f"checkpoint {path} is the one after task {payload.get('task_index')!r}, not {index}")
+    for key, value in _identity(run).items():
+        if payload.get(key) != value:
+            raise ClbenchError(f"checkpoint {path} belongs to another run ({key} {payload.get(key)!r}, this run's "
+                               f"{value!r}); delete it or rerun with --force")
+    return payload
+
+
 def _latest_checkpoint(run: ResolvedRun) -> tuple[int, dict[str, Any]] | None:
     for index in range(len(run.tasks) - 1, -1, -1):
-        path = _checkpoint_path(run.path, index)
-        if path.exists():
-            payload = load_checkpoint(path)
-            if payload.get("config_hash") != run.config_hash or payload.get("task_index") != index:
-                raise ClbenchError(f"checkpoint {path} belongs to another run configuration")
-            return index, payload
+        if _checkpoint_path(run.path, index).exists():
+            return index, checkpoint_of(run, index)
     return None
+
+
+def _check_start_files(run: ResolvedRun, payload: dict[str, Any], datasets: list[teachers.Resolved | None]) -> None:
+    """Before a run resumes: the files written at its start are as they were when its last
+    checkpoint was written, and its teacher datasets are the ones ``teachers.json`` names."""
+    stored = payload.get("start_files")
+    now = _start_files(run)
+    for name in START_FILES:
+        if not isinstance(stored, dict) or stored.get(name) != now[name]:
+            state = "is missing" if now[name] is None else "was changed"
+            raise ClbenchError(f"{run.path / name} {state} since the run's last checkpoint; rerun with --force")
+    for task, d in zip(run.tasks, datasets):
+        recorded = json.loads((run.path / runs.TEACHERS).read_text()).get(task.name)
+        want = d.record()["sha256"] if d is not None else None
+        if (recorded or {}).get("sha256") != want:
+            raise ClbenchError(f"the teacher dataset of {task.name} resolved now (sha256 {want}) is not the one "
+                               f"{run.path / runs.TEACHERS} names; rerun with --force")
 
 
 # -- the loop -------------------------------------------------------------------------------------
@@ -313,10 +357,10 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
     reporter = reporter or Reporter()
     req = run.request
     if req.resume and runs.is_finished(run.path):
-        finished = _finished_result(run)
+        finished, why = _finished_result(run)
         if finished is not None:
             return finished
-        reporter.message(f"{run.path / runs.METRICS} is damaged; rebuilding the outputs from the last checkpoint")
+        reporter.message(f"{why}: rebuilding the outputs from the last checkpoint")
 
     torch.set_num_threads(1)
     # torch.use_deterministic_algorithms(True) would also import the compiler (1.5 s, measured)
@@ -340,6 +384,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
     latest = _latest_checkpoint(run) if req.resume and run.path.exists() else None
     if latest is not None:
         index, payload = latest
+        _check_start_files(run, payload, datasets)
         _load_state(method, payload, _checkpoint_path(run.path, index))
         results = _results_from(payload, _checkpoint_path(run.path, index))
         start, resumed_from = index + 1, index
@@ -347,7 +392,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
     else:
         run.path.mkdir(parents=True, exist_ok=True)
         write_json(run.path / runs.CONFIG, run.config)
-        write_json(run.path / "versions.json", {**runs.versions(), "plugins": plugins_behind(req.method, run.task_names)})
+        write_json(run.path / runs.VERSIONS, {**runs.versions(), "plugins": plugins_behind(req.method, run.task_names)})
         write_json(run.path / runs.TEACHERS, {t.name: (d.record() if d is not None else None) for t, d in zip(run.tasks, datasets)})
         message(f"run {req.method} on {','.join(run.task_names)} seed {req.seed} -> {run.path}")
         t0 = time.perf_counter()
@@ -400,6 +445,7 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
         write_figures(run.path, run.tasks)
     message(f"finished: average success {result.metrics['average_success']:.3f}")
     _write_log(run, log_lines)
+    integrity.write_manifest(run.path)  # the run's last write: what it finished with
     return result
 
 
@@ -432,8 +478,6 @@ def _progress_with_curves(run: ResolvedRun, method: Method, i: int, reporter: Re
 def resolve_run_dir(run_dir: str | Path) -> ResolvedRun:
     """The resolved run behind an existing run directory (tasks configured as in the run),
     checked against its config hash; touches no file."""
-    import json
-
     run_dir = Path(run_dir)
     try:
         config = json.loads((run_dir / runs.CONFIG).read_text())
@@ -466,7 +510,7 @@ def load_method_of(run: ResolvedRun, after_task: int | None = None) -> Method:
     else:
         if not _checkpoint_path(run.path, after_task).exists():
             raise ClbenchError(f"{run.path} has no checkpoint after task {after_task}")
-        payload = load_checkpoint(_checkpoint_path(run.path, after_task))
+        payload = checkpoint_of(run, after_task)
     method = build_method(run)
     _load_state(method, payload, _checkpoint_path(run.path, after_task))
     return method
@@ -539,18 +583,15 @@ def _write_outputs(run: ResolvedRun, results: EvaluationRecords, resumed_from: i
     return RunResult(run.path, R, summary, run.task_names, resumed_from)
 
 
-def _finished_result(run: ResolvedRun) -> RunResult | None:
-    """The finished run's result, or None if its metrics.json does not read as this run's."""
-    import json
-
+def _finished_result(run: ResolvedRun) -> tuple[RunResult | None, str]:
+    """The finished run's result, or None and why its files do not read as this run's."""
     try:
-        summary = json.loads((run.path / runs.METRICS).read_text())
-        R = np.asarray(summary["R"], float)
-        if R.shape != (len(run.tasks) + 1, len(run.tasks)) or summary.get("config_hash") != run.config_hash:
-            raise ValueError("not this run's matrix")
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
-        return None
-    return RunResult(run.path, R, summary, run.task_names, None)
+        summary = integrity.verify_finished(run.path)
+    except ClbenchError as exc:
+        return None, str(exc).split("; rerun")[0]
+    if summary.get("config_hash") != run.config_hash or summary.get("seed") != run.request.seed:
+        return None, f"{run.path / runs.METRICS} is another run's"
+    return RunResult(run.path, np.asarray(summary["R"], float), summary, run.task_names, None), ""
 
 
 def run(method: str, seq: str, seed: int = 0, out: str | Path = "runs", overrides: list[str] | None = None, **kwargs: Any) -> RunResult:

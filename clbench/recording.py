@@ -8,14 +8,17 @@ spheres) over time, with the paths of the model's sites.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
+from clbench.atomic import atomic_write_bytes
+from clbench.errors import ClbenchError
+
 ROLLOUT_POINTS = 3  # test points per task shown in 3D
+ENCODE_TIMEOUT = 120.0  # seconds rerun may take to encode the recording in memory
 
 
 def _quat_xyzw(xmat: np.ndarray) -> np.ndarray:
@@ -101,15 +104,63 @@ def _last_inferred(taskid: list[dict[str, Any]], after: str, task: str, default:
 
 
 def write_recording(run: Any, method: Any, results: Any, path: Path) -> Path:
-    """Write ``recording.rrd`` for a finished run (atomically: temp file, then rename)."""
+    """Write ``recording.rrd`` for a finished run.
+
+    Rerun encodes the recording into memory and clbench's atomic writer puts the bytes on disk:
+    rerun's own file writer, which on a full disk can die (a traceback), rename a truncated
+    file into place or block a flush for good, never touches the file system.  Any failure to
+    write is a ``ClbenchError`` and leaves no ``recording.rrd`` and no temporary file.
+    """
+    import rerun as rr
+
+    path = Path(path)
+    rec = rr.RecordingStream("clbench", recording_id=f"{run.path.parent.name}-{run.path.name}", send_properties=False)
+    stream = rec.binary_stream()
+    data = b""
+    try:
+        _log_run(rec, run, method, results)
+        data = _encoded(stream, path)
+    finally:
+        if not data:
+            _discard(stream)
+        rec.disconnect()
+    path.with_name(f".{path.name}.tmp").unlink(missing_ok=True)  # left by clbench versions whose rerun wrote the file
+    try:
+        atomic_write_bytes(path, data)
+    except OSError as exc:
+        raise ClbenchError(f"cannot write the recording {path}: {exc.strerror or exc} "
+                           "(free some space and run again with --resume, or pass --no-record)") from None
+    return path
+
+
+def _encoded(stream: Any, path: Path) -> bytes:
+    """The whole recording as .rrd bytes, waiting at most ``ENCODE_TIMEOUT`` seconds for rerun."""
+    try:
+        data = stream.read(flush=True, flush_timeout_sec=ENCODE_TIMEOUT)
+    except Exception as exc:  # rerun raises plain exceptions from its native side, a timeout among them
+        reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise ClbenchError(f"rerun could not finish encoding the recording {path} (waited at most {ENCODE_TIMEOUT:g} s: "
+                           f"{reason}); run again with --resume, or pass --no-record") from None
+    if not data:
+        raise ClbenchError(f"rerun encoded an empty recording for {path}; run again with --resume, or pass --no-record")
+    return bytes(data)
+
+
+def _discard(stream: Any) -> None:
+    """Take what rerun encoded of an abandoned recording: a stream dropped unread makes rerun
+    print a warning of its own beside clbench's one-line error."""
+    try:
+        stream.read(flush=True, flush_timeout_sec=1.0)
+    except Exception:  # nothing more to do for a recording that is given up
+        pass
+
+
+def _log_run(rec: Any, run: Any, method: Any, results: Any) -> None:
+    """Log the run's curves, evaluations, method extras and final-policy rollouts to ``rec``."""
     import rerun as rr
 
     from clbench.evaluation import rollout
 
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    rec = rr.RecordingStream("clbench", recording_id=f"{run.path.parent.name}-{run.path.name}", send_properties=False)
-    rec.save(str(tmp))
     names = run.task_names
 
     for c in results.curves:
@@ -165,7 +216,3 @@ def write_recording(run: Any, method: Any, results: Any, path: Path) -> Path:
             if lg.paths:
                 paths = np.stack(lg.paths, axis=1)  # (sites, T+1, 3)
                 rec.log(f"{lg.base}/site_paths", rr.LineStrips3D(list(paths)), static=True)
-    rec.flush()
-    rec.disconnect()
-    os.replace(tmp, path)
-    return path

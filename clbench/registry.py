@@ -10,6 +10,9 @@ Outside packages declare entry points in the groups ``clbench.methods``, ``clben
 ``clbench.sequences``; an entry point is loaded only when it is listed or used, and one that
 fails to load is reported as ``broken: <reason>`` by ``clbench list`` instead of taking the
 whole listing down.  Using a broken or unknown entry is a ``ClbenchError``.
+A plugin can neither replace nor disable a built-in: its entry of a built-in's name is ignored
+(``clashes()`` gives the warning to show), so ``finetune`` always means clbench's own.  Two
+plugins that claim one name leave no way to pick, so using that name is an error.
 """
 
 from __future__ import annotations
@@ -65,19 +68,34 @@ class Registry(Generic[T]):
         self._check = check
         self._entries: dict[str, Entry[T]] = {}
         self._plugins_scanned = False
-        self._clashes: dict[str, str] = {}  # name -> the plugin distribution that also claims it
+        self._clashes: dict[str, list[str]] = {}  # name -> the plugins that claim it beside its entry
 
     # -- registration ------------------------------------------------------------------
     def add(self, name: str, value: T, description: str, source: str = "clbench", **options: Any) -> None:
         old = self._entries.get(name)
-        if old is not None and old.source == source == "clbench" and "_module" not in old.options:
-            raise ValueError(f"{self.kind} {name!r} registered twice")
+        if old is not None and old.source == source == "clbench":
+            by = options.get("_registered_by", "")
+            if _is_builtin(old) and not _is_builtin_module(by) and old.options.get("_module") != by:
+                self._note_clash(name, f"module {by}")  # a plugin's module using the decorators on a built-in's name
+                return
+            if "_module" not in old.options:
+                raise ValueError(f"{self.kind} {name!r} registered twice")
         self._entries[name] = Entry(name, value, description, source, options)
 
     def add_indexed(self, name: str, module: str, description: str, value: Any = None) -> None:
-        """A built-in entry known from the index, loaded by importing ``module`` when used."""
-        if name not in self._entries:
-            self._entries[name] = Entry(name, value, description, "clbench", {"_module": module})
+        """A built-in entry known from the index, loaded by importing ``module`` when used
+        (over an entry of that name a plugin's module registered with the decorators)."""
+        old = self._entries.get(name)
+        if old is not None and old.options.get("_registered_by") == module:
+            return
+        if old is not None:
+            self._note_clash(name, f"module {old.options.get('_registered_by') or old.source}")
+        self._entries[name] = Entry(name, value, description, "clbench", {"_module": module})
+
+    def _note_clash(self, name: str, plugin: str) -> None:
+        claims = self._clashes.setdefault(name, [])
+        if plugin not in claims:
+            claims.append(plugin)
 
     # -- lookup -------------------------------------------------------------------------
     def _scan(self) -> None:
@@ -87,20 +105,31 @@ class Registry(Generic[T]):
         self._plugins_scanned = True
         for ep in entry_points(group=self.group):
             dist = getattr(ep.dist, "name", None) or ep.value
-            if ep.name in self._entries:
-                if self._entries[ep.name].source != f"plugin {dist}":
-                    self._clashes[ep.name] = dist
-                continue
-            self._entries[ep.name] = Entry(ep.name, None, "", f"plugin {dist}", {"_ep": ep})
+            entry = self._entries.get(ep.name)
+            if entry is None:
+                self._entries[ep.name] = Entry(ep.name, None, "", f"plugin {dist}", {"_ep": ep})
+            elif entry.source != f"plugin {dist}":
+                self._note_clash(ep.name, dist)
 
     def clashes(self) -> list[str]:
-        """One line per name that a plugin claims beside an entry already registered."""
+        """One warning line per name that plugins claim beside an entry already registered:
+        the plugin's entry is ignored next to a built-in, the name refused between plugins."""
         self._scan()
         return [self._clash_message(n) for n in sorted(self._clashes)]
 
     def _clash_message(self, name: str) -> str:
-        return (f"{self.kind} {name!r} of plugin {self._clashes[name]} clashes with the {self.kind} of that name from "
-                f"{self._entries[name].source}: rename the plugin's entry point")
+        entry, claims = self._entries[name], self._clashes[name]
+        plugins = " and ".join(f"plugin {p}" for p in claims)
+        authors = "the plugin's author should rename its" if len(claims) == 1 else "the plugins' authors should rename their"
+        if _is_builtin(entry):
+            return (f"{self.kind} {name!r} of {plugins} {'is' if len(claims) == 1 else 'are'} ignored: clbench has a "
+                    f"built-in {self.kind} of that name, which is used; {authors} entry point")
+        return (f"{self.kind} {name!r} is claimed by {_label(entry)} and {plugins}, so the name is refused: "
+                f"the plugins' authors should rename their entry points")
+
+    def _refused(self, name: str) -> bool:
+        """Whether ``name`` is claimed by several plugins and no built-in, so none can be picked."""
+        return name in self._clashes and not _is_builtin(self._entries[name])
 
     def provenance(self, name: str) -> dict[str, str]:
         """The plugin distribution behind ``name`` and its version ({} for clbench's own)."""
@@ -152,7 +181,7 @@ class Registry(Generic[T]):
         self._scan()
         if name not in self._entries:
             raise ClbenchError(f"unknown {self.kind} {name!r}{did_you_mean(name, self._entries)}")
-        if name in self._clashes:
+        if self._refused(name):
             raise ClbenchError(self._clash_message(name))
 
     def get_entry(self, name: str) -> Entry[T]:
@@ -171,6 +200,22 @@ class Registry(Generic[T]):
     def __contains__(self, name: str) -> bool:
         self._scan()
         return name in self._entries
+
+
+def _is_builtin_module(module: str) -> bool:
+    return module.startswith(("clbench.tasks.", "clbench.methods."))
+
+
+def _is_builtin(entry: Entry[Any]) -> bool:
+    """Whether ``entry`` is clbench's own: from the index, or registered by a built-in module."""
+    return entry.source == "clbench" and ("_module" in entry.options or _is_builtin_module(entry.options.get("_registered_by", "")))
+
+
+def _label(entry: Entry[Any]) -> str:
+    """Who provided ``entry``, as a clash names it."""
+    if entry.source != "clbench" or _is_builtin(entry):
+        return entry.source
+    return f"plugin module {entry.options.get('_registered_by', '?')}"
 
 
 def _first_line(text: str) -> str:

@@ -262,6 +262,78 @@ def _baseline_groups(seq: str) -> tuple[RunGroup, ...]:
     return tuple(RunGroup(m, seq, BASELINE_SETTINGS.get((m, seq), ()), task_aware=m in AWARE) for m in methods)
 
 
+# -- validity: every task learnable alone, and the multitask bound of each sequence -------------
+VALIDITY_SEQUENCES = ("peg,door", "peg4", "pendulum", "mw-peg-door", "rs-lift-door", "cw10")
+LEARNABLE = 0.90  # the single-task clone's success a task needs before its forgetting means anything
+
+
+def _validity_groups() -> tuple[RunGroup, ...]:
+    """Per shipped sequence: finetune alone on each of its tasks (once per task), then multitask
+    on the whole sequence."""
+    from clbench.registry import expand_sequence
+
+    groups, seen = [], set()
+    for seq in VALIDITY_SEQUENCES:
+        for task in expand_sequence(seq, load=False):
+            if task not in seen:
+                seen.add(task)
+                groups.append(RunGroup("finetune", task, label=f"clone {task}"))
+        groups.append(RunGroup("multitask", seq, label=f"multitask {seq}"))
+    return tuple(groups)
+
+
+def _teacher_success(run_dir: Path) -> tuple[float, int] | None:
+    """The noisy success of a task's teacher rollouts (training conditions) and their number."""
+    record = next(iter(json.loads((run_dir / "teachers.json").read_text()).values()), None)
+    if not record or not record.get("success_per_condition"):
+        return None
+    rates = record["success_per_condition"]
+    return float(np.mean(rates)), len(rates)
+
+
+def _validity(target: Target, runs: dict[str, list[Path]], info: dict[str, Any]) -> str:
+    """Per sequence: each task's teacher, its single-task clone right after learning it (mean and
+    bootstrap CI across seeds, Wilson interval of the pooled test episodes) and whether it reaches
+    ``LEARNABLE``; then the multitask bound's final success on the whole sequence."""
+    lines = []
+    by_seq: dict[str, list[RunGroup]] = {}
+    for g in target.groups:
+        if g.method == "multitask":
+            by_seq.setdefault(g.sequence, []).append(g)
+    clones = {g.sequence: g for g in target.groups if g.method == "finetune"}
+    from clbench.registry import expand_sequence
+
+    for seq in VALIDITY_SEQUENCES:
+        tasks = [t for t in expand_sequence(seq, load=False) if t in clones]
+        if not tasks and seq not in by_seq:
+            continue
+        lines += [f"### {seq}", "", "| task | teacher noisy success (training conditions) | clone success right after learning it alone "
+                  "| pooled episodes, 95 % Wilson | learnable (>= 0.90) | multitask bound, final success |", "|---|---|---|---|---|---|"]
+        bound = {}
+        for g in by_seq.get(seq, []):
+            ms = _metrics(runs[g.name])
+            for j, t in enumerate(ms[0]["sequence"]):
+                bound[t] = _fmt([m["final_success_per_task"][j] for m in ms])
+            bound["average"] = _fmt([m["average_success"] for m in ms])
+        for t in tasks:
+            dirs = runs[clones[t].name]
+            ms = _metrics(dirs)
+            diag = [m["R"][1][0] for m in ms]  # after learning it, on its own test set
+            n = [m["episodes_per_task"][0] for m in ms]
+            lo, hi = metrics.wilson_interval(float(sum(r * k for r, k in zip(diag, n))), int(sum(n)))
+            teacher = _teacher_success(dirs[0])
+            shown = f"{teacher[0]:.3f} ({teacher[1]} condition{'s' if teacher[1] != 1 else ''})" if teacher else "n/a"
+            ok = "yes" if np.mean(diag) >= LEARNABLE else "**no**"
+            lines.append(f"| {t} | {shown} | {_fmt(diag)} | {int(sum(n))} [{lo:.3f}, {hi:.3f}] | {ok} | {bound.get(t, 'n/a')} |")
+        if "average" in bound:
+            lines.append(f"| average | | | | | {bound['average']} |")
+        lines.append("")
+    lines.append("The clone is `finetune` with its defaults, trained on the task alone and evaluated on the task's test set "
+                 "right after; a task below 0.90 there cannot show forgetting. The multitask bound trains one network "
+                 "jointly on the teacher data of every task of the sequence (task-agnostic, like the continual methods).")
+    return "\n".join(lines)
+
+
 # -- SMT-GPS paper ----------------------------------------------------------------------------
 def _per_task_last_row(dirs: list[Path]) -> pd.DataFrame:
     frames = []
@@ -372,6 +444,10 @@ TARGETS: dict[str, Target] = {
             _baseline_groups("peg,door"), _baselines_report,
         ),
         Target(
+            "tasks", "Validity of every shipped task: its teacher, its single-task clone and each sequence's multitask bound",
+            _validity_groups(), _validity, publish=False,  # its rows are not board rows
+        ),
+        Target(
             "baselines-pendulum", "Every continual method on the 4 pendulum tasks: the papers' methods and the standard baselines",
             _baseline_groups("pendulum"), _baselines_report,
         ),
@@ -400,13 +476,19 @@ def get_target(name: str) -> Target:
 def reproduce(
     name: str, seeds: tuple[int, ...] | None = None, runs_root: Path = Path("runs"), boards: Path = Path("leaderboards"),
     overrides: tuple[str, ...] = (), methods: tuple[str, ...] | None = None, executor: str = "local", workers: int = 1,
-    on_done: Callable[[Any], None] = lambda r: None, replace: bool = False,
+    on_done: Callable[[Any], None] = lambda r: None, replace: bool = False, sequences: tuple[str, ...] | None = None,
 ) -> Path:
+    """Run (or reuse) a target's runs, publish them and write its report; ``methods`` and
+    ``sequences`` keep only the runs of those methods and of tasks within those sequences."""
+    from clbench.registry import expand_sequence
+
     target = get_target(name)
     seeds = target.seeds if seeds is None else seeds
-    groups = [g for g in target.groups if methods is None or g.method in methods or g.name in methods]
+    within = {t for s in sequences for t in expand_sequence(s, load=False)} if sequences else None
+    groups = [g for g in target.groups if (methods is None or g.method in methods or g.name in methods)
+              and (within is None or set(expand_sequence(g.sequence, load=False)) <= within)]
     if not groups:
-        raise ClbenchError(f"--methods leaves no runs of {name} (it has {', '.join(g.name for g in target.groups)})")
+        raise ClbenchError(f"--methods and --seq leave no runs of {name} (it has {', '.join(g.name for g in target.groups)})")
     out = Path(runs_root) / "reproduce"
     specs = [SweepSpec(methods=(g.method,), sequences=(g.sequence,), seeds=seeds, out=out, overrides=(*g.overrides, *overrides),
                        task_aware=g.task_aware) for g in groups]

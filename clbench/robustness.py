@@ -162,23 +162,46 @@ def _frames(run: Any, rows: list[int], results: Any) -> tuple[Any, Any]:
     return matrix, pd.DataFrame(results.grid)
 
 
+def _existing(out: Path, perturb: dict[str, float], rows: list[str], force: bool) -> bool:
+    """Whether ``out`` already holds this evaluation (verified); refuses another one in its place
+    unless ``force``."""
+    from clbench import integrity
+
+    if not (out / "robustness.json").exists() or force:
+        return False
+    integrity.verify_manifest(out, ("robustness.json",))
+    import json
+
+    done = json.loads((out / "robustness.json").read_text())
+    if done.get("perturbation") == perturb and done.get("rows") == rows:
+        return True
+    raise ClbenchError(f"{out} holds the evaluation of rows {', '.join(done.get('rows') or [])}; "
+                       "pass --force to replace it")
+
+
 def evaluate(run_dir: str | Path, perturb: dict[str, float], after_task: int | None = None,
-             message: Callable[[str], None] = lambda text: None) -> Path:
+             message: Callable[[str], None] = lambda text: None, force: bool = False) -> Path:
     """Evaluate a finished run's rows (every one, or the one after ``after_task``) with and
-    without ``perturb``; returns the output directory."""
+    without ``perturb``; returns the output directory (an evaluation already there is reused)."""
     import pandas as pd
 
-    from clbench import protocol, runs
+    from clbench import integrity, protocol, runs
     from clbench.atomic import write_csv, write_json
 
     run_dir = Path(run_dir)
     if not runs.is_finished(run_dir):
         raise ClbenchError(f"{run_dir} is not a finished clbench run (no {runs.METRICS})")
+    integrity.verify_finished(run_dir)
     run = protocol.resolve_run_dir(run_dir)
     n = len(run.tasks)
     if after_task is not None and not 0 <= after_task < n:
         raise ClbenchError(f"--after-task must be in 0..{n - 1} for this {n}-task run, got {after_task}")
     rows = [after_task] if after_task is not None else list(range(-1, n))
+    out = run_dir / "robustness" / slug(perturb)
+    if _existing(out, perturb, ["init" if r < 0 else run.task_names[r] for r in rows], force):
+        message(f"{out} already holds this evaluation (verified); reusing it")
+        return out
+    runs.check_writable(out)  # a read-only run dir fails here, not after the evaluation
     twin = copy.copy(run)
     twin.tasks = [perturbed_task(t, perturb) for t in run.tasks]
     twin.sims = {}
@@ -192,7 +215,6 @@ def evaluate(run_dir: str | Path, perturb: dict[str, float], after_task: int | N
         protocol.evaluate_row(twin, sensing, i, perturbed, on_task=sensing.follow)
         message(f"after {'init' if i < 0 else run.task_names[i]}: control {np.mean(control.rows[-1]):.3f}, "
                 f"perturbed {np.mean(perturbed.rows[-1]):.3f}")
-    out = run_dir / "robustness" / slug(perturb)
     out.mkdir(parents=True, exist_ok=True)
     matrix, grids = _frames(run, rows, perturbed)
     c_matrix, c_grids = _frames(run, rows, control)
@@ -211,4 +233,5 @@ def evaluate(run_dir: str | Path, perturb: dict[str, float], after_task: int | N
         "control_per_task": [float(v) for v in control.rows[-1]], "perturbed_per_task": [float(v) for v in perturbed.rows[-1]],
         "control_equals_run": reproduced, "versions": runs.versions(),
     })
+    integrity.write_manifest(out)
     return out

@@ -2,7 +2,8 @@
 
 A run dir is ``<out>/<sequence>/<method>/seed<k>-<confighash>/``.  ``config.json`` (with
 ``"clbench_run": true``) is written first, so a folder without it is not ours and is never
-written into.  ``metrics.json`` is written last, so its presence means the run finished.
+written into.  ``metrics.json`` marks a run whose outputs were written; ``manifest.json``
+(``clbench.integrity``), written after everything else, is what makes those outputs trusted.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from clbench.errors import ClbenchError
 
 CONFIG = "config.json"
 METRICS = "metrics.json"
+VERSIONS = "versions.json"
 TEACHERS = "teachers.json"  # each task's dataset: SHA-256, source, quality (outside the hashed config)
 CHECKPOINTS = "checkpoints"
 

@@ -58,8 +58,8 @@ def print_summary(result: RunResult) -> None:
     def num(key: str) -> str:  # null for one task (forgetting, transfer) or no inference
         return "n/a" if m.get(key) is None else f"{m[key]:.3f}"
 
-    wilson = m.get("average_success_wilson95")
-    interval = f" [{wilson[0]:.3f}, {wilson[1]:.3f}]" if wilson else ""
+    ci = m.get("average_success_ci95")  # the interval of the average itself (metrics.average_success_interval)
+    interval = f" (95 % CI [{ci[0]:.3f}, {ci[1]:.3f}])" if ci else ""
     console.print(
         f"average success {num('average_success')}{interval}  forgetting {num('forgetting')}  "
         f"BWT {num('bwt')}  FWT {num('forward_transfer')}  task-ID accuracy {num('task_id_accuracy')}"

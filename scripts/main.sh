@@ -4,4 +4,4 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 . .venv/bin/activate
-clbench run --method finetune --seq pendulum --seed 0 "$@"
+clbench run --method pgpl --seq peg,door --seed 0 "$@"

@@ -173,3 +173,71 @@ def test_cli_out_of_bounds_one_line_exit_2_nothing_written(tmp_path: Path, setti
     assert "Traceback" not in done.stderr and expect in lines[0], lines[0]
     assert list(out.iterdir()) == []
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def _tuple_fields(cls: type, prefix: str = "") -> list[tuple[str, dataclasses.Field]]:
+    """(dotted key, field) of every tuple field of a config class and of its nested groups."""
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        if dataclasses.is_dataclass(hints[f.name]):
+            out += _tuple_fields(hints[f.name], f"{prefix}{f.name}.")
+        elif typing.get_origin(hints[f.name]) is tuple:
+            out.append((prefix + f.name, f))
+    return out
+
+
+def test_every_list_key_has_a_length_bound() -> None:
+    configs = [_method(name).Config for name in METHODS.names()] + [type(teachers.config_for(_task("pendulum@0")))]
+    found = [(cls, key, f) for cls in configs for key, f in _tuple_fields(cls)]
+    assert {key for _, key, _ in found} >= {"hidden", "net", "encoder", "head", "policy_hidden", "mdgps.policy_hidden"}
+    for cls, key, f in found:
+        most = f.metadata.get("max_len", cfg.DEFAULT_MAX_LEN)
+        assert 1 <= most <= cfg.DEFAULT_MAX_LEN, f"{cls.__name__}.{key}"
+        small = str(f.metadata["min"])
+        assert len(cfg.coerce(cls, key, ",".join([small] * most), "test")) == most
+        message = _rejected(cls, key, ",".join([small] * (most + 1)))
+        assert message.endswith(f"has {most + 1} entries; at most {most} allowed"), message
+
+
+def test_max_len_metadata_is_honoured_and_the_default_is_sixteen() -> None:
+    assert cfg.DEFAULT_MAX_LEN == 16
+    with pytest.raises(ClbenchError, match=r"^w key 'sizes' has 3 entries; at most 2 allowed$"):
+        cfg.check_value("w", "sizes", (1, 2, 3), {"max_len": 2})
+    cfg.check_value("w", "sizes", (1, 2), {"max_len": 2})
+    cfg.check_value("w", "sizes", (1,) * 16, {})
+    with pytest.raises(ClbenchError, match="has 17 entries; at most 16 allowed"):
+        cfg.check_value("w", "sizes", (1,) * 17, {})
+    learner = METHODS.get("finetune").Config
+    with pytest.raises(ClbenchError, match="has 17 entries; at most 16 allowed"):
+        cfg.validate(learner(hidden=(8,) * 17), "method finetune")
+
+
+def test_layer_sizes_cannot_ask_for_absurd_memory() -> None:
+    learner = METHODS.get("finetune").Config
+    assert cfg.coerce(learner, "hidden", ",".join(["4096"] * 5), "m") == (4096,) * 5  # 2**26 weights: the limit
+    message = _rejected(learner, "hidden", ",".join(["4096"] * 6), "m")
+    assert f"asks for {5 * 4096 * 4096} weights between neighbouring layers; at most {2**26} allowed" in message
+    assert cfg.coerce(learner, "hidden", ",".join(["1024"] * 16), "m") == (1024,) * 16  # 15 * 2**20 weights
+    cfg.check_value("m", "hidden", (4096,) * 6, {"max_weights": 6 * 2**24})
+
+
+def test_cli_too_many_layers_one_line_exit_2_nothing_written(capsys, tmp_path: Path, monkeypatch) -> None:
+    import torch
+
+    from clbench.cli import main
+
+    def no_network(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("a layer was built before the layer sizes were checked")
+
+    monkeypatch.setattr(torch.nn.Linear, "__init__", no_network)
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "out"
+    argv = ["run", "--method", "finetune", "--seq", "pendulum@0", "--set", "hidden=" + ",".join(["4096"] * 64), "--out", str(out)]
+    with pytest.raises(SystemExit) as exc_info:
+        raise SystemExit(main(argv))
+    assert exc_info.value.code == 2
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert lines == ["clbench: error: method finetune key 'hidden' has 64 entries; at most 16 allowed"], lines
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []

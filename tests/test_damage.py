@@ -169,9 +169,9 @@ def test_a_cache_entry_of_the_wrong_structure_is_regenerated(tmp_path: Path, mon
 def test_publishing_a_run_with_a_damaged_metrics_json_is_one_line(capsys, finished, tmp_path: Path):
     _, run_dir = _copy(finished, tmp_path)
     (run_dir / "metrics.json").write_text('{"method": "finetune"}')
-    _fails(capsys, ["leaderboard", "publish", str(run_dir), "--dir", str(tmp_path / "boards")], "is damaged")
+    _fails(capsys, ["leaderboard", "publish", str(run_dir), "--dir", str(tmp_path / "boards")], "metrics.json was changed")
     (run_dir / "metrics.json").write_text("{")
-    _fails(capsys, ["leaderboard", "publish", str(run_dir), "--dir", str(tmp_path / "boards")], "is damaged")
+    _fails(capsys, ["leaderboard", "publish", str(run_dir), "--dir", str(tmp_path / "boards")], "metrics.json was changed")
     assert not (tmp_path / "boards").exists()
 
 
@@ -186,7 +186,7 @@ def test_publishing_into_a_file_is_one_line(capsys, finished, tmp_path: Path):
 def test_a_bad_cell_in_a_board_is_one_line(capsys, finished, tmp_path: Path, column: str, value: str):
     boards = tmp_path / "boards"
     lb.publish([finished.path], boards / "pendulum_0-pendulum_1.csv")
-    frame = lb.read(boards / "pendulum_0-pendulum_1.csv").astype(str)
+    frame = lb.read(boards / "pendulum_0-pendulum_1.csv").fillna("").astype(str)  # empty cells stay empty, not "nan"
     frame.loc[0, column] = value
     frame.to_csv(boards / "pendulum_0-pendulum_1.csv", index=False)
     line = _fails(capsys, ["leaderboard", "show", "--dir", str(boards)], f"column {column}")

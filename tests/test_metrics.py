@@ -77,10 +77,51 @@ def test_every_success_rate_carries_its_interval():
     assert s["episodes_per_task"] == [4, 8]
     assert np.shape(s["R_wilson95"]) == (3, 2, 2)
     assert s["final_success_wilson95"][1] == list(m.wilson_interval(8, 8))
-    assert s["average_success_wilson95"] == list(m.wilson_interval(1 + 8, 12))  # pooled final episodes
+    assert s["average_success_ci95"] == list(m.average_success_interval([0.25, 1.0], [4, 8]))
+    assert "average_success_wilson95" not in s and "average_success_ci95" in m.conventions()
     for row, cells in zip(R, s["R_wilson95"]):
         for rate, (lo, hi) in zip(row, cells):
             assert lo <= rate <= hi
+
+
+def test_the_average_interval_is_wilsons_for_one_task():
+    for wins, n in [(0, 81), (8, 10), (121, 121), (17, 30)]:
+        assert m.average_success_interval([wins / n], [n]) == pytest.approx(m.wilson_interval(wins, n), abs=1e-12)
+
+
+def test_the_average_interval_is_the_interval_of_the_average():
+    # peg solved (81 of 81), door failed (0 of 121): A = 0.5, which the pooled 81 of 202 misses
+    lo, hi = m.average_success_interval([1.0, 0.0], [81, 121])
+    pooled = m.wilson_interval(81, 202)
+    assert not pooled[0] <= 0.5 <= pooled[1]
+    assert lo < 0.5 < hi
+    # MOVER by hand: 0.5 - (1 - l_peg) / 2 and 0.5 + u_door / 2 (Newcombe 1998)
+    assert lo == pytest.approx(0.5 - (1 - m.wilson_interval(81, 81)[0]) / 2)
+    assert hi == pytest.approx(0.5 + m.wilson_interval(0, 121)[1] / 2)
+
+
+def test_the_average_interval_contains_the_average_and_stays_in_0_1():
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        T = int(rng.integers(1, 6))
+        n = rng.integers(1, 150, size=T)
+        rates = rng.integers(0, n + 1) / n
+        rates[rng.random(T) < 0.3] = rng.choice([0.0, 1.0])  # the boundaries, where intervals are lopsided
+        lo, hi = m.average_success_interval(rates, n.tolist())
+        assert 0.0 <= lo <= np.mean(rates) <= hi <= 1.0
+        assert hi - lo > 0  # an average from finitely many episodes is never certain
+    assert np.isnan(m.average_success_interval([0.5], [0])).all()  # no episodes, no interval
+    with pytest.raises(ValueError):
+        m.average_success_interval([0.5, 0.5], [10])
+
+
+def test_the_mean_over_seeds_of_mover_intervals_is_mover_over_all_tasks():
+    """Combining the seeds' intervals again gives the interval of every seed's tasks at once."""
+    rates, n = np.array([[0.2, 1.0], [0.6, 0.0], [0.9, 0.5]]), np.array([10, 20])
+    per_seed = [m.average_success_interval(r, n.tolist()) for r in rates]
+    nested = m.mover_mean(rates.mean(axis=1), [c[0] for c in per_seed], [c[1] for c in per_seed])
+    flat = m.average_success_interval(rates.ravel(), np.tile(n, 3).tolist())
+    assert nested == pytest.approx(flat, abs=1e-12)
 
 
 def test_all_zeros():

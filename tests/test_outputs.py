@@ -134,26 +134,45 @@ def test_show_and_render_aggregate_across_seeds(board: Path):
     assert "<table" in page.read_text()
 
 
-def test_the_board_carries_the_pooled_wilson_interval(board: Path, recorded_run):
-    """Each row has its episodes and Wilson interval; shown, the episodes of all seeds pool."""
+def test_the_board_carries_the_interval_of_the_average(board: Path, recorded_run):
+    """Each row has its episodes and the interval of its average success; shown, the episodes of
+    all seeds add up and the episode interval is that of the mean over seeds."""
     frame = lb.read(board / lb.leaderboard_name(SEQ.split(",")))
     metrics = json.loads((recorded_run.path / "metrics.json").read_text())
-    n = sum(metrics["episodes_per_task"])
-    assert n == 16 and list(frame["episodes"]) == [n] * 5  # 2 tasks x eval_limit 8
+    n = metrics["episodes_per_task"]
+    assert n == [8, 8] and list(frame["episodes"]) == [16] * 5  # 2 tasks x eval_limit 8
+    successes = [0.2, 0.4, 0.6, 0.8, 1.0]
+    for success, lo, hi in zip(successes, frame["average_success_ci95_lo"], frame["average_success_ci95_hi"]):
+        assert (lo, hi) == pytest.approx(lb.metrics.average_success_interval([success, success], n), abs=1e-9)
     agg = lb.aggregate(frame)
-    lo, hi = lb.metrics.wilson_interval(round(0.2 * n) + round(0.4 * n) + round(0.6 * n) + round(0.8 * n) + n, 5 * n)
-    assert agg.loc[0, "episodes"] == 5 * n and agg.loc[0, "wilson_lo"] == pytest.approx(lo) and agg.loc[0, "wilson_hi"] == pytest.approx(hi)
-    assert f"{5 * n} [{lo:.3f}, {hi:.3f}]" in lb.render_markdown(frame)
+    lo, hi = lb.metrics.average_success_interval([s for s in successes for _ in n], n * 5)  # every seed's tasks at once
+    assert agg.loc[0, "episodes"] == 80 and agg.loc[0, "episode_ci95_lo"] == pytest.approx(lo, abs=1e-8)
+    assert agg.loc[0, "episode_ci95_hi"] == pytest.approx(hi, abs=1e-8) and lo < 0.6 < hi
+    table = lb.render_markdown(frame)
+    assert "| episode 95 % CI | episodes |" in table.splitlines()[0] and f"| [{lo:.3f}, {hi:.3f}] | 80 |" in table
 
 
-def test_a_schema_2_board_reads_with_the_wilson_columns_as_na(board: Path, tmp_path: Path):
+def test_a_schema_2_board_reads_with_the_episode_columns_as_na(board: Path, tmp_path: Path):
     frame = lb.read(board / lb.leaderboard_name(SEQ.split(",")))
-    old = frame.drop(columns=["episodes", "average_success_wilson_lo", "average_success_wilson_hi"]).assign(schema=2)
+    old = frame.drop(columns=["episodes", "average_success_ci95_lo", "average_success_ci95_hi"]).assign(schema=2)
     path = tmp_path / "old.csv"
     old.to_csv(path, index=False)
     back = lb.read(path)
     assert (back["episodes"] == lb.NOT_AVAILABLE).all()
-    assert "| n/a |" in lb.render_markdown(back)
+    assert "| n/a | n/a |" in lb.render_markdown(back)
+
+
+def test_a_schema_5_board_shows_its_pooled_interval_as_na(board: Path, tmp_path: Path):
+    """Schema 5's Wilson interval of all episodes pooled is another number than the average's
+    interval: it is not read as one."""
+    frame = lb.read(board / lb.leaderboard_name(SEQ.split(",")))
+    old = frame.rename(columns={"average_success_ci95_lo": "average_success_wilson_lo",
+                                "average_success_ci95_hi": "average_success_wilson_hi"}).assign(schema=5)
+    path = tmp_path / "v5.csv"
+    old.to_csv(path, index=False)
+    back = lb.read(path)
+    assert list(back.columns) == list(lb.COLUMNS) and (back["average_success_ci95_lo"] == lb.NOT_AVAILABLE).all()
+    assert list(back["episodes"]) == [16] * 5 and "| n/a | 80 |" in lb.render_markdown(back)
 
 
 def _chromium() -> str | None:

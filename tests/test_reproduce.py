@@ -92,3 +92,29 @@ def test_the_baseline_targets_select_on_validation_and_run_every_continual_metho
     board = lb.read(boards / "pendulum.csv")
     assert list(board["method"]) == ["packnet"] and bool(board["task_aware"].iloc[0])
     assert "(task-aware)" in (boards / "baselines-pendulum.md").read_text()
+
+
+def test_the_help_names_every_target(capsys):
+    with pytest.raises(SystemExit):
+        main(["reproduce", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert all(name in out for name in TARGETS), out
+
+
+def test_the_validity_target_covers_every_shipped_sequence_and_reports_each_task(tmp_path: Path):
+    from clbench.registry import expand_sequence
+    from clbench.reproduce import VALIDITY_SEQUENCES, reproduce
+
+    target = TARGETS["tasks"]
+    assert not target.publish  # its rows are no board rows
+    clones = {g.sequence for g in target.groups if g.method == "finetune"}
+    assert clones == {t for s in VALIDITY_SEQUENCES for t in expand_sequence(s, load=False)}
+    assert {g.sequence for g in target.groups if g.method == "multitask"} == set(VALIDITY_SEQUENCES)
+    # the plumbing on the pendulum at a tiny budget: --seq keeps the pendulum's clones and its bound
+    report = reproduce("tasks", (0, 1), tmp_path / "runs", tmp_path / "boards", ("epochs=1", "protocol.eval_limit=2"),
+                       sequences=("pendulum",))
+    text = report.read_text()
+    rows = [line for line in text.splitlines() if line.startswith("| pendulum@")]
+    assert len(rows) == 4 and "### pendulum" in text and "### peg,door" not in text
+    assert all("(1 condition)" in r and "4 [" in r for r in rows)  # the teacher's conditions; 2 seeds x 2 episodes
+    assert "| average |" in text and not list((tmp_path / "boards").glob("*.csv"))

@@ -32,8 +32,8 @@ def door_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return run("finetune", "door", seed=0, out=tmp_path_factory.mktemp("door"), overrides=TINY).path
 
 
-def _evaluate(run_dir: Path, *perturb: str, after: int | None = 0) -> Path:
-    args = ["evaluate", str(run_dir)] + [a for p in perturb for a in ("--perturb", p)]
+def _evaluate(run_dir: Path, *perturb: str, after: int | None = 0, force: bool = False) -> Path:
+    args = ["evaluate", str(run_dir)] + [a for p in perturb for a in ("--perturb", p)] + ["--force"] * force
     assert main(args + ([] if after is None else ["--after-task", str(after)])) == 0
     return run_dir / "robustness" / ",".join(sorted(perturb))
 
@@ -61,7 +61,7 @@ def test_the_control_arm_is_the_runs_own_matrix_and_the_run_is_left_alone(peg_ru
     assert (out / "control_matrix.csv").read_bytes() == before["matrix.csv"]
     assert (out / "control_grids.csv").read_bytes() == before["grids.csv"]
     assert {f: (peg_run / f).read_bytes() for f in before} == before
-    again = _evaluate(peg_run, "mass=2", "obs_noise=0.01", after=None)  # seeded noise: the same numbers every call
+    again = _evaluate(peg_run, "mass=2", "obs_noise=0.01", after=None, force=True)  # seeded noise: the same numbers every call
     assert (again / "grids.csv").read_text() == (out / "grids.csv").read_text()
 
 
@@ -101,7 +101,7 @@ def test_the_leaderboard_carries_a_runs_perturbed_evaluations(peg_run: Path, tmp
     assert lb.publish([peg_run], board) == 1  # the same results, a perturbed evaluation added: the row is updated
     assert lb.publish([peg_run], board) == 0
     frame = lb.read(board)
-    assert len(frame) == 1 and int(frame["schema"].iloc[0]) == lb.SCHEMA_VERSION == 5
+    assert len(frame) == 1 and int(frame["schema"].iloc[0]) == lb.SCHEMA_VERSION == 6
     cell = json.loads(frame["robustness"].iloc[0])
     assert cell["gain=0.5"]["control"] == json.loads((peg_run / "metrics.json").read_text())["average_success"]
     assert main(["leaderboard", "show", "--dir", str(tmp_path), "--robustness"]) == 0

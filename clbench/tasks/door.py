@@ -316,11 +316,15 @@ def _waypoint(d: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
 
 
 def make_door_env(x: float | None = None, y: float | None = None, normalize_actions: bool = False, **config: Any) -> Any:
-    """Gymnasium entry point: ``gym.make("clbench/DoorOpening-v0", x=0.05, y=0.0)``;
-    ``normalize_actions`` rescales the torques to [-1, 1]."""
-    task = DoorTask("door", DoorConfig(**config))
-    default = task.train_conditions()[0].params
-    cond = _cond(default["x"] if x is None else x, default["y"] if y is None else y)
+    """Gymnasium entry point: ``gym.make("clbench/DoorOpening-v0", x=0.05, y=0.0)`` (both or
+    neither: the first training offset); ``normalize_actions`` rescales the torques to [-1, 1].
+    Every keyword is checked first (``clbench.gym_keywords``)."""
+    from clbench import gym_keywords as kw
+
+    xy = kw.offset(ENV_ID, x, y)
+    normalize_actions = kw.flag(ENV_ID, "normalize_actions", normalize_actions)
+    task = DoorTask("door", kw.task_config(ENV_ID, DoorConfig, config, ("x", "y", "normalize_actions")))
+    cond = _cond(*xy) if xy is not None else task.train_conditions()[0]
     return normalized(task.make_env(cond), normalize_actions)
 
 

@@ -410,10 +410,27 @@ def _dist_version(dist: str) -> str | None:
         return None
 
 
-def make_metaworld_env(env_name: str = "peg-insert-side", variation: int = 0, horizon: int = 200, normalize_actions: bool = False) -> Any:
-    """Gymnasium entry point: ``gym.make("clbench/MetaWorld-v0", env_name="door-open", variation=3)``."""
+def make_metaworld_env(
+    env_name: str = "peg-insert-side", variation: int = 0, horizon: int = 200, normalize_actions: bool = False, **unknown: Any
+) -> Any:
+    """Gymnasium entry point: ``gym.make("clbench/MetaWorld-v0", env_name="door-open", variation=3)``.
+
+    Every keyword is checked (``clbench.gym_keywords``; ``horizon`` as ``--set task.horizon``)
+    before an env is built.
+    """
+    from clbench import gym_keywords as kw
+
+    own = ("env_name", "variation", "horizon", "normalize_actions")
+    kw.unknown(GYM_ID, unknown, own)
+    variation = kw.variation(GYM_ID, variation)
+    horizon = kw.task_config(GYM_ID, MetaWorldConfig, {"horizon": horizon}, own).horizon
+    normalize_actions = kw.flag(GYM_ID, "normalize_actions", normalize_actions)
     _require_metaworld(f"Meta-World env {env_name}")
-    (vec,) = _rand_vecs(env_name, [int(variation)])
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    names = sorted(name.removesuffix("-v3") for name in ALL_V3_ENVIRONMENTS)
+    env_name = kw.choice(GYM_ID, "env_name", env_name.removesuffix("-v3") if isinstance(env_name, str) else env_name, names)
+    (vec,) = _rand_vecs(env_name, [variation])
     cond = Condition({"variation": float(variation), **{f"rv{k}": float(x) for k, x in enumerate(vec)}})
     return normalized(MetaWorldEnv(env_name, cond, horizon), normalize_actions)
 

@@ -483,8 +483,14 @@ def make_peg_env(
 ):
     """Gymnasium entry point: the env for training condition ``condition_index`` of ``task``
     (``peg`` or ``peg@k``), or for base offset (x, y) when both are given; ``normalize_actions``
-    rescales the torques to [-1, 1]."""
-    index = int(task.split("@")[1]) if "@" in task else None
-    t = PegTask(task, PegConfig(**config), condition_index=index)
-    cond = _cond(x, y) if x is not None and y is not None else t.train_conditions()[condition_index]
-    return normalized(t.make_env(cond), normalize_actions)
+    rescales the torques to [-1, 1].  Every keyword is checked first (``clbench.gym_keywords``)."""
+    from clbench import gym_keywords as kw
+
+    task = kw.choice(GYM_ID, "task", task, ["peg", *(f"peg@{k}" for k in range(len(TRAIN_OFFSETS)))])
+    xy = kw.offset(GYM_ID, x, y)
+    normalize_actions = kw.flag(GYM_ID, "normalize_actions", normalize_actions)
+    own = ("task", "condition_index", "x", "y", "normalize_actions")
+    t = PegTask(task, kw.task_config(GYM_ID, PegConfig, config, own), condition_index=int(task.split("@")[1]) if "@" in task else None)
+    train = t.train_conditions()
+    k = kw.index(GYM_ID, "condition_index", condition_index, len(train), f"the training conditions of {task}")
+    return normalized(t.make_env(_cond(*xy) if xy is not None else train[k]), normalize_actions)

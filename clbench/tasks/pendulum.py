@@ -35,7 +35,6 @@ largest, and iLQR never sits there except at the hanging start, see ``clbench.co
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -92,6 +91,11 @@ class PendulumConfig(TaskConfig):
     test_velocity_jitter: float = field(
         default=0.2, metadata=_meta("test starts: theta_dot0 = U(+-jitter), rad/s", min=0.0, max=100.0)
     )
+    train_starts: str = field(
+        default="single",
+        metadata={"help": "training starts: the 4 corners of the test starts' box (the data spans the test set) "
+                          "or 'single', the one start of SMT-GPS", "choices": ("corners", "single")},
+    )
     n_test: int = field(default=50, metadata=_meta("test starts per task", min=1, max=10_000))
     n_validation: int = field(default=10, metadata=_meta("validation starts per task", min=0, max=10_000))
     w_u: float = field(default=0.01, metadata=_meta("cost weight of 0.5 u^2", min=0.0, max=1e6))
@@ -142,7 +146,20 @@ class PendulumTask(MujocoTask):
         return list(range(len(START_ANGLES))) if self.condition_index is None else [self.condition_index]
 
     def train_conditions(self) -> list[Condition]:
-        return [Condition({"theta0": START_ANGLES[k], "omega0": 0.0}) for k in self._indices()]
+        """SMT-GPS's start at rest (``train_starts=single``), or the 4 corners of the box the
+        test starts are drawn from, start +- angle jitter by +- velocity jitter, as the peg's
+        corners span its grid: one start's rollouts leave the clone no data on the far side of
+        the hanging start or off the balancing path (``docs/tasks.md``)."""
+        cfg = self.cfg
+        if cfg.train_starts == "single":
+            return [self.nominal_condition(k) for k in self._indices()]
+        corners = [(a, w) for a in (-1.0, 1.0) for w in (-1.0, 1.0)]
+        return [Condition({"theta0": START_ANGLES[k] + a * cfg.test_angle_jitter, "omega0": w * cfg.test_velocity_jitter})
+                for k in self._indices() for a, w in corners]
+
+    def nominal_condition(self, k: int) -> Condition:
+        """Start ``k`` at rest, the centre of its test starts (the Gymnasium env's default)."""
+        return Condition({"theta0": START_ANGLES[k], "omega0": 0.0})
 
     def _perturbed(self, seed: int, k: int, n: int) -> list[Condition]:
         rng = np.random.default_rng(np.random.SeedSequence([seed, k]))
@@ -209,7 +226,7 @@ class PendulumTask(MujocoTask):
         return MujocoBatch(self, conditions, backend="rollout")
 
     def make_env(self, condition: Condition | None = None) -> MujocoConditionEnv:
-        return MujocoConditionEnv(self, condition if condition is not None else self.train_conditions()[0])
+        return MujocoConditionEnv(self, condition if condition is not None else self.nominal_condition(self._indices()[0]))
 
     def observation_scale(self) -> tuple[np.ndarray, np.ndarray]:
         """(cos, sin) in their own units; theta_dot in units of 2 sqrt(g / l), the speed at the
@@ -327,12 +344,15 @@ register_sequence(
 def make_gym_env(condition_index: int = 3, config: PendulumConfig | None = None, normalize_actions: bool = False, **overrides: Any):
     """Entry point of ``gymnasium.make("clbench/Pendulum-v0", condition_index=k, mass=...)``.
 
-    Keyword overrides are ``PendulumConfig`` fields; the env is the training condition of
-    ``pendulum@<condition_index>`` (default 3, the hanging start); ``normalize_actions``
-    rescales the torque to [-1, 1].
+    Keyword overrides are ``PendulumConfig`` fields, applied to ``config``; the env is the
+    training condition of ``pendulum@<condition_index>`` (default 3, the hanging start);
+    ``normalize_actions`` rescales the torque to [-1, 1].  Every keyword is checked first
+    (``clbench.gym_keywords``).
     """
-    cfg = config if config is not None else PendulumConfig()
-    if overrides:
-        cfg = dataclasses.replace(cfg, **overrides)
-    task = PendulumTask(f"pendulum@{condition_index}", cfg, condition_index=condition_index)
+    from clbench import gym_keywords as kw
+
+    k = kw.index(GYM_ID, "condition_index", condition_index, len(START_ANGLES), "the start angles")
+    normalize_actions = kw.flag(GYM_ID, "normalize_actions", normalize_actions)
+    cfg = kw.task_config(GYM_ID, PendulumConfig, overrides, ("condition_index", "config", "normalize_actions"), base=config)
+    task = PendulumTask(f"pendulum@{k}", cfg, condition_index=k)
     return normalized(task.make_env(), normalize_actions)

@@ -467,11 +467,25 @@ class RobosuiteTask(SeededVariationTask):
 _POSES: dict[tuple[str, int], tuple[float, float, float]] = {}  # (env, variation) -> initial pose
 
 
-def make_robosuite_env(env_name: str = "Lift", variation: int = 0, horizon: int | None = None, normalize_actions: bool = False) -> Any:
-    """Gymnasium entry point: ``gym.make("clbench/Robosuite-v0", env_name="Door", variation=3)``."""
-    env_name = ENVS.get(env_name.lower(), env_name)
+def make_robosuite_env(
+    env_name: str = "Lift", variation: int = 0, horizon: int | None = None, normalize_actions: bool = False, **unknown: Any
+) -> Any:
+    """Gymnasium entry point: ``gym.make("clbench/Robosuite-v0", env_name="Door", variation=3)``.
+
+    ``env_name`` is Lift or Door (any case); ``horizon`` None or 0 is the env's default.  Every
+    keyword is checked (``clbench.gym_keywords``; ``horizon`` as ``--set task.horizon``) before
+    an env is built.
+    """
+    from clbench import gym_keywords as kw
+
+    own = ("env_name", "variation", "horizon", "normalize_actions")
+    kw.unknown(GYM_ID, unknown, own)
+    env_name = kw.choice(GYM_ID, "env_name", ENVS.get(env_name.lower(), env_name) if isinstance(env_name, str) else env_name, OBS_DIMS)
+    variation = kw.variation(GYM_ID, variation)
+    steps = 0 if horizon is None else kw.task_config(GYM_ID, RobosuiteConfig, {"horizon": horizon}, own).horizon
+    normalize_actions = kw.flag(GYM_ID, "normalize_actions", normalize_actions)
     cond = Condition({"variation": float(variation)})
-    return normalized(RobosuiteEnv(env_name, cond, horizon or DEFAULT_HORIZON.get(env_name, 100)), normalize_actions)
+    return normalized(RobosuiteEnv(env_name, cond, steps or DEFAULT_HORIZON[env_name]), normalize_actions)
 
 
 # -- registration (no robosuite import) ----------------------------------------------------------

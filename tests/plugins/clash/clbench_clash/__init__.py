@@ -1,4 +1,4 @@
-"""A method registered under a built-in's name: clbench refuses the name rather than pick one."""
+"""A method registered under a built-in's name: clbench ignores it with a warning and keeps the built-in."""
 
 from clbench import TeacherLearner
 
