@@ -35,6 +35,7 @@ from filelock import FileLock
 from clbench import metrics, runs
 from clbench.atomic import csv_bytes, write_csv
 from clbench.errors import ClbenchError
+from clbench.seeding import numpy_global_seed
 
 SCHEMA_VERSION = 6
 RATE = (0.0, 1.0)  # a success rate or an accuracy
@@ -512,18 +513,13 @@ def aggregate(frame: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
             if col == "average_success":
                 per_task = np.array([list(json.loads(s).values()) for s in rows["final_success"]], float)
                 # rliable 1.2's stratified bootstrap draws from numpy's global state whatever random_state
-                # it is given: seed that state for the call and put the caller's back
-                saved = np.random.get_state()
-                try:
-                    np.random.seed(seed)
-                    with warnings.catch_warnings():  # rliable 1.2 hands arch the RandomState arch now deprecates
-                        warnings.filterwarnings("ignore", category=FutureWarning, module="arch")
-                        point, ci = rly.get_interval_estimates(
-                            {"m": per_task}, lambda x: np.array([rmetrics.aggregate_iqm(x)]),
-                            reps=2000, confidence_interval_size=0.90, random_state=np.random.RandomState(seed),
-                        )
-                finally:
-                    np.random.set_state(saved)
+                # it is given: seeded for the call, the caller's state put back
+                with numpy_global_seed(seed), warnings.catch_warnings():
+                    warnings.filterwarnings("ignore", category=FutureWarning, module="arch")  # rliable hands arch a RandomState
+                    point, ci = rly.get_interval_estimates(
+                        {"m": per_task}, lambda x: np.array([rmetrics.aggregate_iqm(x)]),
+                        reps=2000, confidence_interval_size=0.90, random_state=np.random.RandomState(seed),
+                    )
                 rec.update(iqm=float(point["m"][0]), iqm_lo=np.nan if few else float(ci["m"][0][0]),
                            iqm_hi=np.nan if few else float(ci["m"][1][0]))
         rec.update(_episode_ci(rows))

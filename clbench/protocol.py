@@ -356,11 +356,11 @@ class RunResult:
 def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
     reporter = reporter or Reporter()
     req = run.request
+    damaged = None  # why a finished run's outputs are rebuilt, said once the checkpoint is checked
     if req.resume and runs.is_finished(run.path):
-        finished, why = _finished_result(run)
+        finished, damaged = _finished_result(run)
         if finished is not None:
             return finished
-        reporter.message(f"{why}: rebuilding the outputs from the last checkpoint")
 
     torch.set_num_threads(1)
     # torch.use_deterministic_algorithms(True) would also import the compiler (1.5 s, measured)
@@ -385,6 +385,9 @@ def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
     if latest is not None:
         index, payload = latest
         _check_start_files(run, payload, datasets)
+    if damaged is not None:
+        message(f"warning: {damaged}: rebuilding the outputs from the last checkpoint")
+    if latest is not None:
         _load_state(method, payload, _checkpoint_path(run.path, index))
         results = _results_from(payload, _checkpoint_path(run.path, index))
         start, resumed_from = index + 1, index

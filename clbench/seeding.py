@@ -80,3 +80,15 @@ def global_seed(seed: int) -> Iterator[None]:
         random.setstate(saved[0])
         np.random.set_state(saved[1])
         torch.random.set_rng_state(saved[2])
+
+
+@contextmanager
+def numpy_global_seed(seed: int) -> Iterator[None]:
+    """``global_seed`` for numpy's legacy global state alone (rliable's bootstrap reads it),
+    without importing torch, so that showing a board stays light."""
+    saved = np.random.get_state()
+    try:
+        np.random.seed(seed % 2**32)
+        yield
+    finally:
+        np.random.set_state(saved)

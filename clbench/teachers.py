@@ -191,7 +191,7 @@ def resolve(task: Task, teacher_config: Any, message: Callable[[str], None] = pr
             hit = False
     if manifest is not None:
         why = "protocol.teachers=regenerated" if source != "shipped" else "its teacher or task config differs from the shipped dataset's"
-        message(f"{task.name}: teacher data from this machine ({'cache' if hit else 'generated'}), not the shipped dataset: {why}")
+        message(f"warning: {task.name}: teacher data from this machine ({'cache' if hit else 'generated'}), not the shipped dataset: {why}")
     return Resolved(dataset, "cache" if hit else "generated", key)
 
 

@@ -40,8 +40,10 @@ class RichReporter(Reporter):
             self._progress.update(self._bar, description=f"task {index + 1} {name} done in {seconds:.1f}s")
 
     def message(self, text: str) -> None:
-        if self.enabled:
-            self._progress.console.print(text, markup=False, highlight=False)
+        """A stage line, shown unless ``--quiet``; a warning (a run whose numbers depend on this
+        machine's data, outputs rebuilt) is shown always."""
+        if self.enabled or text.startswith("warning:"):
+            self._progress.console.print(text, markup=False, highlight=False, soft_wrap=True)
 
 
 def print_summary(result: RunResult) -> None:

@@ -155,7 +155,12 @@ def _with_results(src: Path, dst: Path, average_success: float) -> Path:
     return dst
 
 
-def test_publish_refuses_a_run_id_present_with_other_results(finished_run, tmp_path: Path, capsys):
+def test_publish_refuses_a_run_id_present_with_other_results(finished_run, tmp_path: Path, capsys, monkeypatch):
+    from clbench import integrity
+
+    # the copy stands for the same run id made elsewhere with other numbers: its own files are
+    # taken as consistent (their checks are tests/test_trust_on_read.py's)
+    monkeypatch.setattr(integrity, "verify_finished", lambda p: json.loads((Path(p) / "metrics.json").read_text()))
     board = tmp_path / "board.csv"
     assert lb.publish([finished_run.path], board) == 1
     assert lb.publish([finished_run.path], board) == 0  # same results: already present

@@ -224,3 +224,12 @@ def test_the_resume_hint_after_ctrl_c_reproduces_every_flag(capsys, tmp_path: Pa
     given, resumed = vars(parser.parse_args(argv)), vars(parser.parse_args(hint[1:]))
     assert resumed.pop("resume") and not given.pop("resume")
     assert resumed == given
+
+
+def test_quiet_still_says_a_run_did_not_use_the_shipped_dataset(capsys, tmp_path: Path):
+    argv = ["run", "--method", "finetune", "--seq", "pendulum@0", "--quiet", "--no-record", "--set", "epochs=1",
+            "--set", "protocol.eval_limit=2", "--set", "teacher.trajectories_per_condition=2", "--set", "teacher.min_success=0",
+            "--out", str(tmp_path)]
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert "warning: pendulum@0: teacher data from this machine" in err and "not the shipped dataset" in err

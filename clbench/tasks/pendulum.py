@@ -91,11 +91,6 @@ class PendulumConfig(TaskConfig):
     test_velocity_jitter: float = field(
         default=0.2, metadata=_meta("test starts: theta_dot0 = U(+-jitter), rad/s", min=0.0, max=100.0)
     )
-    train_starts: str = field(
-        default="single",
-        metadata={"help": "training starts: the 4 corners of the test starts' box (the data spans the test set) "
-                          "or 'single', the one start of SMT-GPS", "choices": ("corners", "single")},
-    )
     n_test: int = field(default=50, metadata=_meta("test starts per task", min=1, max=10_000))
     n_validation: int = field(default=10, metadata=_meta("validation starts per task", min=0, max=10_000))
     w_u: float = field(default=0.01, metadata=_meta("cost weight of 0.5 u^2", min=0.0, max=1e6))
@@ -146,16 +141,7 @@ class PendulumTask(MujocoTask):
         return list(range(len(START_ANGLES))) if self.condition_index is None else [self.condition_index]
 
     def train_conditions(self) -> list[Condition]:
-        """SMT-GPS's start at rest (``train_starts=single``), or the 4 corners of the box the
-        test starts are drawn from, start +- angle jitter by +- velocity jitter, as the peg's
-        corners span its grid: one start's rollouts leave the clone no data on the far side of
-        the hanging start or off the balancing path (``docs/tasks.md``)."""
-        cfg = self.cfg
-        if cfg.train_starts == "single":
-            return [self.nominal_condition(k) for k in self._indices()]
-        corners = [(a, w) for a in (-1.0, 1.0) for w in (-1.0, 1.0)]
-        return [Condition({"theta0": START_ANGLES[k] + a * cfg.test_angle_jitter, "omega0": w * cfg.test_velocity_jitter})
-                for k in self._indices() for a, w in corners]
+        return [self.nominal_condition(k) for k in self._indices()]
 
     def nominal_condition(self, k: int) -> Condition:
         """Start ``k`` at rest, the centre of its test starts (the Gymnasium env's default)."""
