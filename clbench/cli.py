@@ -54,6 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="write recording.rrd and figures/ (default on)")
 
     sub.add_parser("list", help="list tasks, sequences and methods")
+    keys = sub.add_parser("keys", help="the --set keys of a method (and of a task, its teacher and the protocol), "
+                                       "with defaults, bounds and help")
+    keys.add_argument("method", help="method name (see `clbench list`)")
+    keys.add_argument("--task", default=None, help="also the task.KEY and teacher.KEY keys of this task, and protocol.KEY")
 
     teacher = sub.add_parser("teacher", help="show a task's teacher dataset (shipped, cached or generated now)")
     teacher.add_argument("--task", required=True)
@@ -126,6 +130,8 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_run(args)
         if args.command == "list":
             return _cmd_list()
+        if args.command == "keys":
+            return _cmd_keys(args)
         if args.command == "teacher":
             return _cmd_teacher(args)
         if args.command == "leaderboard":
@@ -222,6 +228,27 @@ def _cmd_list() -> int:
     for registry in (TASKS, SEQUENCES, METHODS):
         for line in registry.clashes():
             print(f"clbench: warning: {line}", file=sys.stderr)
+    return 0
+
+
+def _cmd_keys(args: argparse.Namespace) -> int:
+    """Each settable key with its type, default, bounds and help: what ``--set`` accepts."""
+    from clbench import config as cfg
+    from clbench.registry import METHODS, TASKS, make_task
+
+    groups = [(f"method {args.method}", "", METHODS.get(args.method).Config)]
+    if args.task is not None:
+        from clbench import teachers
+
+        task = make_task(args.task)
+        groups.append((f"task {args.task}", "task.", TASKS.get(args.task).Config))
+        if "teacher_data" in task.provides:
+            groups.append((f"teacher of {args.task}", "teacher.", teachers.config_for(task)))
+        groups.append(("protocol", "protocol.", cfg.ProtocolConfig))
+    for title, prefix, cls in groups:
+        print(f"{title}:")
+        for k in cfg.describe(cls, prefix):
+            print(f"  {k.key}={k.default}  [{k.type}; {k.bounds}]  {k.help}")
     return 0
 
 

@@ -278,3 +278,54 @@ def to_jsonable(config: Any) -> dict[str, Any]:
         return list(value) if isinstance(value, tuple) else value
 
     return plain(dataclasses.asdict(config))
+
+
+@dataclass(frozen=True)
+class KeyInfo:
+    """One settable key of a config dataclass, as ``clbench keys`` lists it."""
+
+    key: str
+    type: str
+    default: Any
+    bounds: str
+    help: str
+
+
+def _bounds(meta: Any, is_tuple: bool) -> str:
+    """A field's metadata bounds in words (``>= 1``, ``in (0, 1]``, ``one of a, b``, ``<= 16 entries``)."""
+    parts = []
+    if "choices" in meta:
+        parts.append("one of " + ", ".join(map(str, meta["choices"])))
+    if "gt" in meta:
+        parts.append(f"> {meta['gt']:g}")
+    if "min" in meta:
+        parts.append(f">= {meta['min']:g}")
+    if "max" in meta:
+        parts.append(f"<= {meta['max']:g}")
+    if is_tuple:
+        parts.append(f"{meta.get('min_len', 0)}-{meta.get('max_len', DEFAULT_MAX_LEN)} entries")
+    return ", ".join(parts) or "any"
+
+
+def describe(config: Any, prefix: str = "") -> list[KeyInfo]:
+    """Every key of a config dataclass (nested settings as dotted keys) with its type, default,
+    bounds and help, in declaration order; given an instance, its values are the defaults shown
+    (a task's teacher with the task's own settings)."""
+    cls = config if isinstance(config, type) else type(config)
+    out = []
+    hints = _hints(cls)
+    for f in dataclasses.fields(cls):
+        typ = hints[f.name]
+        if not isinstance(config, type):
+            default = getattr(config, f.name)
+        else:
+            default = f.default if f.default is not dataclasses.MISSING else (
+                f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+        if dataclasses.is_dataclass(typ):
+            out += describe(default if not isinstance(config, type) else typ, f"{prefix}{f.name}.")
+            continue
+        is_tuple = typing.get_origin(typ) is tuple
+        shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+        out.append(KeyInfo(prefix + f.name, _type_name(typing.get_args(typ)[0]) + " list" if is_tuple else _type_name(typ),
+                           shown, _bounds(f.metadata, is_tuple), str(f.metadata.get("help", ""))))
+    return out

@@ -241,3 +241,36 @@ def test_cli_too_many_layers_one_line_exit_2_nothing_written(capsys, tmp_path: P
     assert lines == ["clbench: error: method finetune key 'hidden' has 64 entries; at most 16 allowed"], lines
     assert not out.exists()
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("method,task", [("finetune", None), ("pgpl", "door"), ("smt_gps", "pendulum@0")])
+def test_keys_lists_every_key_with_a_default_that_set_accepts(capsys, method: str, task: str | None):
+    """``clbench keys``: every listed KEY=DEFAULT parses back through ``--set`` to that default."""
+    import dataclasses
+
+    from clbench import config as cfg
+    from clbench import teachers
+    from clbench.cli import main
+    from clbench.registry import METHODS, TASKS, make_task
+
+    assert main(["keys", method, *(["--task", task] if task else [])]) == 0
+    lines = [ln.strip() for ln in capsys.readouterr().out.splitlines() if ln.startswith("  ")]
+    classes = {"": METHODS.get(method).Config()}
+    if task:
+        classes.update({"task.": TASKS.get(task).Config(), "teacher.": teachers.config_for(make_task(task)),
+                        "protocol.": cfg.ProtocolConfig()})
+    listed = {}
+    for line in lines:
+        assignment, _, rest = line.partition("  [")
+        key, _, default = assignment.partition("=")
+        assert rest.count(";") >= 1, line  # type; bounds
+        listed[key] = default
+    for prefix, config in classes.items():
+        names = [k.key for k in cfg.describe(config, prefix)]
+        assert set(names) <= set(listed), set(names) - set(listed)
+        for name in names:
+            value = cfg.coerce(type(config), name[len(prefix):], listed[name], "test")
+            want = config
+            for part in name[len(prefix):].split("."):
+                want = getattr(want, part)
+            assert value == want or (dataclasses.is_dataclass(want) is False and str(value) == str(want)), name
