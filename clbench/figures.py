@@ -11,7 +11,8 @@ import pandas as pd
 from clbench.atomic import atomic_write_bytes
 
 
-def _save(fig, path: Path) -> None:
+def save(fig: Any, path: Path) -> None:
+    """A figure as PNG at 100 dpi, written atomically (the run's figures and the leaderboard page's)."""
     import io
 
     buf = io.BytesIO()
@@ -107,7 +108,7 @@ def write_figures(run_dir: Path, tasks: list[Any] | None = None) -> list[Path]:
     names = list(matrix.columns[1:])
     written = []
     fig = matrix_figure(matrix[names].to_numpy(float), names)
-    _save(fig, out / "matrix.png")
+    save(fig, out / "matrix.png")
     plt.close(fig)
     written.append(out / "matrix.png")
     grid = pd.read_csv(run_dir / "grids.csv", keep_default_na=False, na_values=[""])
@@ -118,13 +119,13 @@ def write_figures(run_dir: Path, tasks: list[Any] | None = None) -> list[Path]:
         fig = grid_figure(grid, last, task, known.condition_labels if known else None,
                           [dict(c.params) for c in known.train_conditions()] if known else None)
         path = out / f"grid-after-{last}-{task}.png".replace("@", "_")
-        _save(fig, path)
+        save(fig, path)
         plt.close(fig)
         written.append(path)
     curves = pd.read_csv(run_dir / "curves.csv")
     if len(curves):
         fig = curves_figure(curves)
-        _save(fig, out / "curves.png")
+        save(fig, out / "curves.png")
         plt.close(fig)
         written.append(out / "curves.png")
     return written

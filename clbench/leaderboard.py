@@ -22,7 +22,6 @@ import io
 import json
 import math
 import tempfile
-import warnings
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +34,6 @@ from filelock import FileLock
 from clbench import metrics, runs
 from clbench.atomic import csv_bytes, write_csv
 from clbench.errors import ClbenchError
-from clbench.seeding import numpy_global_seed
 
 SCHEMA_VERSION = 6
 RATE = (0.0, 1.0)  # a success rate or an accuracy
@@ -489,9 +487,6 @@ def publish(run_dirs: Iterable[Path], path: Path, replace: bool = False) -> int:
 def aggregate(frame: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
     """Per (sequence, method, setting, config): mean + 90 % bootstrap CI and IQM + stratified CI
     across seeds, and the episodes with the episode-level 95 % interval of the mean (``_episode_ci``)."""
-    from rliable import library as rly
-    from rliable import metrics as rmetrics
-
     out = []
     keys = ["sequence", "method", "setting", "task_aware", "config_hash"]
     for group, rows in frame.groupby(keys, sort=True, dropna=False):
@@ -512,16 +507,8 @@ def aggregate(frame: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
             rec.update({col: mean, f"{col}_lo": np.nan if few else lo, f"{col}_hi": np.nan if few else hi})
             if col == "average_success":
                 per_task = np.array([list(json.loads(s).values()) for s in rows["final_success"]], float)
-                # rliable 1.2's stratified bootstrap draws from numpy's global state whatever random_state
-                # it is given: seeded for the call, the caller's state put back
-                with numpy_global_seed(seed), warnings.catch_warnings():
-                    warnings.filterwarnings("ignore", category=FutureWarning, module="arch")  # rliable hands arch a RandomState
-                    point, ci = rly.get_interval_estimates(
-                        {"m": per_task}, lambda x: np.array([rmetrics.aggregate_iqm(x)]),
-                        reps=2000, confidence_interval_size=0.90, random_state=np.random.RandomState(seed),
-                    )
-                rec.update(iqm=float(point["m"][0]), iqm_lo=np.nan if few else float(ci["m"][0][0]),
-                           iqm_hi=np.nan if few else float(ci["m"][1][0]))
+                ci = (np.nan, np.nan) if few else metrics.iqm_stratified_ci(per_task, 0.90, 2000, seed)
+                rec.update(iqm=metrics.iqm(per_task), iqm_lo=ci[0], iqm_hi=ci[1])
         rec.update(_episode_ci(rows))
         out.append(rec)
     return pd.DataFrame(out)
@@ -588,9 +575,10 @@ def robustness_cells(frame: pd.DataFrame, agg: pd.DataFrame) -> list[str]:
     return cells
 
 
-def render_markdown(frame: pd.DataFrame, robustness: bool = False) -> str:
-    """A markdown table of ``aggregate`` output (with a robustness column if asked)."""
-    agg = aggregate(frame)
+def render_markdown(frame: pd.DataFrame, robustness: bool = False, agg: pd.DataFrame | None = None) -> str:
+    """A markdown table of ``aggregate`` output (with a robustness column if asked; ``agg``: the
+    frame's aggregate when the caller has it already)."""
+    agg = aggregate(frame) if agg is None else agg
     extra = robustness_cells(frame, agg) if robustness else None
     tasks = [c.split(":", 1)[1] for c in agg.columns if c.startswith("final:")]
     lines = [
@@ -627,12 +615,13 @@ def _bar_figure(agg: pd.DataFrame, title: str, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from clbench.figures import _save
+    from clbench.figures import save
 
-    labels = [f"{m}{' (UB)' if s == 'upper_bound' else ''}" for m, s in zip(agg["label"], agg["setting"])]
+    labels = [f"{m}{' (UB)' if s == 'upper_bound' else ''}{' (task-aware)' if aware else ''}"
+              for m, s, aware in zip(agg["label"], agg["setting"], agg["task_aware"].astype(str).str.lower() == "true")]
     mean = agg["average_success"].to_numpy(float)
     err = np.vstack([mean - agg["average_success_lo"].to_numpy(float), agg["average_success_hi"].to_numpy(float) - mean])
-    fig, ax = plt.subplots(figsize=(3.0 + 0.9 * len(labels), 3.4))
+    fig, ax = plt.subplots(figsize=(2.2 + 0.62 * len(labels), 3.6))
     ax.bar(range(len(labels)), mean, yerr=err, capsize=4, color="tab:blue", label="mean, 90 % CI")
     iqm = agg["iqm"].to_numpy(float)
     iqm_err = np.vstack([iqm - agg["iqm_lo"].to_numpy(float), agg["iqm_hi"].to_numpy(float) - iqm])
@@ -644,7 +633,7 @@ def _bar_figure(agg: pd.DataFrame, title: str, path: Path) -> None:
     ax.set_title(f"{title}: mean, 90 % CI and IQM across seeds", fontsize=9)
     ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=7, frameon=False)
     fig.tight_layout()
-    _save(fig, path)
+    save(fig, path)
     plt.close(fig)
 
 
@@ -670,15 +659,16 @@ def render(directory: Path) -> tuple[Path, Path]:
         agg = aggregate(frame)
         fig = directory / "figures" / f"{stem}.png"
         _bar_figure(agg, stem, fig)
-        table = render_markdown(frame)
+        table = render_markdown(frame, agg=agg)
         md += [f"## {stem}", "", f"![{stem}](figures/{stem}.png)", "", table]
-        rows = "".join(
-            "<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in line.strip("|").split("|")) + "</tr>"
-            for line in table.splitlines()[2:]
-        )
-        head = "".join(f"<th>{html.escape(c.strip())}</th>" for c in table.splitlines()[0].strip("|").split("|"))
+        sequences = sorted(set(agg["sequence"].astype(str)))
+        skip = 1 if len(sequences) == 1 else 0  # one sequence: named under the heading, not in every row
+        cells = [line.strip("|").split("|")[skip:] for line in table.splitlines()]
+        rows = "".join("<tr>" + "".join(f"<td>{html.escape(c.strip())}</td>" for c in line) + "</tr>" for line in cells[2:])
+        head = "".join(f"<th>{html.escape(c.strip())}</th>" for c in cells[0])
+        named = f"<p>sequence: {html.escape(sequences[0])}</p>" if skip else ""
         body.append(
-            f"<section><h2>{html.escape(stem)}</h2><img src='figures/{stem}.png' alt='{html.escape(stem)}'>"
+            f"<section><h2>{html.escape(stem)}</h2>{named}<img src='figures/{stem}.png' alt='{html.escape(stem)}'>"
             f"<table class='board'><thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table></section>"
         )
     md_path, html_path = directory / "index.md", directory / "index.html"
@@ -686,7 +676,7 @@ def render(directory: Path) -> tuple[Path, Path]:
     page = (
         "<!doctype html><html><head><meta charset='utf-8'><title>clbench leaderboards</title>"
         "<style>body{font-family:sans-serif;margin:2em}table{border-collapse:collapse}"
-        "td,th{border:1px solid #999;padding:4px 8px}img{max-width:600px;display:block}</style></head>"
+        "td,th{border:1px solid #999;padding:3px 5px;font-size:13px}th{white-space:normal}img{display:block}</style></head>"
         f"<body><h1>clbench leaderboards</h1>{''.join(body)}</body></html>"
     )
     atomic_write_text(html_path, page)

@@ -220,3 +220,31 @@ def summarize(R: np.ndarray, true_ids: np.ndarray | None = None, inferred: np.nd
     if episodes is not None:
         out.update(success_intervals(R, episodes))
     return out
+
+
+def iqm(scores: np.ndarray) -> float:
+    """Interquartile mean of all (run, task) scores (Agarwal et al. 2021): the mean of the middle
+    50 %, ``int(0.25 n)`` dropped at each end, as rliable's ``aggregate_iqm``."""
+    flat = np.sort(np.asarray(scores, float).ravel())
+    k = int(0.25 * flat.size)
+    return float(flat[k: flat.size - k].mean())
+
+
+def iqm_stratified_ci(scores: np.ndarray, level: float = 0.90, reps: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """rliable's stratified-bootstrap percentile CI of the IQM of a (runs, tasks) score matrix:
+    each replicate redraws the runs within every task, from numpy's legacy stream seeded with
+    ``seed`` as rliable 1.2 draws them (``StratifiedBootstrap.update_indices``), so the bounds
+    equal ``rliable.library.get_interval_estimates``'s (a test holds this); all replicates in
+    one vectorised pass instead of one statistic call each."""
+    from clbench.seeding import numpy_global_seed
+
+    scores = np.asarray(scores, float)
+    runs, tasks = scores.shape
+    with numpy_global_seed(seed):
+        picks = np.random.choice(runs, (reps, runs, tasks), replace=True)
+    samples = np.sort(scores[picks, np.arange(tasks)].reshape(reps, -1), axis=1)
+    k = int(0.25 * samples.shape[1])
+    estimates = samples[:, k: samples.shape[1] - k].mean(axis=1)
+    alpha = 100 * (1.0 - level) / 2
+    lo, hi = np.percentile(estimates, [alpha, 100 - alpha])
+    return float(lo), float(hi)

@@ -41,8 +41,8 @@ def leaderboard_page(work: Path) -> None:
         raise SystemExit("docs_images: chromium is needed for the page (apt-get install chromium)")
     shot = work / "page.png"
     subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", f"--user-data-dir={work / 'profile'}",
-                    f"--screenshot={shot}", "--window-size=1100,1000", page.as_uri()], capture_output=True, timeout=180, check=True)
-    _small_png(shot, OUT / "leaderboard.png", 900)
+                    f"--screenshot={shot}", "--window-size=1400,1100", page.as_uri()], capture_output=True, timeout=180, check=True)
+    _small_png(shot, OUT / "leaderboard.png", 1000)
 
 
 def grid_figure(work: Path) -> None:

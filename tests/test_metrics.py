@@ -168,3 +168,26 @@ def test_metrics_module_needs_no_torch_or_mujoco():
 
     code = "import sys, clbench.metrics; sys.exit(int('torch' in sys.modules or 'mujoco' in sys.modules))"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+@pytest.mark.parametrize("shape,seed", [((5, 2), 0), ((10, 4), 0), ((3, 1), 7), ((2, 12), 1)])
+def test_the_iqm_and_its_stratified_ci_are_rliables(shape: tuple[int, int], seed: int):
+    """The vectorised bootstrap draws rliable's indices and gives its bounds (the boards use it)."""
+    import warnings
+
+    from rliable import library as rly
+    from rliable import metrics as rmetrics
+
+    from clbench.seeding import numpy_global_seed
+
+    scores = np.random.default_rng(seed).uniform(size=shape).round(2)
+    with numpy_global_seed(seed), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        point, ci = rly.get_interval_estimates({"m": scores}, lambda x: np.array([rmetrics.aggregate_iqm(x)]),
+                                               reps=500, confidence_interval_size=0.90, random_state=np.random.RandomState(seed))
+    assert m.iqm(scores) == pytest.approx(float(point["m"][0]), abs=1e-12)
+    lo, hi = m.iqm_stratified_ci(scores, 0.90, 500, seed)
+    assert lo == pytest.approx(float(ci["m"][0][0]), abs=1e-12) and hi == pytest.approx(float(ci["m"][1][0]), abs=1e-12)
+    state = np.random.get_state()[1].copy()
+    m.iqm_stratified_ci(scores, 0.90, 50, seed)
+    assert (np.random.get_state()[1] == state).all()  # the caller's global state is put back

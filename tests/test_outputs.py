@@ -13,6 +13,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from clbench import integrity
 from clbench import leaderboard as lb
 from clbench.errors import ClbenchError
 from clbench.protocol import RunRequest, execute, resolve
@@ -76,10 +77,12 @@ def test_concurrent_publishers_keep_every_row(recorded_run, tmp_path: Path):
     dirs = []
     for k in range(8):  # 8 distinct runs: copies of one with different seeds in their metrics
         d = tmp_path / f"run{k}"
-        shutil.copytree(recorded_run.path, d, ignore=shutil.ignore_patterns("recording.rrd", "checkpoints", "figures"))
-        m = json.loads((d / "metrics.json").read_text())
-        m["seed"] = 100 + k
-        (d / "metrics.json").write_text(json.dumps(m))
+        shutil.copytree(recorded_run.path, d, ignore=shutil.ignore_patterns("recording.rrd", "figures"))
+        for name in ("metrics.json", "config.json"):
+            m = json.loads((d / name).read_text())
+            m["seed"] = 100 + k
+            (d / name).write_text(json.dumps(m))
+        integrity.write_manifest(d)  # a consistent run of another seed, sealed as a finished run is
         dirs.append(str(d))
     board = tmp_path / "board.csv"
     with mp.get_context("spawn").Pool(8) as pool:
@@ -103,7 +106,18 @@ def test_wrong_schema_is_refused(tmp_path: Path, recorded_run):
 
 @pytest.fixture(scope="module")
 def board(recorded_run, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A leaderboard of 5 seeds whose successes are 0.2 .. 1.0 (copies of one run)."""
+    """A leaderboard of 5 seeds whose successes are 0.2 .. 1.0 (copies of one run whose
+    metrics.json is edited, taken as it is: what publish checks is tests/test_trust_on_read.py's)."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(integrity, "verify_finished", _metrics_as_they_are)
+        return _board(recorded_run, tmp_path_factory)
+
+
+def _metrics_as_they_are(path: Path) -> dict:
+    return json.loads((Path(path) / "metrics.json").read_text())
+
+
+def _board(recorded_run, tmp_path_factory: pytest.TempPathFactory) -> Path:
     tmp_path = tmp_path_factory.mktemp("board")
     board = tmp_path / "boards"
     dirs = []
@@ -202,6 +216,41 @@ def test_html_page_loads_in_headless_chromium(board: Path, tmp_path: Path):
     assert blue > 0.002 and dark > 0.002
 
 
+MEASURE = """<script>window.addEventListener('load', function () {
+  var out = {images: [], tables: []};
+  document.querySelectorAll('img').forEach(function (i) { out.images.push([i.clientWidth, i.naturalWidth]); });
+  document.querySelectorAll('table').forEach(function (t) { out.tables.push(t.scrollWidth); });
+  var pre = document.createElement('pre'); pre.id = 'measure'; pre.textContent = JSON.stringify(out);
+  document.body.appendChild(pre);
+});</script>"""
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_the_committed_boards_render_within_10_s_readable_at_1400_px(tmp_path: Path):
+    """Every figure at no less than its native width and every table within a 1400 px window, in
+    headless Chromium; ``render`` of every committed board within 10 s."""
+    import re
+    import time
+
+    browser = _chromium()
+    assert browser, "chromium is installed by scripts/test.sh; run the suite through it"
+    boards = tmp_path / "boards"
+    shutil.copytree(Path(__file__).resolve().parents[1] / "leaderboards", boards)
+    t0 = time.perf_counter()
+    _, page = lb.render(boards)
+    assert time.perf_counter() - t0 < 10.0
+    measured = page.with_name("measured.html")
+    measured.write_text(page.read_text().replace("</body>", MEASURE + "</body>"))
+    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--window-size=1400,1000", "--virtual-time-budget=5000",
+             f"--user-data-dir={tmp_path / 'profile'}"]
+    dom = subprocess.run([browser, *flags, "--dump-dom", measured.as_uri()], capture_output=True, text=True, timeout=120).stdout
+    found = json.loads(re.search(r'<pre id="measure">(.*?)</pre>', dom).group(1).replace("&quot;", '"'))
+    assert len(found["images"]) == len(list(boards.glob("*.csv"))) and len(found["tables"]) == len(found["images"])
+    assert all(shown >= natural > 0 for shown, natural in found["images"]), found
+    assert all(width <= 1400 for width in found["tables"]), found
+
+
 def test_one_seed_shows_no_ci_and_boards_are_named_by_their_sequence(board: Path, tmp_path: Path):
     one = lb.read(board / lb.leaderboard_name(SEQ.split(","))).iloc[:1]
     agg = lb.aggregate(one)
@@ -221,7 +270,9 @@ def test_a_row_splits_its_wall_time_into_teacher_learning_and_evaluation(finishe
     assert row["wall_time_s"] == pytest.approx(row["learn_time_s"] + row["eval_time_s"], abs=2e-3)  # teacher data excluded
 
 
-def test_configurations_of_one_method_are_labelled_by_their_settings_and_tasks_get_columns(recorded_run, tmp_path: Path):
+def test_configurations_of_one_method_are_labelled_by_their_settings_and_tasks_get_columns(recorded_run, tmp_path: Path,
+                                                                                         monkeypatch: pytest.MonkeyPatch):
+    monkeypatch.setattr(integrity, "verify_finished", _metrics_as_they_are)  # edited copies stand for other configs
     board = tmp_path / "board.csv"
     dirs = []
     for k, (extra, config_hash) in enumerate([([], None), (["ewc_lambda=5"], "feedfacefe")]):
