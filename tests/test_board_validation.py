@@ -160,7 +160,11 @@ def test_the_committed_boards_are_valid_and_every_row_of_schema_3_on_has_its_int
         assert frame.loc[recorded, "average_success_ci95_lo"].astype(float).notna().all(), path
 
 
-def test_publishing_a_row_the_board_would_refuse_writes_nothing(finished_run, tmp_path: Path):
+def test_publishing_a_row_the_board_would_refuse_writes_nothing(finished_run, tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    from clbench import integrity
+
+    # the board's own check, behind the run's (which re-derives forgetting from R and refuses first)
+    monkeypatch.setattr(integrity, "verify_finished", lambda p: json.loads((Path(p) / "metrics.json").read_text()))
     run_dir = tmp_path / "run"
     shutil.copytree(finished_run.path, run_dir, ignore=shutil.ignore_patterns("recording.rrd", "checkpoints", "figures"))
     m = json.loads((run_dir / "metrics.json").read_text())
