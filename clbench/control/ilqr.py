@@ -78,10 +78,6 @@ class ILQRResult:
     wall_time: float  # seconds
     timings: dict[str, float] = field(default_factory=dict)  # ms per iteration by phase
 
-    @property
-    def ms_per_iter(self) -> float:
-        return 1e3 * self.wall_time / max(self.iterations, 1)
-
     def policy(self, t: int, x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """Noise-free feedback action u_t + K_t (x - x_t), clipped to [lo, hi]."""
         return np.clip(self.controls[t] + self.K[t] @ (x - self.states[t]), lo, hi)
@@ -104,9 +100,6 @@ class Dynamics:
         limited = model.actuator_ctrllimited.astype(bool)
         self.lo[~limited] = -np.inf
         self.hi[~limited] = np.inf
-
-    def _state(self) -> np.ndarray:
-        return np.concatenate([self.data.qpos, self.data.qvel])
 
     def rollout(
         self,

@@ -100,9 +100,6 @@ class LinGauss:
     def copy(self) -> LinGauss:
         return LinGauss(self.K.copy(), self.k.copy(), self.cov.copy())
 
-    def to_dict(self) -> dict[str, np.ndarray]:
-        return {"K": self.K, "k": self.k, "cov": self.cov}
-
 
 # -- init_lqr ----------------------------------------------------------------------------------
 def actuator_joint_map(model: mujoco.MjModel) -> np.ndarray:

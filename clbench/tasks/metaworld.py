@@ -312,8 +312,9 @@ class MetaWorldTeacherConfig(ScriptedTeacherConfig):
 
 
 class MetaWorldTask(SeededVariationTask):
-    TeacherConfig = MetaWorldTeacherConfig
     """A Meta-World v3 task; conditions are fixed variation seeds (see the module doc)."""
+
+    TeacherConfig = MetaWorldTeacherConfig
 
     family: ClassVar[str] = "metaworld"
     description: ClassVar[str] = "Meta-World v3 task with seeded variations and its scripted expert"
@@ -383,12 +384,6 @@ class MetaWorldTask(SeededVariationTask):
     def _expert_actor(self, sim: GymBatch) -> Callable[[np.ndarray], np.ndarray]:
         policy = self.expert()
         return lambda obs: self._expert_actions(policy, obs)
-
-    def run_expert(
-        self, conditions: list[Condition], noise_std: float = 0.0, rng: np.random.Generator | None = None
-    ) -> tuple[np.ndarray, np.ndarray, Any]:
-        """Closed-loop expert rollouts: (states (n, T, 39), labels (n, T, 4), outcome)."""
-        return self.scripted_rollouts(conditions, self._expert_actor, noise_std, rng)
 
     def generate_teacher(self, config: MetaWorldTeacherConfig, seed: int) -> TeacherDataset:
         head = {"algorithm": "metaworld-scripted-expert", "expert": type(self.expert()).__name__}

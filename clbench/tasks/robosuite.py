@@ -386,8 +386,9 @@ SCRIPTS = {"Lift": LiftScript, "Door": DoorScript}
 
 # -- the task ----------------------------------------------------------------------------------
 class RobosuiteTask(SeededVariationTask):
-    TeacherConfig = RobosuiteTeacherConfig
     """A robosuite Panda task; conditions are seeded variations (see the module doc)."""
+
+    TeacherConfig = RobosuiteTeacherConfig
 
     family: ClassVar[str] = "robosuite"
     description: ClassVar[str] = "robosuite Panda task with seeded variations and a scripted teacher"
