@@ -354,18 +354,20 @@ class RunResult:
 
 
 def execute(run: ResolvedRun, reporter: Reporter | None = None) -> RunResult:
+    """Run (or resume, or rebuild the outputs of) ``run``: torch deterministic on one thread
+    while it runs, the process's settings put back after."""
     reporter = reporter or Reporter()
-    req = run.request
     damaged = None  # why a finished run's outputs are rebuilt, said once the checkpoint is checked
-    if req.resume and runs.is_finished(run.path):
+    if run.request.resume and runs.is_finished(run.path):
         finished, damaged = _finished_result(run)
         if finished is not None:
             return finished
+    with seeding.deterministic_torch():
+        return _execute(run, reporter, damaged)
 
-    torch.set_num_threads(1)
-    # torch.use_deterministic_algorithms(True) would also import the compiler (1.5 s, measured)
-    # only to set its flag; clbench never compiles, so set the ATen switch alone.
-    torch._C._set_deterministic_algorithms(True)
+
+def _execute(run: ResolvedRun, reporter: Reporter, damaged: str | None) -> RunResult:
+    req = run.request
     log_lines: list[str] = []
 
     def message(text: str) -> None:

@@ -185,7 +185,7 @@ def evaluate(run_dir: str | Path, perturb: dict[str, float], after_task: int | N
     without ``perturb``; returns the output directory (an evaluation already there is reused)."""
     import pandas as pd
 
-    from clbench import integrity, protocol, runs
+    from clbench import integrity, protocol, runs, seeding
     from clbench.atomic import write_csv, write_json
 
     run_dir = Path(run_dir)
@@ -207,14 +207,15 @@ def evaluate(run_dir: str | Path, perturb: dict[str, float], after_task: int | N
     twin.sims = {}
     control, perturbed = protocol.EvaluationRecords(), protocol.EvaluationRecords()
     real_dims = [t.state_dim for t in run.tasks]
-    for i in rows:
-        method = protocol.build_method(run) if i < 0 else protocol.load_method_of(run, i)
-        protocol.evaluate_row(run, method, i, control)
-        rng = np.random.default_rng([run.request.seed, i + 1, 7])  # the noise of this row, the same every call
-        sensing = _Sensing(method, perturb, rng, real_dims)
-        protocol.evaluate_row(twin, sensing, i, perturbed, on_task=sensing.follow)
-        message(f"after {'init' if i < 0 else run.task_names[i]}: control {np.mean(control.rows[-1]):.3f}, "
-                f"perturbed {np.mean(perturbed.rows[-1]):.3f}")
+    with seeding.deterministic_torch():  # the run's own numerics, so the control arm can equal it
+        for i in rows:
+            method = protocol.build_method(run) if i < 0 else protocol.load_method_of(run, i)
+            protocol.evaluate_row(run, method, i, control)
+            rng = np.random.default_rng([run.request.seed, i + 1, 7])  # the noise of this row, the same every call
+            sensing = _Sensing(method, perturb, rng, real_dims)
+            protocol.evaluate_row(twin, sensing, i, perturbed, on_task=sensing.follow)
+            message(f"after {'init' if i < 0 else run.task_names[i]}: control {np.mean(control.rows[-1]):.3f}, "
+                    f"perturbed {np.mean(perturbed.rows[-1]):.3f}")
     out.mkdir(parents=True, exist_ok=True)
     matrix, grids = _frames(run, rows, perturbed)
     c_matrix, c_grids = _frames(run, rows, control)

@@ -92,3 +92,21 @@ def numpy_global_seed(seed: int) -> Iterator[None]:
         yield
     finally:
         np.random.set_state(saved)
+
+
+@contextmanager
+def deterministic_torch(threads: int = 1) -> Iterator[None]:
+    """torch's deterministic kernels on ``threads`` threads inside the block (a run), the
+    caller's settings restored after.  ``torch.use_deterministic_algorithms(True)`` would also
+    import the compiler (about 1.5 s) only to set its flag; clbench never compiles, so the ATen
+    switch alone is set: torch's one private call in clbench, here."""
+    import torch
+
+    saved = torch.are_deterministic_algorithms_enabled(), torch.get_num_threads()
+    torch.set_num_threads(threads)
+    torch._C._set_deterministic_algorithms(True)
+    try:
+        yield
+    finally:
+        torch._C._set_deterministic_algorithms(saved[0])
+        torch.set_num_threads(saved[1])

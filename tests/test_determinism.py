@@ -15,7 +15,7 @@ import torch
 
 from clbench import config as cfg
 from clbench import leaderboard as lb
-from clbench import teachers
+from clbench import protocol, teachers
 from clbench.cli import main
 from clbench.errors import ClbenchError
 from clbench.nets import mlp
@@ -150,6 +150,8 @@ def test_global_seeding_lives_in_one_helper():
 def _with_results(src: Path, dst: Path, average_success: float) -> Path:
     shutil.copytree(src, dst)
     m = json.loads((dst / "metrics.json").read_text())
+    shift = average_success - m["average_success"]  # every task by the same amount: a consistent row
+    m["final_success_per_task"] = [v + shift for v in m["final_success_per_task"]]
     m["average_success"] = average_success
     (dst / "metrics.json").write_text(json.dumps(m))
     return dst
@@ -177,3 +179,21 @@ def test_publish_refuses_a_run_id_present_with_other_results(finished_run, tmp_p
     assert lb.publish([changed], board, replace=True) == 1
     frame = lb.read(board)
     assert len(frame) == 1 and frame["average_success"].iloc[0] == pytest.approx(finished_run.metrics["average_success"] + 0.25)
+
+
+def test_a_run_puts_torchs_threads_and_determinism_back(tmp_path: Path):
+
+
+    before = torch.are_deterministic_algorithms_enabled(), torch.get_num_threads()
+    seen = []
+    original = protocol._execute
+
+    def spy(*args, **kwargs):
+        seen.append((torch.are_deterministic_algorithms_enabled(), torch.get_num_threads()))
+        return original(*args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(protocol, "_execute", spy)
+        run("finetune", "pendulum@0", out=tmp_path, overrides=["epochs=1", "protocol.eval_limit=2"])
+    assert seen == [(True, 1)]  # deterministic on one thread while it runs
+    assert (torch.are_deterministic_algorithms_enabled(), torch.get_num_threads()) == before
