@@ -20,7 +20,7 @@ from clbench.registry import make_task
 from clbench.seeding import run_streams, task_streams
 from clbench.teachers import teacher_dataset
 
-from .conftest import SEQ
+from .conftest import SEQ, aware
 
 TINY = ["epochs=3", "protocol.eval_limit=4"]
 
@@ -61,7 +61,7 @@ def test_a_huge_weight_holds_the_weights_that_matter(name: str, key: str, tmp_pa
     assert _drift(weak0, weak1) == _drift(free0, free1)  # weight 0 is finetune
 
 
-@pytest.mark.parametrize("name,extra", [("er", ["memory_per_task=0"]), ("lwf", ["lwf_alpha=0"])])
+@pytest.mark.parametrize("name,extra", [("er", ["memory_per_task=0"])])
 def test_without_memory_or_distillation_the_method_is_finetune_byte_for_byte(name: str, extra: list[str], tmp_path: Path):
     ref = run("finetune", SEQ, seed=0, out=tmp_path / "ref", overrides=TINY)
     other = run(name, SEQ, seed=0, out=tmp_path / name, overrides=TINY + extra)
@@ -181,6 +181,72 @@ NEW_BASELINES = ("l2", "si", "mas", "lwf", "er", "agem", "multitask", "packnet")
 @pytest.mark.parametrize("name", NEW_BASELINES)
 def test_each_baseline_runs_peg_then_door(name: str, tmp_path: Path):
     res = run(name, "peg,door", seed=0, out=tmp_path, overrides=["epochs=1", "retrain_epochs=1", "protocol.eval_limit=2"]
-              if name == "packnet" else ["epochs=1", "protocol.eval_limit=2"], task_aware=name == "packnet")
+              if name == "packnet" else ["epochs=1", "protocol.eval_limit=2"], task_aware=aware(name))
     matrix = np.loadtxt(res.path / "matrix.csv", delimiter=",", skiprows=1, usecols=(1, 2))
     assert matrix.shape == (3, 2) and np.all((matrix >= 0) & (matrix <= 1))
+
+
+# -- LwF: a shared trunk and one head per task -------------------------------------------------
+LWF_SEQ = "pendulum@1,pendulum@2"  # both tasks use the one action dim
+LWF_BUDGET = ["epochs=10", "protocol.eval_limit=2"]
+
+
+def _pairs(name: str) -> tuple[np.ndarray, np.ndarray]:
+    task = make_task(name)
+    return teacher_dataset(task, teachers.config_for(task)).pairs()
+
+
+@pytest.fixture(scope="module")
+def lwf_after(tmp_path_factory: pytest.TempPathFactory) -> dict[float, tuple]:
+    """LwF after each task of LWF_SEQ, without and with distillation."""
+    out = tmp_path_factory.mktemp("lwf")
+    after = {}
+    for alpha in (0.0, 4.0):
+        res = run("lwf", LWF_SEQ, seed=0, out=out, overrides=LWF_BUDGET + [f"lwf_alpha={alpha:g}"], task_aware=True)
+        after[alpha] = (load_method(res.path, 0), load_method(res.path, 1))
+    return after
+
+
+def test_lwf_learns_a_new_task_on_the_output_dims_an_old_task_uses(lwf_after: dict[float, tuple]):
+    states, actions = _pairs(LWF_SEQ.split(",")[1])
+    before = lwf_after[4.0][0]  # one head then: acting for the new task uses it
+    before_err = float(np.mean((before.act(states, 1) - actions) ** 2))
+    err = {alpha: float(np.mean((after.act(states, 1) - actions) ** 2)) for alpha, (_, after) in lwf_after.items()}
+    assert err[4.0] < 0.2 * before_err  # learned, despite distillation on the same dim (a shared head: 0.67)
+    assert err[4.0] < 1.5 * err[0.0]  # about as well as without distillation
+    assert len(lwf_after[4.0][1].net.heads) == 2
+
+
+def test_lwf_distillation_holds_the_old_heads_outputs(lwf_after: dict[float, tuple]):
+    states, _ = _pairs(LWF_SEQ.split(",")[0])
+    (free0, free1), (held0, held1) = lwf_after[0.0], lwf_after[4.0]
+    np.testing.assert_array_equal(free0.act(states, 0), held0.act(states, 0))  # the same first task
+    drift_free = float(np.abs(free1.act(states, 0) - free0.act(states, 0)).mean())
+    drift_held = float(np.abs(held1.act(states, 0) - held0.act(states, 0)).mean())
+    assert drift_free > 0 and drift_held < 0.5 * drift_free
+
+
+def test_lwf_refuses_the_task_agnostic_protocol_in_one_line(capsys):
+    from clbench.cli import main
+
+    assert main(["run", "--method", "lwf", "--seq", SEQ]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--task-aware" in err[0]
+
+
+def test_lwf_resumed_with_two_heads_equals_an_unbroken_run(tmp_path: Path):
+    import shutil
+
+    from clbench.protocol import RunRequest, execute, resolve
+
+    seq, kw = "pendulum@0,pendulum@1,pendulum@2", {"seed": 0, "overrides": TINY, "task_aware": True}
+    whole = run("lwf", seq, out=tmp_path / "whole", **kw)
+    shutil.copytree(tmp_path / "whole", tmp_path / "broken")
+    broken = tmp_path / "broken" / whole.path.relative_to(tmp_path / "whole")
+    (broken / "metrics.json").unlink()
+    (broken / "checkpoints" / "after-task-2.pt").unlink()
+    resumed = execute(resolve(RunRequest(method="lwf", seq=seq, out=tmp_path / "broken", resume=True, **kw)))
+    assert resumed.resumed_from == 1 and resumed.path == broken
+    for f in ("metrics.json", "grids.csv", "curves.csv"):
+        assert (resumed.path / f).read_bytes() == (whole.path / f).read_bytes(), f
+    assert len(load_method(resumed.path, 2).net.heads) == 3

@@ -194,6 +194,10 @@ class TeacherLearner(Method):
     def end_task(self, ctx: LearnContext, x: torch.Tensor, y: torch.Tensor) -> None:
         """After training on a task, with all its pairs."""
 
+    def trained_parameters(self, ctx: LearnContext) -> list[nn.Parameter]:
+        """What the task's optimiser steps: the whole network (LwF leaves out heads no loss reaches)."""
+        return list(self.net.parameters())
+
     # -- the shared training loop -------------------------------------------------------------
     def task_pairs(self, ctx: LearnContext) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Padded (states, actions) and the mask of the task's real action dims (action_dim,),
@@ -234,7 +238,7 @@ class TeacherLearner(Method):
         cfg: LearnerConfig = ctx.config
         per_pair = mask_t.ndim == 2  # pairs of several tasks (multitask), each with its own action dims
         n_actions = mask_t.sum()  # once, not per minibatch
-        opt = FusedAdam(self.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        opt = FusedAdam(self.trained_parameters(ctx), lr=cfg.lr, weight_decay=cfg.weight_decay)
         n = xt.shape[0]
         steps_per_epoch = (n + cfg.batch_size - 1) // cfg.batch_size
         for epoch in range(epochs):

@@ -1,14 +1,10 @@
-"""Methods with an episodic memory of earlier tasks' teacher pairs: ER, A-GEM, and LwF's
-distillation of the previous network.
+"""Methods with an episodic memory of earlier tasks' teacher pairs: ER and A-GEM.
 
 - ``er`` (experience replay, Chaudhry et al. 2019, "Tiny episodic memories"): each minibatch of
   the current task adds the loss of an equally large minibatch drawn from the memory.
 - ``agem`` (Chaudhry et al., ICLR 2019, eq. 11): the minibatch gradient g is projected when it
   would increase the memory loss to first order: g <- g - (g . g_ref / g_ref . g_ref) g_ref if
   g . g_ref < 0, g_ref the gradient on a memory minibatch.
-- ``lwf`` (Li and Hoiem 2016): the previous network's outputs on the current task's states are
-  targets too; with one shared output layer the distillation covers the earlier tasks' action
-  dims, weighted by ``lwf_alpha``.
 
 The memory keeps ``memory_per_task`` pairs of each learned task, drawn with the task's seeded
 generator, standardised as the network saw them, each with its task's action mask.  Losses are
@@ -17,7 +13,6 @@ the learner's masked MSE (mean over the real action dims).
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -106,42 +101,3 @@ class AGEM(_Memory):
             scale = dot / sum((b * b).sum() for b in g_ref)
             for p, a, b in zip(params, g, g_ref):
                 p.grad.copy_(a - scale * b)
-
-
-@dataclass(frozen=True)
-class LwFConfig(LearnerConfig):
-    lwf_alpha: float = field(default=1.0, metadata={"min": 0.0, "max": 1e6, "help": "weight of the distillation loss (Li and Hoiem: 1)"})
-
-
-@register_method("lwf", description="LwF: the previous network's outputs on the new task's states are distilled")
-class LwF(TeacherLearner):
-    """Learning without forgetting: distil the previous network's outputs on the new states."""
-
-    Config = LwFConfig
-
-    def __init__(self, config: LwFConfig, spec: Any, streams: Streams) -> None:
-        super().__init__(config, spec, streams)
-        self.old_mask = torch.zeros(spec.action_dim)  # the action dims of the tasks learned so far
-        self._teacher: torch.nn.Module | None = None
-
-    def start_task(self, ctx: LearnContext, x: torch.Tensor, y: torch.Tensor) -> None:
-        self._teacher = copy.deepcopy(self.net).requires_grad_(False) if self.tasks_learned else None
-
-    def penalty(self, ctx: LearnContext, xb: torch.Tensor, yb: torch.Tensor) -> torch.Tensor | None:
-        if self._teacher is None or ctx.config.lwf_alpha == 0:
-            return None
-        with torch.no_grad():
-            target = self._teacher(xb)
-        mask = self.old_mask.expand(xb.shape[0], -1)
-        return ctx.config.lwf_alpha * masked_mse(self.net(xb), target, mask)
-
-    def end_task(self, ctx: LearnContext, x: torch.Tensor, y: torch.Tensor) -> None:
-        self.old_mask[: ctx.task.action_dim] = 1.0
-        self._teacher = None
-
-    def state_dict(self) -> dict[str, Any]:
-        return {**super().state_dict(), "old_mask": self.old_mask.clone()}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        super().load_state_dict(state)
-        self.old_mask = state["old_mask"].clone()
