@@ -175,23 +175,23 @@ BASELINE_GRID: dict[str, tuple[str, tuple[float, ...]]] = {
     "l2": ("l2_lambda", (0.1, 1.0, 10.0)),
     "si": ("si_c", (0.01, 0.1, 1.0)),
     "mas": ("mas_lambda", (0.1, 1.0, 10.0)),
-    "lwf": ("lwf_alpha", (0.25, 1.0, 4.0)),
+    "lwf": ("lwf_alpha", (1.0, 0.25, 4.0)),  # the paper's value first: it wins a tie
     "er": ("memory_per_task", (50, 200, 1000)),
     "agem": ("memory_per_task", (50, 200, 1000)),
     "packnet": ("prune", (0.25, 0.5, 0.75)),
 }
 BASELINE_SEQUENCES = ("peg,door", "pendulum")
-AWARE = frozenset({"packnet"})
+AWARE = frozenset({"packnet", "lwf"})  # per-task masks or heads: they act through the true task id
 # The settings the baseline boards run, per (method, sequence): baselines-sweep's selections as
 # last measured (its report); rerun that target to check them.
 BASELINE_SETTINGS: dict[tuple[str, str], tuple[str, ...]] = {
     ("ewc", "peg,door"): PGPL_BASELINES["ewc"], ("imm", "peg,door"): PGPL_BASELINES["imm"],
     ("pgpl", "peg,door"): PGPL_FIG7,  # pgpl-table2's runs, shared
     ("l2", "peg,door"): ("l2_lambda=0.1",), ("si", "peg,door"): ("si_c=1",), ("mas", "peg,door"): ("mas_lambda=1",),
-    ("lwf", "peg,door"): ("lwf_alpha=4",), ("er", "peg,door"): ("memory_per_task=1000",),
+    ("lwf", "peg,door"): ("lwf_alpha=1",), ("er", "peg,door"): ("memory_per_task=1000",),
     ("agem", "peg,door"): ("memory_per_task=1000",), ("packnet", "peg,door"): ("prune=0.5",),
     ("l2", "pendulum"): ("l2_lambda=0.1",), ("si", "pendulum"): ("si_c=0.01",), ("mas", "pendulum"): ("mas_lambda=1",),
-    ("lwf", "pendulum"): ("lwf_alpha=0.25",), ("er", "pendulum"): ("memory_per_task=200",),
+    ("lwf", "pendulum"): ("lwf_alpha=4",), ("er", "pendulum"): ("memory_per_task=200",),
     ("agem", "pendulum"): ("memory_per_task=1000",), ("packnet", "pendulum"): ("prune=0.75",),
     ("ewc", "pendulum"): ("ewc_lambda=10",), ("imm", "pendulum"): ("merge=mode", "alpha=0.75"),
 }
@@ -253,7 +253,7 @@ def _baselines_report(target: Target, runs: dict[str, list[Path]], info: dict[st
                      + f" | {_fmt([m['forgetting'] for m in ms])} | {_fmt([m['max_forgetting'] for m in ms])} | {_fmt(tid)} |")
     lines.append("")
     lines.append("Settings: the validation selections of `baselines-sweep` (and `pgpl-sweep` for EWC and IMM on peg,door); "
-                 "`packnet` is handed the task identity, every other method infers it or needs none.")
+                 "`packnet` and `lwf` are handed the task identity, every other method infers it or needs none.")
     return "\n".join(lines)
 
 
@@ -409,7 +409,7 @@ TARGETS: dict[str, Target] = {
              "smt_gps": [(-244.8, 0.0035), (-401.6, 0.0047), (-579.0, 0.0052), (-777.1, 0.0058)]},
             note=("`smt_gps` on the pendulum: local controllers started from the teacher's iLQR solution, MDGPS local "
                   "updates and Kronecker-factored Fisher terms (the last two chosen on validation starts; "
-                  "`docs/results/2026-12-14-smtgps-global-policy.md`); the paper's diagonal EWC: `--set fisher=diagonal`."),
+                  "the numbers: `docs/methods.md`); the paper's diagonal EWC: `--set fisher=diagonal`."),
         ),
         Target(
             "smtgps-table3", "SMT-GPS paper Table III: SMT-GPS and the batch MDGPS upper bound on peg4, 120 test positions",
@@ -417,13 +417,13 @@ TARGETS: dict[str, Target] = {
             _smtgps_table3, {"smt_gps": ("0.009096", "0.9667"), "mdgps": ("0.007466", "0.9833")},
             note=("The `mdgps` upper bound runs with clbench's defaults for it, not GPS's: on-policy samples, the "
                   "iterate chosen on the tasks' validation offsets (disjoint from these 120 positions), `kl_step` 0.25 "
-                  "and S-step weight decay 0.05 (`docs/results/2026-12-14-smtgps-global-policy.md`). GPS's MDGPS: `--set sample_on_policy=false "
+                  "and S-step weight decay 0.05 (the validation numbers behind them: `docs/methods.md`). GPS's MDGPS: `--set sample_on_policy=false "
                   "--set policy_selection=last --set kl_step=1 --set sstep_weight_decay=0.005`. `smt_gps` runs Algorithm 2 "
                   "as written (`local_update=trajopt`) with Kronecker-factored Fisher terms (`fisher=kronecker`) and 8000 "
                   "Adam steps per fit; the paper's diagonal EWC: `--set fisher=diagonal`. On the peg both fit a global policy "
                   "that also reads t / T, with the task's declared input and torque scales (and no weight decay for "
                   "`smt_gps`): the peg's GPS cost holds the peg above the hole for a while, which the observation alone "
-                  "cannot time (`docs/results/2026-12-17-smtgps-fit.md`); the paper's observation-only policy: "
+                  "cannot time; the paper's observation-only policy: "
                   "`--set policy_time=false --set sstep_inputs=first --set sstep_output=raw`. Every default was chosen on "
                   "the validation offsets."),
         ),

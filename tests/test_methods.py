@@ -50,7 +50,6 @@ def test_every_method_is_deterministic_and_seed_sensitive(name: str, tmp_path: P
         assert (a.path / f).read_bytes() == (b.path / f).read_bytes(), f
     differs = [(a.path / f).read_bytes() != (c.path / f).read_bytes() for f in ("curves.csv", "grids.csv")]
     assert any(differs)
-    assert torch.are_deterministic_algorithms_enabled()  # the run switched torch's deterministic mode on
 
 
 @pytest.mark.slow
@@ -217,7 +216,7 @@ def test_pgpl_reconstruction_reduction_scales_only_the_training_term(tmp_path: P
 
     defaults = PGPLConfig()
     assert defaults.rec_reduction == "sum"  # eq. 4's Gaussian negative log-likelihood
-    # the readings chosen on validation offsets (docs/results/2026-12-17-pgpl-readings.md)
+    # the readings chosen on validation offsets (docs/methods.md, "Readings where the paper is silent")
     assert (defaults.rec_gradient, defaults.head_input, defaults.input_stats, defaults.loss_units) == ("decoder", "mean", "per_task", "standardised")
     import pandas as pd
 

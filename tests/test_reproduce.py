@@ -64,7 +64,7 @@ def test_selection_sweep_runs_on_validation_and_publishes_nothing(tmp_path: Path
 
 @pytest.mark.slow
 def test_the_baseline_targets_select_on_validation_and_run_every_continual_method(tmp_path: Path, monkeypatch):
-    from clbench.reproduce import BASELINE_GRID, BASELINE_SETTINGS
+    from clbench.reproduce import AWARE, BASELINE_GRID, BASELINE_SETTINGS
 
     sweep_target = TARGETS["baselines-sweep"]
     assert not sweep_target.publish
@@ -74,7 +74,7 @@ def test_the_baseline_targets_select_on_validation_and_run_every_continual_metho
         target = TARGETS[name]
         assert target.publish and target.seeds == (0, 1, 2, 3, 4)
         assert {g.method for g in target.groups} == {"finetune", "ewc", "imm", "pgpl", "multitask", *BASELINE_GRID}
-        assert all(g.task_aware == (g.method == "packnet") for g in target.groups)
+        assert all(g.task_aware == (g.method in AWARE) for g in target.groups)
         assert not any("protocol.eval_set=validation" in g.overrides for g in target.groups)  # boards report test sets
         for g in target.groups:
             assert g.overrides == BASELINE_SETTINGS.get((g.method, g.sequence), ())

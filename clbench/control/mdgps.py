@@ -21,7 +21,7 @@ Iteration (``MDGPS.iteration``):
    ``sstep_history`` = k > 1 the states of the last k iterations' samples are used (GPS: the
    current ones only, k = 1).
 
-Options beyond GPS's defaults (each off by default; measured in ``docs/results/2026-12-14-smtgps-global-policy.md``):
+Options beyond GPS's defaults (each off in ``MDGPSConfig``; which ones the methods turn on, and why: docs/methods.md):
 ``sample_on_policy`` (GPS's on-policy variant: from iteration 1 the samples are the global
 policy's), ``sstep_inputs="every"``, ``sstep_history``, ``sstep_weighting``,
 ``policy_selection="validation"`` (end with the iterate that does best on validation

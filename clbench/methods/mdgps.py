@@ -5,7 +5,7 @@ On the first ``learn`` call it runs MDGPS (``clbench.control.mdgps``) on the tra
 conditions of *all* tasks of the sequence together (``LearnContext.tasks``; the tasks must be
 of one family, e.g. ``peg4``'s peg@0..3 or the pendulum's four starts, because one simulator and
 cost serve every condition), ``iterations`` iterations, then one more S-step on the successful
-samples of the final controllers (as ``smt_gps`` does at each condition).  Two defaults differ
+samples of the final controllers (as ``smt_gps`` does at each condition).  Four defaults differ
 from GPS's and from ``smt_gps``, because an upper bound should be the strongest batch MDGPS we
 can measure, not the weakest: ``sample_on_policy`` (GPS's on-policy variant: from iteration 1
 the samples are the global policy's, so the S-step sees the states the policy itself reaches)
@@ -14,13 +14,14 @@ final fit succeeds most, noise-free, on the tasks' validation conditions, which 
 from every test set; the MDGPS iterates on the peg swing by 0.3-0.5 in grid success from one
 iteration to the next), and a smaller KL step with more S-step weight decay (``kl_step`` 0.25,
 ``sstep_weight_decay`` 0.05 against GPS's 1.0 and 0.005: steadier iterates and a smoother
-interpolation between the training conditions).  Measurements, and how the values were picked
-on validation conditions: ``docs/results/2026-12-14-smtgps-global-policy.md``.  On the peg it fits, as ``smt_gps`` does there, a
-global policy that also reads t / T, with the task's declared input and torque scales
-(``docs/results/2026-12-17-smtgps-fit.md``).  GPS's MDGPS is ``--set
-sample_on_policy=false --set policy_selection=last --set kl_step=1 --set sstep_weight_decay=0.005``.  Every later ``learn`` call does nothing: the policy
-already covers those tasks, so the rows after task 2, 3, ... repeat the same policy and its
-"forgetting" is zero by construction.  ``upper_bound = True`` marks it in config.json,
+interpolation between the training conditions).  All four were picked on validation
+conditions (docs/methods.md, "Choices where the papers are silent").  On the peg it fits, as
+``smt_gps`` does there, a global policy that also reads t / T, with the task's declared input
+and torque scales: the peg's teacher cost holds the peg above the hole for a while, which the
+observation alone cannot time.  GPS's MDGPS is ``--set sample_on_policy=false --set
+policy_selection=last --set kl_step=1 --set sstep_weight_decay=0.005``.  Every later ``learn``
+call does nothing: the policy already covers those tasks, so the rows after task 2, 3, ...
+repeat the same policy and its "forgetting" is zero by construction.  ``upper_bound = True`` marks it in config.json,
 metrics.json and the leaderboard.
 """
 
@@ -53,7 +54,7 @@ from clbench.seeding import Streams
 @dataclass(frozen=True)
 class MDGPSMethodConfig(GPSMethodConfig):
     iterations: int = shared_field(MDGPSConfig, "iterations", help="MDGPS iterations over all conditions (paper budget: 12)")
-    # the upper bound's defaults are the strongest MDGPS we measured (docs/results/2026-12-14-smtgps-global-policy.md), not
+    # the upper bound's defaults are the strongest batch MDGPS measured on validation conditions, not
     # GPS's off-policy last iterate (sample_on_policy=false policy_selection=last kl_step=1
     # sstep_weight_decay=0.005 gives that one); kl_step and weight decay were chosen by the
     # validation success of the chosen iterates over seeds 0-7, then checked on seeds 8-15
@@ -71,7 +72,7 @@ class MDGPSBatch(Method):
     needs = frozenset({"cost"})
     upper_bound = True
     # peg: the fit recipe smt_gps uses there (a timed policy, declared input and torque scales;
-    # validation offsets, 10 seeds: 0.892 -> 1.000; docs/results/2026-12-17-smtgps-fit.md)
+    # validation offsets, 10 seeds: 0.892 -> 1.000)
     task_defaults = {"pendulum": {"samples": 10, "local_init": "ilqr"},
                      "peg": {"policy_time": True, "sstep_inputs": "declared", "sstep_output": "declared"}}
     # every condition of every task is learned at the first task: a per-task value would be ignored

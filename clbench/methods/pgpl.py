@@ -10,22 +10,20 @@ stored mean training reconstruction loss, and the closest wins (the paper's equa
 The reconstruction term is the squared error summed over the state dims — the Gaussian
 negative log-likelihood the paper's equation 4 names — beside the policy MSE averaged over the
 action dims.  ``rec_reduction=mean`` averages it instead (the paper gives alpha = 0.7 but no
-reduction).  Measured (seed 0): on ``peg`` alone the mean gives the better peg clone (grid
-0.44 vs 0.17; seeds 1-2: 0.06 / 0.36 vs 0.00 / 0.00), but on ``peg,door`` it ruins the door
-(0.03 vs 0.69): primitives trained with less pressure to describe the state carry less that a
-later task can use, which is the method's premise.  The stored per-task losses for task
-identity are sums, like the probe's, whatever the training reduction.
+reduction); the sum is the default because primitives trained with less pressure to describe
+the state carry less that a later task can use, which is the method's premise.  The stored
+per-task losses for task identity are sums, like the probe's, whatever the training reduction.
 
-Readings the paper leaves open, chosen on the validation offsets of ``peg,door`` (5 seeds,
-``docs/results/2026-12-17-pgpl-readings.md``): the reconstruction trains the decoder only
-(``rec_gradient=decoder``), so the primitives are shaped by the policy (and KL) terms and the
-decoder still learns the reconstruction that task identity needs; the heads take the mean
-primitives (``head_input=mean``); each task's inputs are standardised with its own statistics
-(``input_stats=per_task``), and task inference scores each candidate's reconstruction loss
-under that candidate's statistics.  ``rec_gradient=vae head_input=sample input_stats=first``
-is the literal VAE reading.  Losses are in the standardised units the network computes in
-(``loss_units=raw`` weights each dim's error by its variance).  Each head has its own target
-scale.
+Readings the paper leaves open, chosen on the validation offsets of ``peg,door`` (5 seeds; the
+numbers are in docs/methods.md, "Readings where the paper is silent"): the reconstruction
+trains the decoder only (``rec_gradient=decoder``), so the primitives are shaped by the
+policy (and KL) terms and the decoder still learns the reconstruction that task identity needs;
+the heads take the mean primitives (``head_input=mean``); each task's inputs are standardised
+with its own statistics (``input_stats=per_task``), and task inference scores each candidate's
+reconstruction loss under that candidate's statistics.  ``rec_gradient=vae head_input=sample
+input_stats=first`` is the literal VAE reading.  Losses are in the standardised units the
+network computes in (``loss_units=raw`` weights each dim's error by its variance).  Each head
+has its own target scale.
 """
 
 from __future__ import annotations
@@ -65,7 +63,7 @@ class PGPLConfig(MethodConfig):
     )
     freeze_vae: bool = field(default=True, metadata={"help": "freeze the VAE after the first task (the method's point)"})
     normalize: bool = field(default=True, metadata={"help": "standardise inputs and each head's targets (the network's units)"})
-    # the readings the paper leaves open (docs/methods.md); each is measured in docs/results
+    # the readings the paper leaves open, chosen on validation offsets (docs/methods.md)
     loss_units: str = field(
         default="standardised",
         metadata={"choices": ("standardised", "raw"),

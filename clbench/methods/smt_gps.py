@@ -15,8 +15,8 @@ For every training condition of every task, in turn:
      step 2 at every iteration, so the policy tracks the new condition inside the loop;
 2. "successful samples": ``success_samples`` noisy rollouts of the controller that succeeded
    (``MDGPS.successful_samples``); only the successful ones are kept, and the global policy
-   (26-100-100-7 on peg: the task's observation in, torques out; it continues from the previous
-   condition's) is fit to them by precision-weighted regression plus
+   (27-100-100-7 on peg: the task's observation and t / T in, torques out; it continues from
+   the previous condition's) is fit to them by precision-weighted regression plus
    sum_i 0.5 lambda_i (theta - theta*_i)^T F_i (theta - theta*_i) over all earlier conditions i
    (equation 6);
 3. the condition's Fisher F of the Gaussian policy N(pi(o), P^-1) at the new parameters
@@ -34,14 +34,13 @@ the task's declared observation scale), ``sstep_output`` (raw torques, or standa
 first fit's targets or by the task's declared torque scale), ``sstep_weighting`` and
 ``sstep_weight_decay``.  On the peg they default to a timed policy with declared input and
 output scales and no weight decay: the peg's GPS cost holds the peg 0.2 m above the hole
-until 45 % of the horizon, and a policy of the observation alone stalls there (measured: its
-failures end 0.20 m from the target); with the time, the declared scales (which every
-condition shares, so no condition's statistics shape another's inputs) and no decay,
-validation success over 10 seeds went 0.300 -> 0.825 -> 0.967
-(``docs/results/2026-12-17-smtgps-fit.md``).  The other defaults were chosen on validation
-earlier: trajopt with Kronecker terms over MDGPS updates with diagonal ones, 8000 Adam steps per
-fit on the peg; on the pendulum, MDGPS updates with Kronecker terms 0.605 against 0.450.  A
-diagonal term is stiff in every parameter and blind to how they move together.
+until 45 % of the horizon, and a policy of the observation alone cannot tell whether to hold
+or descend, so it stalls there; the declared scales are shared by every condition, so no
+condition's statistics shape another's inputs.  The other defaults were chosen on validation
+conditions too: ``trajopt`` with Kronecker terms and 8000 Adam steps per fit on the peg, MDGPS
+updates with Kronecker terms on the pendulum.  A diagonal term is stiff in every parameter and
+blind to how they move together.  The numbers behind each default: docs/methods.md, section
+"``smt_gps`` and ``mdgps``: guided policy search".
 
 ``ewc_weight=0`` is the paper's "policy1" ablation: the same, with no penalty.  Default 1:
 with the Fisher equal to the Gauss-Newton Hessian of the precision-weighted loss (both means
@@ -56,9 +55,7 @@ from ``init_lqr`` the KL-bounded steps never find the pumping swing-up); ``dagge
 (default 0, the paper) adds global-policy rollouts labelled by the local controllers after the
 final S-step; ``sample_on_policy`` and ``policy_selection="validation"`` (default off; with
 ``local_update=mdgps``, the first only with it) are MDGPS's options (``clbench.control.mdgps``), the second
-choosing per condition on the current task's validation conditions only.  Measured numbers and
-what falls short of the paper: ``docs/results/2026-12-14-smtgps-global-policy.md`` and
-``docs/results/2026-12-18-smtgps-gap.md``.
+choosing per condition on the current task's validation conditions only.
 
 The method needs the task's simulator and cost (``needs = {"cost"}``): tasks without a cost
 expansion (Meta-World, robosuite) are refused by the protocol with a one-line error.
@@ -125,9 +122,8 @@ class SMTGPS(Method):
     # succeed at once (measured: 6 of 10 samples from the hanging start), so the success test
     # runs from the first iteration (the KL step toward a still-poor global policy undoes them)
     # (validation starts, 5 seeds: MDGPS local updates 0.605 against trajopt's 0.300, with
-    # Kronecker terms); peg: 8000 Adam steps per fit (validation offsets, 10 seeds: 0.417,
-    # against 0.267 with 4000 and 0.375 with 16000: the penalised fit needs longer); both in
-    # docs/results/2026-12-14-smtgps-global-policy.md; the peg's fit: docs/results/2026-12-17-smtgps-fit.md
+    # Kronecker terms); peg: 8000 Adam steps per fit (the penalised fit needs longer than GPS's
+    # 4000) and the fit recipe of the module docstring
     task_defaults = {"pendulum": {"samples": 10, "local_init": "ilqr", "min_iterations": 1, "local_update": "mdgps"},
                      "peg": {"sstep_iterations": 8000, "policy_time": True, "sstep_inputs": "declared",
                              "sstep_output": "declared", "sstep_weight_decay": 0.0}}

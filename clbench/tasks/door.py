@@ -274,17 +274,13 @@ class DoorTask(ArmTask):
         return guesses
 
     def teacher_defaults(self) -> dict[str, Any]:
-        """PILQR (the PGPL paper's door teacher), 30 iterations; the dataset rollouts sample the
-        controllers at 3 x their noise std (chosen on the validation offsets with finetune over 5
-        seeds among 0.5 / 1 / 2 / 3 and smoothed noise, ``docs/results/2026-12-17-teacher-data.md``:
-        validation success 0.35 / 0.75 / 0.95 / 1.00; the teacher still succeeds at every
-        condition).
-
-        Measured at teacher seed 0: 100 % noisy success at the 4 conditions (final angles
-        -0.87 to -0.92); at the paper's 20 iterations one condition stopped at -0.78 with its
-        cost still falling.  At seed 1 two conditions stop short (-0.77, -0.73): the solution
-        depends on the seed, so the quality gate (``clbench.teachers``) moves on to the next
-        teacher seed when a condition stays below 0.9.
+        """PILQR (the PGPL paper's door teacher), 30 iterations: at the paper's 20 a condition can
+        stop short of the success angle with its cost still falling.  The dataset rollouts sample
+        the controllers at 3 x their noise std: the door's clone gains from wide demonstrations,
+        and the teacher still succeeds at every condition (chosen on the validation offsets with
+        finetune; docs/tasks.md, "Teacher datasets").  The solution depends on the teacher seed,
+        so the quality gate (``clbench.teachers``) moves on to the next teacher seed when a
+        condition stays below 0.9.
         """
         return {"algo": "pilqr", "pilqr.iterations": 30, "gps_sample_noise": 3.0}
 

@@ -292,18 +292,15 @@ class PegTask(ArmTask):
         """MDGPS (the PGPL paper's peg teacher); per condition the dataset comes from the
         controller with the best measured noisy success over all iterations (the GPS default).
 
-        ``peg``'s dataset rollouts sample the controllers at half their noise std: chosen on the
-        validation offsets with finetune over 5 seeds among noise 0.25 / 0.5 / 0.75 / 1.0,
-        smoother noise and longer teachers (``docs/results/2026-12-17-teacher-data.md``); the
+        ``peg``'s dataset rollouts sample the controllers at half their noise std: the
         contact-rich insertion (5 mm clearance) turns more noise into failed, off-path
-        demonstrations.  ``peg@k`` keep the algorithm's own noise.  The iLQR teacher's data
-        (100 % noisy success) gave clones that succeeded nowhere: its deterministic plans leave
-        no data off the nominal path.
+        demonstrations.  ``peg@k`` keep the algorithm's own noise.  The iLQR teacher's data gave
+        clones that succeeded nowhere: its deterministic plans leave no data off the nominal path.
 
-        ``peg`` records 40 rollouts per condition where the papers record 10: chosen on the
-        validation offsets with finetune over 5 seeds among 10 / 20 / 40 (0.817 / 0.850 / 0.983);
-        with 10, the same bytes of data gave clones from 0.15 to 1.00 on the grid over seeds.
-        ``peg@k`` keep 10.
+        ``peg`` records 40 rollouts per condition where the papers record 10: with 10, the same
+        bytes of data gave clones from 0.15 to 1.00 on the grid over seeds.  ``peg@k`` keep 10.
+        Both were chosen on the validation offsets with finetune (docs/tasks.md, "Teacher
+        datasets").
         """
         if self.condition_index is not None:
             return {"algo": "mdgps"}

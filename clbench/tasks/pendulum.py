@@ -275,13 +275,9 @@ class PendulumTask(MujocoTask):
         return float(0.5 * cfg.w_u * np.sum(controls**2) + np.sum(c) + cfg.final_weight * c[-1])
 
     def teacher_defaults(self) -> dict[str, Any]:
-        """iLQR teacher with exploration noise 0.2 x the torque limit.
-
-        Measured (finetune, 100 epochs, one task at a time, 50 test starts each): noise 0.1
-        gave clones succeeding 0 / 96 / 48 / 42 % on pendulum@0..3, 0.2 gave 100 / 92 / 90 /
-        76 %, 0.3 gave 100 / 100 / 74 / 68 %; the noisy teacher itself succeeds 100 / 100 / 94
-        / 92 % at 0.2 (50 rollouts).  Too little noise leaves the clone no data off the
-        nominal path; too much and the data is mostly recovery from failure.
+        """iLQR teacher with exploration noise 0.2 x the torque limit: too little noise leaves the
+        clone no data off the nominal path; too much and the data is mostly recovery from
+        failure (finetune's clones by noise level: docs/tasks.md, "Teacher datasets").
         """
         return {"noise_std": 0.2}
 

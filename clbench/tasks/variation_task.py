@@ -38,8 +38,7 @@ class ScriptedTeacherConfig:
 
     One trajectory for each of 40 training variations by default, not ten for each of four (the
     paper tasks' layout), at the same number of pairs: a clone has to generalise to held-out
-    placements, and measured on ``mw-peg-insert-side`` (finetune, seed 0, 20 test variations)
-    4 x 10 gave 0.00, 20 x 2 gave 0.50 and 40 x 1 gave 0.90 success.
+    placements (docs/tasks.md, "Teacher datasets").
     """
 
     trajectories_per_condition: int = field(default=1, metadata={"min": 1, "max": 1000, "help": "rollouts per training variation"})
