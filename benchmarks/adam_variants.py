@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from clbench.control.gmm import single_threaded_blas
+from clbench.blas import single_threaded_blas
 from clbench.control.mdgps import GlobalPolicy, MDGPSConfig
 from clbench.fisher import Anchor
 from clbench.methods.learner import LearnerConfig

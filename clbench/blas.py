@@ -5,7 +5,8 @@ OpenBLAS picks its kernel per CPU (``OPENBLAS_CORETYPE`` forces one), torch's MK
 code path per CPU (``MKL_CBWR`` pins one: MKL's conditional numerical reproducibility) and
 torch's own vectorised kernels follow the CPU's instruction set (``ATEN_CPU_CAPABILITY``
 caps it), and numpy's own SIMD loops dispatch on the CPU too (``NPY_DISABLE_CPU_FEATURES``
-disables a level).  This module only reports what is in use; it changes nothing.
+disables a level).  This module reports what is in use, and runs a block of small matrix work
+with OpenBLAS on one thread (``single_threaded_blas``); it changes no kernel.
 """
 
 from __future__ import annotations
@@ -66,3 +67,48 @@ def configuration() -> dict[str, Any]:
         },
         "environment": {k: os.environ[k] for k in KERNEL_VARIABLES if k in os.environ},
     }
+
+
+def set_blas_threads(n: int) -> int | None:
+    """Set OpenBLAS's thread count (numpy's and scipy's bundled copies); the previous count.
+
+    Small matrix work (GMM EM on 35-D points, LQR passes) runs several times faster on one
+    thread than on OpenBLAS's default pool when the cores are shared.  Returns None when no
+    OpenBLAS is found (then nothing changes).
+    """
+    import ctypes
+    import re
+
+    try:
+        maps = open("/proc/self/maps").read()
+    except OSError:
+        return None
+    prev = None
+    for path in sorted(set(re.findall(r"(/\S*openblas\S*\.so\S*)", maps))):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for get, put in (
+            ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+            ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
+            ("openblas_get_num_threads", "openblas_set_num_threads"),
+        ):
+            if hasattr(lib, get) and hasattr(lib, put):
+                if prev is None:
+                    prev = int(getattr(lib, get)())
+                getattr(lib, put)(ctypes.c_int(int(n)))
+                break
+    return prev
+
+
+class single_threaded_blas:
+    """Context manager: OpenBLAS on one thread inside, restored afterwards."""
+
+    def __enter__(self) -> single_threaded_blas:
+        self.prev = set_blas_threads(1)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.prev is not None:
+            set_blas_threads(self.prev)

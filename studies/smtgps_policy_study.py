@@ -82,7 +82,7 @@ def run_one(seed: int, overrides: list[str], polish: int, dagger: int, verbose: 
 
     alg.run(callback=after_iteration)
     if polish:
-        from clbench.control.gmm import single_threaded_blas
+        from clbench.blas import single_threaded_blas
 
         with single_threaded_blas():
             alg.fit_successful(polish, dagger)

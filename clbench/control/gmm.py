@@ -23,51 +23,6 @@ from __future__ import annotations
 import numpy as np
 
 
-def set_blas_threads(n: int) -> int | None:
-    """Set OpenBLAS's thread count (numpy's and scipy's bundled copies); the previous count.
-
-    Small matrix work (GMM EM on 35-D points, LQR passes) runs several times faster on one
-    thread than on OpenBLAS's default pool when the cores are shared.  Returns None when no
-    OpenBLAS is found (then nothing changes).
-    """
-    import ctypes
-    import re
-
-    try:
-        maps = open("/proc/self/maps").read()
-    except OSError:
-        return None
-    prev = None
-    for path in sorted(set(re.findall(r"(/\S*openblas\S*\.so\S*)", maps))):
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for get, put in (
-            ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
-            ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
-            ("openblas_get_num_threads", "openblas_set_num_threads"),
-        ):
-            if hasattr(lib, get) and hasattr(lib, put):
-                if prev is None:
-                    prev = int(getattr(lib, get)())
-                getattr(lib, put)(ctypes.c_int(int(n)))
-                break
-    return prev
-
-
-class single_threaded_blas:
-    """Context manager: OpenBLAS on one thread inside, restored afterwards."""
-
-    def __enter__(self) -> single_threaded_blas:
-        self.prev = set_blas_threads(1)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self.prev is not None:
-            set_blas_threads(self.prev)
-
-
 def logsumexp(a: np.ndarray, axis: int) -> np.ndarray:
     m = np.max(a, axis=axis, keepdims=True)
     m = np.where(np.isfinite(m), m, 0.0)

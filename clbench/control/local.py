@@ -18,8 +18,8 @@ from typing import ClassVar, Generic, TypeVar
 
 import numpy as np
 
+from clbench.blas import single_threaded_blas
 from clbench.control.dynamics import DynamicsPriorGMM, LinearDynamics, fit_dynamics
-from clbench.control.gmm import single_threaded_blas
 from clbench.control.lingauss import LinGauss, Samples, actuator_joint_map, init_lqr, sample, unit_noise
 from clbench.control.lqr import QuadCost, average_cost, quad_from_expansion
 from clbench.tasks.base import Condition, MujocoTask

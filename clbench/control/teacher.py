@@ -77,7 +77,7 @@ import numpy as np
 import torch
 
 from clbench.atomic import jsonable
-from clbench.control.gmm import single_threaded_blas
+from clbench.blas import single_threaded_blas
 from clbench.control.ilqr import (
     Dynamics,
     ILQRConfig,

@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
+from clbench.blas import single_threaded_blas
 from clbench.config import shared_field
-from clbench.control.gmm import single_threaded_blas
 from clbench.control.mdgps import GlobalPolicy, MDGPSConfig
 from clbench.errors import ClbenchError
 from clbench.methods.base import LearnContext, Method, SequenceSpec

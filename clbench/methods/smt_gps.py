@@ -69,7 +69,7 @@ from typing import Any
 
 import numpy as np
 
-from clbench.control.gmm import single_threaded_blas
+from clbench.blas import single_threaded_blas
 from clbench.control.mdgps import MDGPS, GlobalPolicy, MDGPSConfig
 from clbench.errors import ClbenchError
 from clbench.fisher import KINDS, Anchor, EigenKroneckerAnchor, EWCTerm, KroneckerAnchor, term_from_state
