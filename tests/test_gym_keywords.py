@@ -158,7 +158,6 @@ ROBOSUITE_BAD = EXTRA_BAD + [
 
 def _fails_before_a_simulator(monkeypatch, module: Any, gym_id: str, entry: Any, keywords: dict[str, Any], expect: str) -> None:
     monkeypatch.setattr(module, "_new_raw_env", _no_simulator)
-    monkeypatch.setattr(module, "_lease", _no_simulator)
     with pytest.raises(ValueError) as exc_info:
         gym.make(gym_id, disable_env_checker=True, **keywords)
     assert expect in _one_line(exc_info.value)

@@ -30,7 +30,8 @@ import os
 import threading
 import weakref
 from collections import OrderedDict
-from collections.abc import Callable, Hashable, Sequence
+from collections.abc import Callable, Hashable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -121,6 +122,32 @@ def give_back(key: Hashable, envs: Sequence[Any]) -> None:
                 close()
             except Exception:  # closing a dropped env must not break the caller
                 pass
+
+
+@dataclass(frozen=True)
+class RawEnvPool:
+    """One simulator family's raw envs in the shared pool: ``family`` and ``canonical(env_name)``
+    make the key, ``build(env_name)`` makes an env, ``size_mb`` is what one holds."""
+
+    family: str
+    build: Callable[[str], Any]
+    size_mb: float
+    canonical: Callable[[str], str] = str
+
+    def lease(self, env_name: str, n: int) -> list[Any]:
+        return lease((self.family, self.canonical(env_name)), n, lambda: self.build(env_name), size_mb=self.size_mb)
+
+    def give_back(self, env_name: str, raws: list[Any]) -> None:
+        give_back((self.family, self.canonical(env_name)), raws)
+
+    @contextmanager
+    def one(self, env_name: str) -> Iterator[Any]:
+        """One leased env for the block, given back however the block ends."""
+        (raw,) = self.lease(env_name, 1)
+        try:
+            yield raw
+        finally:
+            self.give_back(env_name, [raw])
 
 
 def clear_pool() -> None:

@@ -81,7 +81,7 @@ from clbench.errors import ClbenchError, MissingExtraError
 from clbench.gym_ids import normalized
 from clbench.registry import register_sequence, register_task
 from clbench.tasks.base import Condition, TaskConfig
-from clbench.tasks.gym_batch import EpisodeRecord, GymBatch, give_back, lease
+from clbench.tasks.gym_batch import EpisodeRecord, GymBatch, RawEnvPool
 from clbench.tasks.variation_task import ScriptedTeacherConfig, SeededVariationTask
 
 TEACHER_VERSION = 2  # bump when generate_teacher() changes what it produces (2: states not edited by the expert)
@@ -173,12 +173,7 @@ def _new_raw_env(env_name: str) -> Any:
     return env
 
 
-def _lease(env_name: str, n: int) -> list[Any]:
-    return lease(("metaworld", _v3(env_name)), n, lambda: _new_raw_env(env_name), size_mb=ENV_MB)
-
-
-def _give_back(env_name: str, raws: list[Any]) -> None:
-    give_back(("metaworld", _v3(env_name)), raws)
+POOL = RawEnvPool("metaworld", lambda name: _new_raw_env(name), ENV_MB, _v3)  # looked up when used
 
 
 def _sampling_seed(env_name: str, variation: int) -> int:
@@ -195,21 +190,20 @@ def _rand_vecs(env_name: str, variations: list[int]) -> list[np.ndarray]:
     name = _v3(env_name)
     missing = [v for v in variations if (name, v) not in _RAND_VECS]
     if missing:
-        (env,) = _lease(name, 1)
-        try:
-            for v in missing:
-                env.seed(_sampling_seed(name, v))
-                env._set_task_called = True
-                env._freeze_rand_vec = False
-                env.seeded_rand_vec = True
-                env.reset()  # runs the env's own sampling and rejection loops
-                vec = np.array(env._last_rand_vec, dtype=np.float64)
-                with _RAND_VECS_LOCK:
-                    _RAND_VECS[(name, v)] = vec
-        finally:
-            env.seeded_rand_vec = False
-            env._freeze_rand_vec = True
-            _give_back(name, [env])
+        with POOL.one(name) as env:
+            try:
+                for v in missing:
+                    env.seed(_sampling_seed(name, v))
+                    env._set_task_called = True
+                    env._freeze_rand_vec = False
+                    env.seeded_rand_vec = True
+                    env.reset()  # runs the env's own sampling and rejection loops
+                    vec = np.array(env._last_rand_vec, dtype=np.float64)
+                    with _RAND_VECS_LOCK:
+                        _RAND_VECS[(name, v)] = vec
+            finally:
+                env.seeded_rand_vec = False
+                env._freeze_rand_vec = True
     return [_RAND_VECS[(name, v)].copy() for v in variations]
 
 
@@ -319,8 +313,7 @@ class MetaWorldTask(SeededVariationTask):
     family: ClassVar[str] = "metaworld"
     description: ClassVar[str] = "Meta-World v3 task with seeded variations and its scripted expert"
     Config: ClassVar[type[TaskConfig]] = MetaWorldConfig
-    raw_lease = staticmethod(_lease)
-    raw_give_back = staticmethod(_give_back)
+    raw_pool = POOL
     # the quality gate of a generated dataset: mean noisy success of the expert's rollouts,
     # below the noise-free test success of the weaker experts (module doc) by a margin
     teacher_floors: ClassVar[dict[str, float]] = {

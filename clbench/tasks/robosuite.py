@@ -80,7 +80,7 @@ from clbench.gym_ids import normalized
 from clbench.registry import register_sequence, register_task
 from clbench.seeding import global_seed
 from clbench.tasks.base import Condition, TaskConfig
-from clbench.tasks.gym_batch import EpisodeRecord, GymBatch, give_back, lease
+from clbench.tasks.gym_batch import EpisodeRecord, GymBatch, RawEnvPool
 from clbench.tasks.variation_task import ScriptedTeacherConfig, SeededVariationTask
 
 TEACHER_VERSION = 2  # bump when the scripted teachers change what they produce (2: door-aligned yaw)
@@ -140,12 +140,7 @@ def _new_raw_env(env_name: str) -> Any:
         )
 
 
-def _lease(env_name: str, n: int) -> list[Any]:
-    return lease(("robosuite", env_name), n, lambda: _new_raw_env(env_name), size_mb=ENV_MB)
-
-
-def _give_back(env_name: str, raws: list[Any]) -> None:
-    give_back(("robosuite", env_name), raws)
+POOL = RawEnvPool("robosuite", lambda name: _new_raw_env(name), ENV_MB)  # looked up when used
 
 
 def _flatten(obs: dict[str, Any]) -> np.ndarray:
@@ -393,8 +388,7 @@ class RobosuiteTask(SeededVariationTask):
     family: ClassVar[str] = "robosuite"
     description: ClassVar[str] = "robosuite Panda task with seeded variations and a scripted teacher"
     Config: ClassVar[type[TaskConfig]] = RobosuiteConfig
-    raw_lease = staticmethod(_lease)
-    raw_give_back = staticmethod(_give_back)
+    raw_pool = POOL
     teacher_batch: ClassVar[int] = 10  # ~130 MB and seconds to build per env
 
     def __init__(self, name: str, config: RobosuiteConfig | None = None, *, env_name: str) -> None:
@@ -425,13 +419,10 @@ class RobosuiteTask(SeededVariationTask):
     def _condition(self, variation: int) -> Condition:
         key = (self.env_name, variation)
         if key not in _POSES:
-            (raw,) = _lease(self.env_name, 1)
-            try:
+            with POOL.one(self.env_name) as raw:
                 with global_seed(_variation_seed(self.env_name, variation)):
                     raw.reset()
                 _POSES[key] = _object_pose(raw, self.env_name)
-            finally:
-                _give_back(self.env_name, [raw])
         pose = _POSES[key]
         return Condition({"variation": float(variation), **dict(zip(POSE_KEYS[self.env_name], pose))})
 

@@ -6,7 +6,7 @@ condition sets are disjoint by construction — training seeds 0.., validation 1
 20000.. — so no test variation is ever seen by a teacher or a hyper-parameter sweep.  Envs are
 leased from ``gym_batch``'s pool for the length of an episode, because these envs are heavy.
 A subclass says how a seed becomes a placement (``_conditions_of``), how an env is wrapped for a
-condition (``_wrap``) and where its raw envs come from (``raw_lease`` / ``raw_give_back``).
+condition (``_wrap``) and where its raw envs come from (``raw_pool``).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import numpy as np
 
 from clbench.data import TeacherDataset
 from clbench.tasks.base import Condition, Outcome, Task, TaskConfig
-from clbench.tasks.gym_batch import EpisodeRecord, GymBatch
+from clbench.tasks.gym_batch import EpisodeRecord, GymBatch, RawEnvPool
 
 # make_actor(sim) -> (observations (n, d) -> noise-free labels (n, a)), for one episode of a batch
 ActorFactory = Callable[[GymBatch], Callable[[np.ndarray], np.ndarray]]
@@ -78,15 +78,13 @@ class SeededVariationTask(Task):
     def _wrap(self, condition: Condition, raw: Any = None) -> gym.Env:
         """The Gymnasium env of one condition, around a leased raw env (or a new one)."""
 
-    # the family's pool functions for raw envs: lease(env_name, n), give_back(env_name, raws)
-    raw_lease: ClassVar[Callable[[str, int], list[Any]]]
-    raw_give_back: ClassVar[Callable[[str, list[Any]], None]]
+    raw_pool: ClassVar[RawEnvPool]  # the family's raw envs in the shared pool
 
     def _lease_raw(self, n: int) -> list[Any]:
-        return type(self).raw_lease(self.env_name, n)
+        return self.raw_pool.lease(self.env_name, n)
 
     def _give_back_raw(self, raws: list[Any]) -> None:
-        type(self).raw_give_back(self.env_name, raws)
+        self.raw_pool.give_back(self.env_name, raws)
 
     # -- conditions -------------------------------------------------------------------------
     def _variations(self, which: str) -> list[Condition]:
