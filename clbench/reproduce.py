@@ -328,6 +328,9 @@ def _validity(target: Target, runs: dict[str, list[Path]], info: dict[str, Any])
         if "average" in bound:
             lines.append(f"| average | | | | | {bound['average']} |")
         lines.append("")
+    missing = [seq for seq in VALIDITY_SEQUENCES if seq not in by_seq]
+    if missing:
+        lines += [f"Not in this report: {', '.join(missing)} (run `clbench reproduce tasks --seq SEQ` for them).", ""]
     lines.append("The clone is `finetune` with its defaults, trained on the task alone and evaluated on the task's test set "
                  "right after; a task below 0.90 there cannot show forgetting. The multitask bound trains one network "
                  "jointly on the teacher data of every task of the sequence (task-agnostic, like the continual methods).")

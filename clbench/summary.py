@@ -76,6 +76,31 @@ def table(boards: Path, links_from: Path = Path(".")) -> str:
     return "\n".join(out)
 
 
+VALIDITY = "tasks"  # the validity report: each task's single-task clone and each sequence's bound
+
+
+def validity_table(boards: Path, links_from: Path = Path(".")) -> str:
+    """The validity report's rows (``clbench reproduce tasks``), one per task of each sequence it
+    covers, or "" when the report is absent: the first table to read, since a task its clone
+    does not learn cannot show forgetting."""
+    path = Path(boards) / f"{VALIDITY}.md"
+    if not path.exists():
+        return ""
+    link = Path(os.path.relpath(path, links_from)).as_posix()
+    out = [f"Validity ([`{VALIDITY}`]({link})): each task's clone right after learning it alone, and the multitask bound.", "",
+           "| sequence | task | clone success (mean [90 % CI] over seeds) | learnable (>= 0.90) | multitask bound |",
+           "|---|---|---|---|---|"]
+    sequence = ""
+    for line in path.read_text().splitlines():
+        if line.startswith("### "):
+            sequence = line[4:].strip()
+        elif line.startswith("| ") and not line.startswith(("| task |", "|---")):
+            cells = _cells(line)
+            if len(cells) == 6:
+                out.append(f"| {sequence} | {cells[0]} | {cells[2]} | {cells[4]} | {cells[5]} |")
+    return "\n".join(out) + "\n\n"
+
+
 def update(markdown: Path, boards: Path) -> bool:
     """Rewrite the results block of ``markdown`` from ``boards``; True if it changed."""
     text = markdown.read_text()
@@ -83,7 +108,7 @@ def update(markdown: Path, boards: Path) -> bool:
         raise ClbenchError(f"{markdown} has no results block ({BEGIN} ... {END})")
     head, rest = text.split(BEGIN, 1)
     _, tail = rest.split(END, 1)
-    new = f"{head}{BEGIN}\n{table(boards, markdown.parent)}\n{END}{tail}"
+    new = f"{head}{BEGIN}\n{validity_table(boards, markdown.parent)}{table(boards, markdown.parent)}\n{END}{tail}"
     if new != text:
         atomic_write_text(markdown, new)
     return new != text

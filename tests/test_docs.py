@@ -85,7 +85,7 @@ def test_no_file_speaks_of_how_the_project_is_made(path: Path):
 def test_the_readme_results_table_is_the_reports(tmp_path: Path):
     readme = (ROOT / "README.md").read_text()
     block = readme.split(summary.BEGIN, 1)[1].split(summary.END, 1)[0].strip()
-    assert block == summary.table(ROOT / "leaderboards", ROOT)
+    assert block == (summary.validity_table(ROOT / "leaderboards", ROOT) + summary.table(ROOT / "leaderboards", ROOT)).strip()
     assert block.count("\n") >= 5  # the reports are there and were read
 
     copy = tmp_path / "README.md"
