@@ -129,8 +129,8 @@ def verify_finished(folder: Path) -> dict[str, Any]:
     if list(matrix.columns) != ["after", *names] or not _close(matrix[names].to_numpy(float), R):
         raise ClbenchError(f"{folder / 'matrix.csv'} does not hold the R of metrics.json")
     derived = metrics.summarize(R)
-    for key in ("average_success", "forgetting", "max_forgetting", "bwt", "forward_transfer", "final_success_per_task",
-                "forgetting_per_task", "forward_transfer_per_task"):
+    for key in ("average_success", *(m.name for m in metrics.METRICS), "final_success_per_task", "forgetting_per_task",
+                "forward_transfer_per_task"):
         if not _close(summary.get(key), derived[key]):
             raise ClbenchError(f"{folder / 'metrics.json'}: {key} is {summary.get(key)!r}, but its R gives {derived[key]!r}")
     return summary

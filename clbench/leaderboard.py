@@ -80,13 +80,7 @@ TABLE: tuple[Column, ...] = (
                         "(n/a: a row older than schema 6 not migrated by scripts/migrate_boards.py)", "number", RATE,
            empty="no_episodes", added_in=6),
     Column(f"{_CI}_hi", "upper end of that interval", "number", RATE, empty="no_episodes", added_in=6),
-    Column("forgetting", "mean of R[after j][j] - R[after last][j] over j < T-1 (empty for one task)", "number", DIFFERENCE,
-           empty="one_task"),
-    Column("max_forgetting", "mean of max_{l<T-1} R[after l][j] - R[after last][j] over j < T-1 (Chaudhry et al. 2018; "
-                             "empty for one task)", "number", DIFFERENCE, empty="one_task"),
-    Column("bwt", "backward transfer, -forgetting (GEM form; empty for one task)", "number", DIFFERENCE, empty="one_task"),
-    Column("forward_transfer", "mean of R[after j-1][j] - R[init][j] over j >= 1 (GEM form; empty for one task)", "number",
-           DIFFERENCE, empty="one_task"),
+    *(Column(m.name, m.column_help, "number", DIFFERENCE, empty="one_task", added_in=m.added_in) for m in metrics.METRICS),
     Column("task_id_accuracy", "fraction of correct task inferences (empty if the method infers none)", "number", RATE,
            empty="always"),
     Column("final_success", "JSON object task -> success after the last task", "rates"),
@@ -117,7 +111,8 @@ TABLE: tuple[Column, ...] = (
 )
 # column -> meaning
 COLUMNS: dict[str, str] = {c.name: c.help for c in TABLE}
-AGGREGATED = ("average_success", "forgetting", "bwt", "forward_transfer", "task_id_accuracy")
+AGGREGATED = ("average_success", *(m.name for m in metrics.METRICS if m.aggregated), "task_id_accuracy")
+SHOWN = tuple((m.name, m.label) for m in metrics.METRICS if m.label and m.aggregated)  # printed by show and render
 # the schema version that added each column after version 1: older CSVs show it as n/a
 ADDED_IN: dict[str, int] = {c.name: c.added_in for c in TABLE if c.added_in > 1}
 # columns of older schemas whose meaning a later one changed: dropped when a board of rows older than
@@ -181,10 +176,7 @@ def row_from_run(path: Path) -> dict[str, Any]:
         "episodes": int(sum(m["episodes_per_task"])) if "episodes_per_task" in m else None,
         "average_success_ci95_lo": ci[0],
         "average_success_ci95_hi": ci[1],
-        "forgetting": m["forgetting"],
-        "max_forgetting": m["max_forgetting"],
-        "bwt": m["bwt"],
-        "forward_transfer": m["forward_transfer"],
+        **{metric.name: m[metric.name] for metric in metrics.METRICS},
         "task_id_accuracy": m.get("task_id_accuracy"),
         "final_success": json.dumps(dict(zip(tasks, m["final_success_per_task"])), sort_keys=True),
         "wall_time_s": round(wall, 3),
@@ -235,8 +227,8 @@ def _robustness(path: Path, last_task: str) -> dict[str, dict[str, float]]:
 
 
 # what a row needs of metrics.json
-RUN_METRICS = ("sequence", "method", "seed", "average_success", "forgetting", "max_forgetting", "bwt",
-               "forward_transfer", "final_success_per_task", "config_hash")
+RUN_METRICS = ("sequence", "method", "seed", "average_success", *(m.name for m in metrics.METRICS), "final_success_per_task",
+               "config_hash")
 
 
 def _run_json(run_dir: Path, name: str, kind: type) -> Any:
@@ -408,7 +400,7 @@ def read(path: Path) -> pd.DataFrame:
 
 
 # the columns that are a run's result: equal seed and config must give equal values
-RESULT_COLUMNS = ("average_success", "forgetting", "max_forgetting", "bwt", "forward_transfer", "task_id_accuracy", "final_success")
+RESULT_COLUMNS = ("average_success", *(m.name for m in metrics.METRICS), "task_id_accuracy", "final_success")
 
 
 def _result_differences(old: pd.Series, new: dict[str, Any]) -> list[str]:
@@ -582,9 +574,9 @@ def render_markdown(frame: pd.DataFrame, robustness: bool = False, agg: pd.DataF
     extra = robustness_cells(frame, agg) if robustness else None
     tasks = [c.split(":", 1)[1] for c in agg.columns if c.startswith("final:")]
     lines = [
-        "| sequence | method | setting | seeds | average success (90 % CI) | episode 95 % CI | episodes | IQM (90 % CI) "
-        "| forgetting | BWT | FWT | task-ID acc. |" + "".join(f" {t} |" for t in tasks),
-        "|---|---|---|---|---|---|---|---|---|---|---|---|" + "---|" * len(tasks),
+        "| sequence | method | setting | seeds | average success (90 % CI) | episode 95 % CI | episodes | IQM (90 % CI) |"
+        + "".join(f" {label} |" for _, label in SHOWN) + " task-ID acc. |" + "".join(f" {t} |" for t in tasks),
+        "|---|---|---|---|---|---|---|---|" + "---|" * len(SHOWN) + "---|" + "---|" * len(tasks),
     ]
     if extra is not None:
         lines = [lines[0] + " robustness: control -> perturbed |", lines[1] + "---|"]
@@ -596,7 +588,7 @@ def render_markdown(frame: pd.DataFrame, robustness: bool = False, agg: pd.DataF
             f"| {r['sequence']} | {r['label']} | {r['setting']}{' (task-aware)' if r['task_aware'] else ''} | {r['seeds']} "
             f"| {_with_ci(r['average_success'], r['average_success_lo'], r['average_success_hi'], r['seeds'])} | {episode_ci} | {episodes} "
             f"| {_with_ci(r['iqm'], r['iqm_lo'], r['iqm_hi'], r['seeds'])} "
-            f"| {_cell(r['forgetting'])} | {_cell(r['bwt'])} | {_cell(r['forward_transfer'])} | {tid} |"
+            f"|{''.join(f' {_cell(r[name])} |' for name, _ in SHOWN)} {tid} |"
             + "".join(f" {_cell(r.get(f'final:{t}'))} |" for t in tasks)
             + ("" if extra is None else f" {extra[k]} |")
         )

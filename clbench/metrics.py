@@ -15,7 +15,8 @@ task's rate is 0 or 1 it is wider than the pooled interval, so it errs on the sa
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -180,14 +181,43 @@ def bootstrap_ci(
     return mean, float(np.quantile(means, alpha)), float(np.quantile(means, 1.0 - alpha))
 
 
+@dataclass(frozen=True)
+class Metric:
+    """One number of a run computed from R: ``metrics.json``'s key and convention, the
+    leaderboard column's help, and how ``show`` and ``render`` present it (``label``: the column
+    header of an aggregated metric, None for not shown; ``aggregated``: mean and CI across seeds).  Adding an entry to
+    ``METRICS`` adds the number to every run's metrics.json, the leaderboard CSV (a new schema
+    version, ``added_in``), ``show`` and ``render``."""
+
+    name: str
+    compute: Callable[[np.ndarray], float | None]
+    convention: str
+    column_help: str
+    label: str | None = None
+    aggregated: bool = False
+    added_in: int = 1
+
+
+METRICS: list[Metric] = [
+    Metric("forgetting", forgetting,
+           "R[after j][j] - R[after last][j], mean over j < T-1 (after-learning reference); null for one task",
+           "mean of R[after j][j] - R[after last][j] over j < T-1 (empty for one task)", "forgetting", True),
+    Metric("max_forgetting", max_forgetting,
+           "max over l < T-1 of R[after l][j] - R[after last][j], mean over j < T-1 (Chaudhry et al. 2018); "
+           "rows after tasks before j count, the init row does not; null for one task",
+           "mean of max_{l<T-1} R[after l][j] - R[after last][j] over j < T-1 (Chaudhry et al. 2018; empty for one task)"),
+    Metric("bwt", backward_transfer, "-forgetting (GEM form); null for one task",
+           "backward transfer, -forgetting (GEM form; empty for one task)", "BWT", True),
+    Metric("forward_transfer", forward_transfer,
+           "R[after j-1][j] - R[init][j], mean over j >= 1 (GEM form); null for one task",
+           "mean of R[after j-1][j] - R[init][j] over j >= 1 (GEM form; empty for one task)", "FWT", True),
+]
+
+
 def conventions() -> dict[str, str]:
     return {
         "R": "rows: init, then after learning each task; columns: evaluated task; success rate over the test set",
-        "forgetting": "R[after j][j] - R[after last][j], mean over j < T-1 (after-learning reference); null for one task",
-        "max_forgetting": "max over l < T-1 of R[after l][j] - R[after last][j], mean over j < T-1 (Chaudhry et al. 2018); "
-                          "rows after tasks before j count, the init row does not; null for one task",
-        "bwt": "-forgetting (GEM form); null for one task",
-        "forward_transfer": "R[after j-1][j] - R[init][j], mean over j >= 1 (GEM form); null for one task",
+        **{m.name: m.convention for m in METRICS},
         "wilson95": "95 % Wilson score interval (Wilson 1927) of a success rate (an R cell, a task's final success) from its test episodes",
         "average_success_ci95": "95 % interval of average_success: the tasks' final Wilson intervals (l_j, u_j) combined by MOVER "
                                 "(Newcombe 1998; Zou & Donner 2008), A - sqrt(sum_j (p_j - l_j)^2) / T to "
@@ -204,11 +234,8 @@ def summarize(R: np.ndarray, true_ids: np.ndarray | None = None, inferred: np.nd
     R = _check(R)
     out = {
         "average_success": average_success(R),
-        "forgetting": forgetting(R),
+        **{m.name: m.compute(R) for m in METRICS},
         "forgetting_per_task": forgetting_per_task(R).tolist(),
-        "max_forgetting": max_forgetting(R),
-        "bwt": backward_transfer(R),
-        "forward_transfer": forward_transfer(R),
         "forward_transfer_per_task": forward_transfer_per_task(R).tolist(),
         "final_success_per_task": R[-1].tolist(),
     }

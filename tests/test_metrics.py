@@ -191,3 +191,35 @@ def test_the_iqm_and_its_stratified_ci_are_rliables(shape: tuple[int, int], seed
     state = np.random.get_state()[1].copy()
     m.iqm_stratified_ci(scores, 0.90, 50, seed)
     assert (np.random.get_state()[1] == state).all()  # the caller's global state is put back
+
+
+def test_a_metric_added_in_one_place_reaches_metrics_json_the_csv_show_and_render(tmp_path):
+    """One ``Metric`` entry: computed into every run's metrics.json, a leaderboard column, a column
+    of ``show`` and of the rendered page (the leaderboard's tables are derived when it is imported)."""
+    import importlib
+    import json
+
+    from clbench import leaderboard as lb
+    from clbench.cli import main
+    from clbench.protocol import run
+
+    extra = m.Metric("last_task_success", lambda R: float(np.asarray(R)[-1, -1]), "R[after last][last task]",
+                     "success on the last task after learning it", "last", aggregated=True)
+    m.METRICS.append(extra)
+    try:
+        importlib.reload(lb)
+        res = run("finetune", "pendulum@0,pendulum@1", out=tmp_path / "runs", overrides=["epochs=1", "protocol.eval_limit=2"])
+        summary = json.loads((res.path / "metrics.json").read_text())
+        assert summary["last_task_success"] == summary["R"][-1][-1]
+        assert "last_task_success" in summary["conventions"]
+        board = tmp_path / "boards" / "b.csv"
+        lb.publish([res.path], board)
+        assert "last_task_success" in lb.read(board).columns
+        assert main(["leaderboard", "show", "--dir", str(board.parent)]) == 0
+        assert "| last |" in lb.render_markdown(lb.read(board))
+        md, _ = lb.render(board.parent)
+        assert "| last |" in md.read_text()
+    finally:
+        m.METRICS.remove(extra)
+        importlib.reload(lb)
+    assert "last_task_success" not in lb.COLUMNS
