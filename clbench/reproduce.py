@@ -470,6 +470,19 @@ def _commits(by_group: dict[str, list[Path]]) -> str:
     return ", ".join(f"{c} ({n} runs)" for c, n in counts.items())
 
 
+def _phase_seconds(by_group: dict[str, list[Path]]) -> str:
+    """The runs' own time by phase (``timing.json``), summed over the runs: what the target costs
+    from empty run directories on one worker, whatever this call reused."""
+    total: dict[str, float] = {}
+    for paths in by_group.values():
+        for p in paths:
+            for phase in json.loads((p / "timing.json").read_text())["phases"]:
+                total[phase["phase"]] = total.get(phase["phase"], 0.0) + float(phase["seconds"])
+    shown = ", ".join(f"{name} {total[key]:.0f} s" for key, name in (("teacher", "teacher data"), ("learn", "learning"),
+                                                                    ("eval", "evaluation")) if key in total)
+    return f"Their own time, summed over the runs: {shown}." if shown else ""
+
+
 def get_target(name: str) -> Target:
     if name not in TARGETS:
         raise ClbenchError(f"unknown reproduction target {name!r}{did_you_mean(name, TARGETS)}; known: {', '.join(TARGETS)}")
@@ -513,7 +526,7 @@ def reproduce(
     if overrides:
         header += [f"**Not the paper's budget**: run with `--set {' --set '.join(overrides)}`.", ""]
     header += [f"Seeds: {', '.join(map(str, seeds))}. Mean and 90 % bootstrap CI across seeds. Wall time of this call: {seconds:.0f} s (finished runs are reused).",
-               "", f"Runs made by clbench commit {_commits(by_group)}.", "", ""]
+               "", f"Runs made by clbench commit {_commits(by_group)}. {_phase_seconds(by_group)}", "", ""]
     report = Path(boards) / f"{target.name}.md"
     atomic_write_text(report, "\n".join(header) + body + "\n")
     readme = Path(boards).resolve().parent / "README.md"  # the checkout's README, when reproducing into it

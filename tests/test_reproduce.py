@@ -118,3 +118,4 @@ def test_the_validity_target_covers_every_shipped_sequence_and_reports_each_task
     assert len(rows) == 4 and "### pendulum" in text and "### peg,door" not in text
     assert all("(1 condition)" in r and "4 [" in r for r in rows)  # the teacher's conditions; 2 seeds x 2 episodes
     assert "| average |" in text and not list((tmp_path / "boards").glob("*.csv"))
+    assert "summed over the runs: teacher data " in text and " s, learning " in text and " s, evaluation " in text
