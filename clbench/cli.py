@@ -301,13 +301,8 @@ def _cmd_leaderboard(args: argparse.Namespace) -> int:
     from clbench import leaderboard as lb
 
     if args.board_command == "publish":
-        by_board: dict[str, list[Path]] = {}
-        for run_dir in args.runs:
-            row = lb.row_from_run(run_dir)
-            by_board.setdefault(lb.leaderboard_name(row["sequence"].split(",")), []).append(run_dir)
-        for name, dirs in by_board.items():
-            added = lb.publish(dirs, args.dir / name, replace=args.replace)
-            print(f"{args.dir / name}: {added} new or replaced row(s), {len(dirs) - added} already present")
+        for board, (added, n) in lb.publish_by_sequence(args.runs, args.dir, replace=args.replace).items():
+            print(f"{board}: {added} new or replaced row(s), {n - added} already present")
         return 0
     if args.board_command == "summary":
         from clbench import summary

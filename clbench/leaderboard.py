@@ -431,8 +431,22 @@ def publish(run_dirs: Iterable[Path], path: Path, replace: bool = False) -> int:
     replaced.  A row already present with the same results is skipped; one with other results
     is an error unless ``replace``; a row outside ``TABLE`` is an error before anything is written."""
     run_dirs = [Path(d) for d in run_dirs]
-    new_rows = [row_from_run(d) for d in run_dirs]  # validate all before locking
-    path = Path(path)
+    return _publish_rows([row_from_run(d) for d in run_dirs], run_dirs, Path(path), replace)  # all verified first
+
+
+def publish_by_sequence(run_dirs: Iterable[Path], directory: Path, replace: bool = False) -> dict[Path, tuple[int, int]]:
+    """Each run's row onto its sequence's board in ``directory`` (``leaderboard_name``), every run
+    verified once and before any board is written; per board, (rows new or replaced, runs)."""
+    boards: dict[str, list[tuple[dict[str, Any], Path]]] = {}
+    for run_dir in map(Path, run_dirs):
+        row = row_from_run(run_dir)
+        boards.setdefault(leaderboard_name(row["sequence"].split(",")), []).append((row, run_dir))
+    return {Path(directory) / name: (_publish_rows([r for r, _ in rows], [d for _, d in rows], Path(directory) / name, replace),
+                                     len(rows)) for name, rows in boards.items()}
+
+
+def _publish_rows(new_rows: list[dict[str, Any]], run_dirs: list[Path], path: Path, replace: bool) -> int:
+    """``publish`` of rows already made from ``run_dirs``."""
     if new_rows:  # a row the board would refuse to read is refused before it is written
         _validate(_as_text(csv_bytes(pd.DataFrame(new_rows, columns=list(COLUMNS)))), path,
                   lambda k: f"the row of run {run_dirs[k]}", unique=False)

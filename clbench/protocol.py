@@ -335,8 +335,9 @@ def _check_start_files(run: ResolvedRun, payload: dict[str, Any], datasets: list
         if not isinstance(stored, dict) or stored.get(name) != now[name]:
             state = "is missing" if now[name] is None else "was changed"
             raise ClbenchError(f"{run.path / name} {state} since the run's last checkpoint; rerun with --force")
+    named = json.loads((run.path / runs.TEACHERS).read_text())
     for task, d in zip(run.tasks, datasets):
-        recorded = json.loads((run.path / runs.TEACHERS).read_text()).get(task.name)
+        recorded = named.get(task.name)
         want = d.record()["sha256"] if d is not None else None
         if (recorded or {}).get("sha256") != want:
             raise ClbenchError(f"the teacher dataset of {task.name} resolved now (sha256 {want}) is not the one "
@@ -385,11 +386,11 @@ def _execute(run: ResolvedRun, reporter: Reporter, damaged: str | None) -> RunRe
     resumed_from = None
     latest = _latest_checkpoint(run) if req.resume and run.path.exists() else None
     if latest is not None:
-        index, payload = latest
-        _check_start_files(run, payload, datasets)
+        _check_start_files(run, latest[1], datasets)  # refused before any warning is printed
     if damaged is not None:
         message(f"warning: {damaged}: rebuilding the outputs from the last checkpoint")
     if latest is not None:
+        index, payload = latest
         _load_state(method, payload, _checkpoint_path(run.path, index))
         results = _results_from(payload, _checkpoint_path(run.path, index))
         start, resumed_from = index + 1, index

@@ -124,7 +124,6 @@ def write_recording(run: Any, method: Any, results: Any, path: Path) -> Path:
         if not data:
             _discard(stream)
         rec.disconnect()
-    path.with_name(f".{path.name}.tmp").unlink(missing_ok=True)  # left by clbench versions whose rerun wrote the file
     try:
         atomic_write_bytes(path, data)
     except OSError as exc:

@@ -514,9 +514,8 @@ def reproduce(
     by_group: dict[str, list[Path]] = {}
     for g, js in zip(groups, all_jobs):
         by_group[g.name] = sorted(Path(r.path) for r in results if r.request in js)
-        for path in by_group[g.name] if target.publish else ():
-            row = lb.row_from_run(path)
-            lb.publish([path], Path(boards) / lb.leaderboard_name(row["sequence"].split(",")), replace=replace)
+        if target.publish:
+            lb.publish_by_sequence(by_group[g.name], Path(boards), replace=replace)
     seconds = time.perf_counter() - t0
     shown = dataclasses.replace(target, groups=tuple(groups), seeds=seeds)
     body = target.report(shown, by_group, {})

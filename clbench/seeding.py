@@ -70,16 +70,15 @@ def global_seed(seed: int) -> Iterator[None]:
     them, and restore all three afterwards, so nothing leaks into the rest of the process."""
     import torch
 
-    saved = random.getstate(), np.random.get_state(), torch.random.get_rng_state()
+    saved = random.getstate(), torch.random.get_rng_state()
     try:
         random.seed(seed)
-        np.random.seed(seed % 2**32)
         torch.manual_seed(seed)
-        yield
+        with numpy_global_seed(seed):
+            yield
     finally:
         random.setstate(saved[0])
-        np.random.set_state(saved[1])
-        torch.random.set_rng_state(saved[2])
+        torch.random.set_rng_state(saved[1])
 
 
 @contextmanager

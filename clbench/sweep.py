@@ -175,9 +175,4 @@ def sweep(spec: SweepSpec, executor: str = "local", workers: int = 1, ray_addres
 def _publish(out: Path, results: list[JobResult]) -> None:
     from clbench import leaderboard as lb
 
-    by_board: dict[str, list[Path]] = {}
-    for r in results:
-        row = lb.row_from_run(Path(r.path))
-        by_board.setdefault(lb.leaderboard_name(row["sequence"].split(",")), []).append(Path(r.path))
-    for name, dirs in by_board.items():
-        lb.publish(dirs, out / "leaderboards" / name)
+    lb.publish_by_sequence([Path(r.path) for r in results], out / "leaderboards")

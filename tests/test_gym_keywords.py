@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import re
 from typing import Any
 
@@ -167,7 +168,7 @@ def _fails_before_a_simulator(monkeypatch, module: Any, gym_id: str, entry: Any,
 
 @pytest.mark.parametrize("keywords,expect", METAWORLD_BAD, ids=lambda v: str(v)[:30])
 def test_metaworld_keywords_fail_before_a_simulator(monkeypatch, keywords: dict[str, Any], expect: str) -> None:
-    pytest.importorskip("metaworld")
+    importlib.import_module("metaworld")  # an extra the test command installs: missing fails, never skips
     from clbench.tasks import metaworld
 
     monkeypatch.setattr(metaworld, "MetaWorldEnv", _no_simulator)
@@ -176,7 +177,7 @@ def test_metaworld_keywords_fail_before_a_simulator(monkeypatch, keywords: dict[
 
 @pytest.mark.parametrize("keywords,expect", ROBOSUITE_BAD, ids=lambda v: str(v)[:30])
 def test_robosuite_keywords_fail_before_a_simulator(monkeypatch, keywords: dict[str, Any], expect: str) -> None:
-    pytest.importorskip("robosuite")
+    importlib.import_module("robosuite")  # an extra the test command installs: missing fails, never skips
     from clbench.tasks import robosuite
 
     monkeypatch.setattr(robosuite, "RobosuiteEnv", _no_simulator)
@@ -184,7 +185,7 @@ def test_robosuite_keywords_fail_before_a_simulator(monkeypatch, keywords: dict[
 
 
 def test_metaworld_valid_keywords_reach_the_env(monkeypatch) -> None:
-    pytest.importorskip("metaworld")
+    importlib.import_module("metaworld")  # an extra the test command installs: missing fails, never skips
     from clbench.tasks import metaworld
     from clbench.tasks.gym_batch import clear_pool
 
@@ -211,7 +212,7 @@ class _Env(gym.Env):
 
 def test_robosuite_valid_keywords_reach_the_env(monkeypatch) -> None:
     """Building a robosuite env takes seconds: only what reaches it is checked here."""
-    pytest.importorskip("robosuite")
+    importlib.import_module("robosuite")  # an extra the test command installs: missing fails, never skips
     from clbench.tasks import robosuite
 
     built: list[tuple[Any, ...]] = []
