@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     teacher = sub.add_parser("teacher", help="show a task's teacher dataset (shipped, cached or generated now)")
     teacher.add_argument("--task", required=True)
-    teacher.add_argument("--algo", default=None, choices=("ilqr", "mdgps", "pilqr"),
+    teacher.add_argument("--algo", default=None, choices=("ilqr", "mdgps", "pilqr", "expert"),
                          help="teacher algorithm (default: the task's own teacher)")
     teacher.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                          help="teacher.KEY=VALUE or task.KEY=VALUE")
@@ -99,8 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("reproduce", help="reproduce a seed paper's table (writes leaderboards/)")
     rep.add_argument("target", help="pgpl-table2, pgpl-sweep, pgpl-table1, smtgps-table2, smtgps-table3, smtgps-fig4, baselines-sweep, baselines-peg-door, tasks, baselines-pendulum")
     rep.add_argument("--seeds", default=None, help="START:STOP or a comma list (default: the target's budget, 0:5 for the papers' tables)")
-    rep.add_argument("--methods", default=None, help="only these methods of the target (comma list)")
-    rep.add_argument("--seq", action="append", default=None, help="only the runs on tasks of this sequence (repeatable)")
+    rep.add_argument("--methods", default=None, help="only these methods of the target (comma list; the report is then TARGET.methods-M.md)")
+    rep.add_argument("--seq", action="append", default=None, help="only the runs on tasks of this sequence (repeatable; the report is then TARGET.seq-S.md)")
     rep.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                      help="passed to every run; the report then says it is not the paper's budget")
     rep.add_argument("--runs", type=Path, default=Path("runs"), help="root of the run dirs (default runs/)")

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -458,6 +459,15 @@ TARGETS: dict[str, Target] = {
 }
 
 
+def report_name(target: str, methods: Any = None, sequences: tuple[str, ...] | None = None) -> str:
+    """``<target>.md`` for a whole target; a call kept to some methods or sequences writes
+    ``<target>.<filter>.md`` beside it, so it never overwrites the whole report with a part."""
+    parts = [*(("seq-" + s) for s in sequences or ()), *(("methods-" + m) for m in sorted(methods or ()))]
+    if not parts:
+        return f"{target}.md"
+    return f"{target}." + "_".join(re.sub(r"[^A-Za-z0-9@-]+", "-", p) for p in parts) + ".md"
+
+
 def _commits(by_group: dict[str, list[Path]]) -> str:
     """The commits the runs were made by (from versions.json): one, or each with its number of runs."""
     counts: dict[str, int] = {}
@@ -526,7 +536,7 @@ def reproduce(
         header += [f"**Not the paper's budget**: run with `--set {' --set '.join(overrides)}`.", ""]
     header += [f"Seeds: {', '.join(map(str, seeds))}. Mean and 90 % bootstrap CI across seeds. Wall time of this call: {seconds:.0f} s (finished runs are reused).",
                "", f"Runs made by clbench commit {_commits(by_group)}. {_phase_seconds(by_group)}", "", ""]
-    report = Path(boards) / f"{target.name}.md"
+    report = Path(boards) / report_name(target.name, methods, sequences)
     atomic_write_text(report, "\n".join(header) + body + "\n")
     readme = Path(boards).resolve().parent / "README.md"  # the checkout's README, when reproducing into it
     if readme.is_file() and summary.BEGIN in readme.read_text():

@@ -147,12 +147,11 @@ def test_global_seeding_lives_in_one_helper():
     assert found == []
 
 
-def _with_results(src: Path, dst: Path, average_success: float) -> Path:
+def _with_results(src: Path, dst: Path, final_success_per_task: list[float]) -> Path:
     shutil.copytree(src, dst)
     m = json.loads((dst / "metrics.json").read_text())
-    shift = average_success - m["average_success"]  # every task by the same amount: a consistent row
-    m["final_success_per_task"] = [v + shift for v in m["final_success_per_task"]]
-    m["average_success"] = average_success
+    m["final_success_per_task"] = list(final_success_per_task)
+    m["average_success"] = sum(final_success_per_task) / len(final_success_per_task)  # a consistent row
     (dst / "metrics.json").write_text(json.dumps(m))
     return dst
 
@@ -166,7 +165,9 @@ def test_publish_refuses_a_run_id_present_with_other_results(finished_run, tmp_p
     board = tmp_path / "board.csv"
     assert lb.publish([finished_run.path], board) == 1
     assert lb.publish([finished_run.path], board) == 0  # same results: already present
-    changed = _with_results(finished_run.path, tmp_path / "x" / "seed0-copy", finished_run.metrics["average_success"] + 0.25)
+    per_task = list(finished_run.metrics["final_success_per_task"])
+    per_task[0] += 0.25 if per_task[0] <= 0.75 else -0.25  # other results, every rate still in [0, 1]
+    changed = _with_results(finished_run.path, tmp_path / "x" / "seed0-copy", per_task)
     with pytest.raises(ClbenchError, match="present with other results.*average_success"):
         lb.publish([changed], board)
     assert len(lb.read(board)) == 1
@@ -178,7 +179,7 @@ def test_publish_refuses_a_run_id_present_with_other_results(finished_run, tmp_p
     assert code == 2 and len(err.splitlines()) == 1 and "--replace" in err
     assert lb.publish([changed], board, replace=True) == 1
     frame = lb.read(board)
-    assert len(frame) == 1 and frame["average_success"].iloc[0] == pytest.approx(finished_run.metrics["average_success"] + 0.25)
+    assert len(frame) == 1 and frame["average_success"].iloc[0] == pytest.approx(sum(per_task) / len(per_task))
 
 
 def test_a_run_puts_torchs_threads_and_determinism_back(tmp_path: Path):

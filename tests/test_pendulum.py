@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import gymnasium
@@ -379,3 +380,72 @@ def test_reset_width_pads_what_the_batch_returns_only():
     assert padded.reset().shape == (4, 3)  # a reset without a width returns them unpadded again
     with pytest.raises(ValueError, match="cannot pad dim 3 down to 2"):
         padded.reset(width=2)
+
+
+# -- the expert teacher ----------------------------------------------------------------------------
+def test_the_balance_gain_stabilises_the_upright_linearisation():
+    task = make_task("pendulum@0")
+    k = task.balance_gain()
+    dt = task.frame_skip * 0.01
+    a = np.array([[1.0, dt], [dt * 9.81, 1.0]])  # point mass, 1 m, 1 kg: I = 1, c = 9.81
+    b = np.array([[0.0], [dt]])
+    assert k.shape == (1, 2) and np.all(k > 0)
+    assert np.max(np.abs(np.linalg.eigvals(a - b @ k))) < 1.0
+    assert np.max(np.abs(np.linalg.eigvals(a))) > 1.0  # upright is unstable without it
+
+
+def test_the_expert_swings_up_and_holds_from_every_validation_start():
+    from clbench.control.teacher import feedback_rollouts
+
+    for name in NAMES:
+        task = make_task(name)
+        act = task.teacher_expert()
+        starts = task.validation_conditions()
+        _, labels, outcome, xs = feedback_rollouts(task, starts, lambda t, obs, x, act=act: act(obs), np.zeros((len(starts), task.horizon, 1)))
+        assert np.mean(outcome.success) >= 0.9, name
+        assert np.all(np.abs(labels) <= task.cfg.torque_limit + 1e-12)
+        held = np.abs(wrap_angle(xs[outcome.success, -5:, 0])) < task.cfg.success_angle
+        assert np.all(held)  # held at the top for the last steps, not passing through it
+
+
+def test_the_expert_dataset_labels_each_visited_state_with_the_noise_free_expert():
+    from clbench import teachers
+    from clbench.control.teacher import generate
+
+    task = make_task("pendulum@3")
+    cfg = teachers.config_for(task)
+    assert cfg.algo == "expert" and cfg.trajectories_per_condition == 40 and cfg.noise_std == pytest.approx(0.2)
+    small = dataclasses.replace(cfg, trajectories_per_condition=5)
+    data = generate(task, small, seed=3)
+    assert data.states.shape == (5, task.horizon, 3) and data.actions.shape == (5, task.horizon, 1)
+    act = task.teacher_expert()
+    assert np.array_equal(data.actions.reshape(-1, 1), act(data.states.reshape(-1, 3)))
+    # the applied actions were noisy: the rollouts differ although they share one start
+    assert not np.allclose(data.states[0], data.states[1])
+    meta = data.metadata
+    assert meta["algorithm"] == "expert" and 0.0 <= meta["expert_test_success"] <= 1.0
+    assert meta["nominal_success_per_condition"] == [True]
+    again = generate(task, small, seed=3)
+    assert np.array_equal(again.states, data.states) and np.array_equal(again.actions, data.actions)
+    assert not np.array_equal(generate(task, small, seed=4).states, data.states)
+
+
+def test_the_experts_constants_are_task_keys_in_the_data_key():
+    from clbench import teachers
+    from clbench.config import with_values
+
+    task = make_task("pendulum@0")
+    other = PendulumTask("pendulum@0", with_values(task.cfg, {"expert_gain": 30.0}), condition_index=0)
+    assert teachers.key_for(task, teachers.config_for(task)) != teachers.key_for(other, teachers.config_for(other))
+    obs = np.array([obs_of(math.pi * 0.9, 1.0)])
+    assert task.teacher_expert()(obs)[0, 0] != other.teacher_expert()(obs)[0, 0]
+
+
+def test_a_task_without_an_expert_is_refused_by_the_expert_teacher_in_one_line():
+    from clbench import teachers
+    from clbench.config import with_values
+    from clbench.control.teacher import generate
+
+    task = make_task("peg@0")
+    with pytest.raises(ClbenchError, match="has no state-feedback expert"):
+        generate(task, with_values(teachers.config_for(task), {"algo": "expert"}), seed=0)

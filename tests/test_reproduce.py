@@ -24,7 +24,8 @@ def test_reproduce_writes_leaderboard_and_report(tmp_path: Path, capsys):
     assert main(args) == 0
     board = lb.read(tmp_path / "boards" / "pendulum.csv")
     assert sorted(board["seed"]) == [0, 1] and set(board["method"]) == {"ddpg"}
-    report = (tmp_path / "boards" / "smtgps-table2.md").read_text()
+    report = (tmp_path / "boards" / "smtgps-table2.methods-ddpg.md").read_text()
+    assert not (tmp_path / "boards" / "smtgps-table2.md").exists()  # a part never stands for the whole report
     assert "Not the paper's budget" in report
     assert sum(line.startswith("| pendulum@") for line in report.splitlines()) == 4
     assert "-866.2" in report  # the paper's number beside ours
@@ -86,12 +87,21 @@ def test_the_baseline_targets_select_on_validation_and_run_every_continual_metho
     common = ["--runs", str(tmp_path / "runs"), "--leaderboards", str(boards), "--workers", "1", "--set", "epochs=1",
               "--set", "protocol.eval_limit=2"]
     assert main(["reproduce", "baselines-sweep", "--methods", "packnet", "--seeds", "0:1", *common]) == 0
-    report = (boards / "baselines-sweep.md").read_text()
+    report = (boards / "baselines-sweep.methods-packnet.md").read_text()
     assert report.count("| pendulum | packnet `prune=") == 3 and "Selected for packnet on pendulum:" in report
     assert main(["reproduce", "baselines-pendulum", "--methods", "packnet", "--seeds", "0:1", *common]) == 0
     board = lb.read(boards / "pendulum.csv")
     assert list(board["method"]) == ["packnet"] and bool(board["task_aware"].iloc[0])
-    assert "(task-aware)" in (boards / "baselines-pendulum.md").read_text()
+    assert "(task-aware)" in (boards / "baselines-pendulum.methods-packnet.md").read_text()
+
+
+def test_a_partial_call_names_its_report_by_its_filter():
+    from clbench.reproduce import report_name
+
+    assert report_name("tasks") == "tasks.md"
+    assert report_name("tasks", None, ("pendulum",)) == "tasks.seq-pendulum.md"
+    assert report_name("baselines-sweep", ("lwf", "er"), ("peg,door",)) == "baselines-sweep.seq-peg-door_methods-er_methods-lwf.md"
+    assert report_name("tasks", None, ("pendulum@0",)) != report_name("tasks", None, ("pendulum@1",))
 
 
 def test_the_help_names_every_target(capsys):
@@ -114,6 +124,7 @@ def test_the_validity_target_covers_every_shipped_sequence_and_reports_each_task
     report = reproduce("tasks", (0, 1), tmp_path / "runs", tmp_path / "boards", ("epochs=1", "protocol.eval_limit=2"),
                        sequences=("pendulum",))
     text = report.read_text()
+    assert report.name == "tasks.seq-pendulum.md"
     rows = [line for line in text.splitlines() if line.startswith("| pendulum@")]
     assert len(rows) == 4 and "### pendulum" in text and "### peg,door" not in text
     assert all("(1 condition)" in r and "4 [" in r for r in rows)  # the teacher's conditions; 2 seeds x 2 episodes

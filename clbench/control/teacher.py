@@ -1,8 +1,10 @@
-"""Teacher data: iLQR, MDGPS or PILQR controllers of a task's training conditions, sampled.
+"""Teacher data: iLQR, MDGPS or PILQR controllers of a task's training conditions, or the
+task's own state-feedback expert, sampled.
 
 ``TeacherConfig.algo`` picks the algorithm: ``"ilqr"`` (below), ``"mdgps"``
 (``clbench.control.mdgps``) or ``"pilqr"`` (``clbench.control.pilqr``); see "GPS teachers" at
-the end of this docstring for the latter two.
+the end of this docstring for the latter two.  ``"expert"`` samples ``task.teacher_expert()``,
+one time-invariant feedback law, with the iLQR teacher's noise (``generate_expert``).
 
 ``generate(task, config, seed)`` works for any ``MujocoTask``.  Per training condition it
 1. solves the condition with control-limited iLQR (``clbench.control.ilqr``) from several
@@ -69,6 +71,7 @@ import copy
 import dataclasses
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -97,7 +100,7 @@ from clbench.tasks.base import Condition, MujocoTask
 from clbench.tasks.mujoco_sim import physical_state
 
 TEACHER_VERSION = 5  # bump when generate() changes what it produces
-ALGOS = ("ilqr", "mdgps", "pilqr")
+ALGOS = ("ilqr", "mdgps", "pilqr", "expert")
 
 
 @dataclass(frozen=True)
@@ -239,6 +242,38 @@ def noise_scale(task: MujocoTask, condition: Condition, model: mujoco.MjModel) -
     return np.where(model.actuator_ctrllimited.astype(bool), 0.5 * (hi - lo), 1.0)
 
 
+# policy(t, observations (n, obs), physical states (n, nx)) -> controls (n, nu), before clipping
+FeedbackPolicy = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
+
+
+def feedback_rollouts(
+    task: MujocoTask, rows: list[Condition], policy: FeedbackPolicy, noise: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, Any, np.ndarray]:
+    """Rollouts of u = clip(policy(t, obs, x)) + noise[:, t] through ``task.batch``, one per row.
+
+    Returns (observations (n, T, obs), labels = the clipped noise-free controls (n, T, nu),
+    outcome, physical states (n, T+1, nx)); the batch clips the applied (noisy) action."""
+    n, n_t = noise.shape[0], noise.shape[1]
+    batch = task.batch(rows)
+    lo = batch.models[0].actuator_ctrlrange[:, 0]
+    hi = batch.models[0].actuator_ctrlrange[:, 1]
+    obs = batch.reset()
+    x0 = physical_state(batch.models[0], batch.datas[0])
+    obs_out = np.empty((n, n_t, obs.shape[1]))
+    labels = np.empty((n, n_t, noise.shape[2]))
+    xs = np.empty((n, n_t + 1, x0.shape[0]))
+    for i in range(n):
+        xs[i, 0] = physical_state(batch.models[i], batch.datas[i])
+    for t in range(n_t):
+        u = np.clip(policy(t, obs, xs[:, t]), lo, hi)
+        obs_out[:, t] = obs
+        labels[:, t] = u
+        obs = batch.step(u + noise[:, t])
+        for i in range(n):
+            xs[i, t + 1] = physical_state(batch.models[i], batch.datas[i])
+    return obs_out, labels, batch.outcome(), xs
+
+
 def closed_loop(
     task: MujocoTask,
     condition: Condition | list[Condition],
@@ -252,26 +287,8 @@ def closed_loop(
     ``condition`` is one condition for every row or a list of n (other starts around the same
     nominal, e.g. the test set).  Returns (observations (n, T, obs), labels (n, T, nu), outcome, physical states (n, T+1, nx)).
     """
-    n, n_t = noise.shape[0], controls.shape[0]
-    rows = list(condition) if isinstance(condition, list) else [condition] * n
-    batch = task.batch(rows)
-    lo = batch.models[0].actuator_ctrlrange[:, 0]
-    hi = batch.models[0].actuator_ctrlrange[:, 1]
-    obs = batch.reset()
-    obs_out = np.empty((n, n_t, obs.shape[1]))
-    labels = np.empty((n, n_t, controls.shape[1]))
-    xs = np.empty((n, n_t + 1, states.shape[1]))
-    for i in range(n):
-        xs[i, 0] = physical_state(batch.models[i], batch.datas[i])
-    for t in range(n_t):
-        dx = xs[:, t] - states[t]
-        u = np.clip(controls[t] + dx @ K[t].T, lo, hi)
-        obs_out[:, t] = obs
-        labels[:, t] = u
-        obs = batch.step(u + noise[:, t])
-        for i in range(n):
-            xs[i, t + 1] = physical_state(batch.models[i], batch.datas[i])
-    return obs_out, labels, batch.outcome(), xs
+    rows = list(condition) if isinstance(condition, list) else [condition] * noise.shape[0]
+    return feedback_rollouts(task, rows, lambda t, obs, x: controls[t] + (x - states[t]) @ K[t].T, noise)
 
 
 def generate(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherDataset:
@@ -282,6 +299,8 @@ def generate(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherDatas
         raise ClbenchError("teacher trajectories_per_condition must be >= 1")
     if config.algo in ("mdgps", "pilqr"):
         return generate_gps(task, config, seed)
+    if config.algo == "expert":
+        return generate_expert(task, config, seed)
     t_all = time.perf_counter()
     conditions = task.train_conditions()
     streams = np.random.SeedSequence(seed).spawn(len(conditions))
@@ -343,6 +362,61 @@ def generate(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherDatas
         success=np.concatenate(all_succ),
         metadata=metadata,
     )
+
+
+def generate_expert(task: MujocoTask, config: TeacherConfig, seed: int) -> TeacherDataset:
+    """Teacher dataset from the task's state-feedback expert (``task.teacher_expert``).
+
+    Per training condition: the noise-free rollout (the *nominal* success), then
+    ``trajectories_per_condition`` rollouts with the iLQR teacher's noise (``noise_std`` x the
+    noise scale, smoothed over ``noise_smoothing`` steps), labelled with the expert's noise-free
+    action at every visited observation.  The noise-free expert on the task's test set is
+    ``expert_test_success``: what a perfect clone would score."""
+    expert = task.teacher_expert()
+    if expert is None:
+        raise ClbenchError(f"teacher algo 'expert': task {task.name!r} has no state-feedback expert (teacher_expert)")
+    t_all = time.perf_counter()
+    policy: FeedbackPolicy = lambda t, obs, x: expert(obs)  # noqa: E731
+    conditions = task.train_conditions()
+    streams = np.random.SeedSequence(seed).spawn(len(conditions))
+    n, nu = config.trajectories_per_condition, task.action_dim
+    parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+    records = []
+    for ci, (cond, ss) in enumerate(zip(conditions, streams)):
+        t0 = time.perf_counter()
+        _, _, nominal, _ = feedback_rollouts(task, [cond], policy, np.zeros((1, task.horizon, nu)))
+        eps = smooth_noise(np.random.default_rng(ss), (n, task.horizon, nu), config.noise_smoothing)
+        noise = config.noise_std * noise_scale(task, cond, task.model_for(cond)) * eps
+        obs, labels, out, _ = feedback_rollouts(task, [cond] * n, policy, noise)
+        parts.append((obs, labels, np.full(n, ci, dtype=np.int64), out.success.astype(bool)))
+        records.append({
+            "condition": {k: float(v) for k, v in cond.params.items()},
+            "nominal_success": bool(nominal.success[0]),
+            "nominal_score": float(nominal.score[0]),
+            "noisy_success_rate": float(np.mean(out.success)),
+            "noisy_scores": [float(v) for v in out.score],
+            "noisy_failures": list(out.failure),
+            "wall_time_s": time.perf_counter() - t0,
+        })
+    test = task.test_conditions()
+    _, _, on_test, _ = feedback_rollouts(task, test, policy, np.zeros((len(test), task.horizon, nu)))
+    rates = [r["noisy_success_rate"] for r in records]
+    metadata = {
+        "algorithm": "expert",
+        "teacher_version": TEACHER_VERSION,
+        "seed": int(seed),
+        "config": dataclasses.asdict(config),
+        "task": task.fingerprint(),
+        "conditions": records,
+        "success_rate_per_condition": rates,
+        "nominal_success_per_condition": [r["nominal_success"] for r in records],
+        "teacher_success": float(np.mean(rates)),
+        "nominal_success": float(np.mean([r["nominal_success"] for r in records])),
+        "expert_test_success": float(np.mean(on_test.success)),
+        "wall_time_s": time.perf_counter() - t_all,
+    }
+    obs, labels, cond_idx, success = (np.concatenate(a) for a in zip(*parts))
+    return TeacherDataset(states=obs, actions=labels, condition=cond_idx, success=success, metadata=metadata)
 
 
 # -- GPS teachers ------------------------------------------------------------------------------

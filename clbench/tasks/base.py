@@ -13,7 +13,7 @@ import hashlib
 import json
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Protocol
 
@@ -239,7 +239,7 @@ class MujocoTask(Task):
     HOOKS: ClassVar[tuple[str, ...]] = (
         "obs_sites", "observe_arrays", "step_cost_batch", "trajectory_cost", "observation_scale", "action_scale",
         "teacher_noise_scale", "teacher_initial_controls", "teacher_stages", "teacher_gain_model", "gps_init_gains",
-        "judge_batch", "episode_costs_and_judgements", "finite_observations",
+        "teacher_expert", "judge_batch", "episode_costs_and_judgements", "finite_observations",
     )
     # Sites whose world positions ``observe_arrays`` reads (in this order); None: no vectorised
     # observation, the batch calls ``observe`` row by row (correct, slower)
@@ -349,6 +349,12 @@ class MujocoTask(Task):
     def teacher_gain_model(self, condition: Condition) -> Any:
         """The ``MjModel`` linearised for the teacher's feedback gains (e.g. contact-free, so
         contact stiffness does not blow the gains up); None: the condition's own model."""
+        return None
+
+    def teacher_expert(self) -> Callable[[np.ndarray], np.ndarray] | None:
+        """A state-feedback expert of the task, observations (n, obs) -> actions (n, nu), for the
+        ``expert`` teacher (``clbench.control.teacher``): one time-invariant law for every
+        start, which a clone of the observation alone can copy; None: the task has none."""
         return None
 
     def gps_init_gains(self, condition: Condition) -> np.ndarray | None:

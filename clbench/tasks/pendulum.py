@@ -99,6 +99,18 @@ class PendulumConfig(TaskConfig):
     final_weight: float = field(
         default=50.0, metadata=_meta("extra multiple of the state cost at the last step", min=0.0, max=1e6)
     )
+    expert_gain: float = field(
+        default=10.0, metadata=_meta("expert: pump gain per energy deficit (of m g l) and speed (of sqrt(g / l))", gt=0.0, max=1e4)
+    )
+    expert_lookahead: float = field(
+        default=0.2, metadata=_meta("expert: the pump follows the speed this many seconds ahead, s", min=0.0, max=10.0)
+    )
+    expert_bias: float = field(
+        default=0.01, metadata=_meta("expert: speed offset of the pump, so the hanging rest is no rest point, rad/s", min=0.0, max=10.0)
+    )
+    expert_catch: float = field(
+        default=0.5, metadata=_meta("expert: LQR balance within this angle of upright, rad", gt=0.0, max=math.pi)
+    )
 
 
 class PendulumTask(MujocoTask):
@@ -275,11 +287,68 @@ class PendulumTask(MujocoTask):
         return float(0.5 * cfg.w_u * np.sum(controls**2) + np.sum(c) + cfg.final_weight * c[-1])
 
     def teacher_defaults(self) -> dict[str, Any]:
-        """iLQR teacher with exploration noise 0.2 x the torque limit: too little noise leaves the
-        clone no data off the nominal path; too much and the data is mostly recovery from
-        failure (finetune's clones by noise level: docs/tasks.md, "Teacher datasets").
-        """
-        return {"noise_std": 0.2}
+        """The state-feedback expert (``teacher_expert``), 40 rollouts at noise 0.2 x the torque
+        limit.  The iLQR teacher's plans are timed to the horizon (they arrive upright at the
+        last steps whatever the start), which a clone of the observation alone cannot copy: its
+        single-task clones score 0.20 / 0.98 / 0.84 / 0.68 on ``pendulum@0..3`` (docs/tasks.md,
+        "The pendulum's expert")."""
+        return {"algo": "expert", "noise_std": 0.2, "trajectories_per_condition": 40}
+
+    def _inertia_and_load(self) -> tuple[float, float]:
+        """(I, c): the moment of inertia about the hinge and the load torque amplitude, so that
+        I theta_ddot = c sin(theta) + u."""
+        cfg = self.cfg
+        if cfg.mass_model == "point":
+            return cfg.mass * cfg.length**2 + 1e-6, cfg.mass * cfg.gravity * cfg.length
+        return cfg.mass * cfg.length**2 / 3.0, 0.5 * cfg.mass * cfg.gravity * cfg.length
+
+    def balance_gain(self) -> np.ndarray:
+        """Discrete LQR gain (1, 2) on (wrap(theta), theta_dot) at upright, from the task's own
+        cost weights (Q = diag(w_angle, w_velocity), R = w_u) and the Euler linearisation at the
+        control step; the Riccati recursion iterated to its fixed point."""
+        cfg = self.cfg
+        inertia, load = self._inertia_and_load()
+        dt = self.frame_skip * float(self.build_model().opt.timestep)
+        a = np.array([[1.0, dt], [dt * load / inertia, 1.0]])
+        b = np.array([[0.0], [dt / inertia]])
+        q, r = np.diag([max(cfg.w_angle, 1e-9), max(cfg.w_velocity, 1e-9)]), np.array([[max(cfg.w_u, 1e-9)]])
+        p = q.copy()
+        for _ in range(10_000):
+            k = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
+            p_next = q + a.T @ p @ (a - b @ k)
+            if np.allclose(p_next, p, rtol=1e-12, atol=1e-12):
+                break
+            p = p_next
+        return k
+
+    def teacher_expert(self) -> Any:
+        """Energy pumping, then LQR balance: one law for every start (Astrom & Furuta 2000).
+
+        Away from upright (|wrap(theta)| >= ``expert_catch``), with E = 0.5 I w^2 + c cos(theta)
+        and the upright rest's energy c:
+            u = u_max tanh(expert_gain (c - E) / c * w_ahead / sqrt(c / I)),
+            w_ahead = w + expert_lookahead (c / I) sin(theta) + expert_bias,
+        which pushes along the speed the pendulum will have a moment ahead (the plain w wastes a
+        half swing from starts at rest where gravity and the push disagree; the bias leaves no
+        rest point at the hanging start); near upright, u = clip(-K x) with ``balance_gain``.
+        The constants were chosen on the validation starts and noisy training rollouts
+        (docs/tasks.md, "The pendulum's expert")."""
+        cfg = self.cfg
+        limit = cfg.torque_limit
+        inertia, load = self._inertia_and_load()
+        gain = self.balance_gain()[0]
+        speed_unit = math.sqrt(load / inertia) if load > 0 else 1.0
+
+        def act(obs: np.ndarray) -> np.ndarray:
+            cos, sin, w = obs[:, 0], obs[:, 1], obs[:, 2]
+            theta = np.arctan2(sin, cos)
+            deficit = (load - (0.5 * inertia * w**2 + load * cos)) / max(load, 1e-9)
+            ahead = w + cfg.expert_lookahead * (load / inertia) * sin + cfg.expert_bias
+            pump = limit * np.tanh(cfg.expert_gain * deficit * ahead / speed_unit)
+            balance = np.clip(-(gain[0] * theta + gain[1] * w), -limit, limit)
+            return np.where(np.abs(theta) < cfg.expert_catch, balance, pump)[:, None]
+
+        return act
 
     def judge(self, condition: Condition, obs: np.ndarray) -> tuple[bool, float, dict[str, float]]:
         return self.judge_batch([condition], np.asarray(obs)[None])[0]
