@@ -473,7 +473,8 @@ def _commits(by_group: dict[str, list[Path]]) -> str:
     counts: dict[str, int] = {}
     for paths in by_group.values():
         for p in paths:
-            commit = str(json.loads((p / "versions.json").read_text()).get("git_commit"))[:7]
+            made = json.loads((p / "versions.json").read_text())
+            commit = str(made.get("git_commit"))[:7] + (" modified" if made.get("git_modified") else "")
             counts[commit] = counts.get(commit, 0) + 1
     if len(counts) <= 1:
         return next(iter(counts), "unknown")

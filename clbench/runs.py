@@ -100,18 +100,30 @@ def versions() -> dict[str, Any]:
         except PackageNotFoundError:
             out[name] = None
     out["git_commit"] = git_commit()
+    out["git_modified"] = git_modified()
     from clbench import blas
 
     out["blas"] = blas.configuration()
     return out
 
 
-def git_commit() -> str | None:
+def _git(*args: str) -> str | None:
+    """A git command's output in the package's own folder; None outside a checkout."""
     here = Path(__file__).resolve().parent
     try:
-        res = subprocess.run(
-            ["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=False
-        )
+        res = subprocess.run(["git", "-C", str(here), *args], capture_output=True, text=True, timeout=5, check=False)
     except (OSError, subprocess.SubprocessError):
         return None
-    return res.stdout.strip() or None if res.returncode == 0 else None
+    return res.stdout if res.returncode == 0 else None
+
+
+def git_commit() -> str | None:
+    out = _git("rev-parse", "HEAD")
+    return out.strip() or None if out is not None else None
+
+
+def git_modified() -> bool | None:
+    """Whether the package's source differs from that commit (a run made by uncommitted code
+    must not be credited to the commit); None outside a checkout."""
+    out = _git("status", "--porcelain", "--untracked-files=no", "--", ".")
+    return bool(out.strip()) if out is not None else None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import pytest
@@ -130,3 +131,23 @@ def test_the_validity_target_covers_every_shipped_sequence_and_reports_each_task
     assert all("(1 condition)" in r and "4 [" in r for r in rows)  # the teacher's conditions; 2 seeds x 2 episodes
     assert "| average |" in text and not list((tmp_path / "boards").glob("*.csv"))
     assert "summed over the runs: teacher data " in text and " s, learning " in text and " s, evaluation " in text
+
+
+def test_a_run_made_by_uncommitted_code_is_not_credited_to_the_commit(tmp_path: Path, monkeypatch):
+    from clbench import runs
+    from clbench.reproduce import _commits
+
+    monkeypatch.setattr(runs, "_git", lambda *a: " M clbench/metrics.py\n" if a[0] == "status" else "ab" * 20 + "\n")
+    assert runs.git_modified() is True and runs.versions()["git_modified"] is True
+    monkeypatch.setattr(runs, "_git", lambda *a: "" if a[0] == "status" else "ab" * 20 + "\n")
+    assert runs.git_modified() is False
+    monkeypatch.setattr(runs, "_git", lambda *a: None)
+    assert runs.git_modified() is None and runs.git_commit() is None
+    dirs = []
+    for i, modified in enumerate((True, False, None)):
+        d = tmp_path / f"run{i}"
+        d.mkdir()
+        (d / "versions.json").write_text(json.dumps({"git_commit": "ab" * 20, "git_modified": modified}))
+        dirs.append(d)
+    assert _commits({"g": dirs}) == "abababa modified (1 runs), abababa (2 runs)"
+    assert _commits({"g": dirs[1:]}) == "abababa"
