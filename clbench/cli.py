@@ -283,7 +283,7 @@ def _cmd_teacher(args: argparse.Namespace) -> int:
     meta = resolved.dataset.metadata
     print(f"{args.task}: {resolved.dataset.n_pairs} pairs, {resolved.source} dataset, key {resolved.key}, sha256 {meta.get('sha256')}")
     print("  noisy success per condition: " + " ".join(f"{v:.2f}" for v in teachers.success_per_condition(resolved.dataset)))
-    for k in ("algorithm", "seed", "nominal_success_per_condition", "teacher_success", "nominal_success", "wall_time_s"):
+    for k in ("algorithm", "seed", "nominal_success_per_condition", "teacher_success", "nominal_success", "expert_test_success", "teacher_test_success", "wall_time_s"):
         if k in meta:
             print(f"  {k}: {meta[k]}")
     if meta.get("global_policy"):
