@@ -100,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("target", help="pgpl-table2, pgpl-sweep, pgpl-table1, smtgps-table2, smtgps-table3, smtgps-fig4, baselines-sweep, baselines-peg-door, tasks, baselines-pendulum")
     rep.add_argument("--seeds", default=None, help="START:STOP or a comma list (default: the target's budget, 0:5 for the papers' tables)")
     rep.add_argument("--methods", default=None, help="only these methods of the target (comma list; the report is then TARGET.methods-M.md)")
-    rep.add_argument("--seq", action="append", default=None, help="only the runs on tasks of this sequence (repeatable; the report is then TARGET.seq-S.md)")
+    rep.add_argument("--seq", action="append", default=None, help="only the runs on tasks of this sequence (repeatable; the report is then TARGET.seq-S.md, but tasks.md for tasks, which names what it leaves out)")
     rep.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                      help="passed to every run; the report then says it is not the paper's budget")
     rep.add_argument("--runs", type=Path, default=Path("runs"), help="root of the run dirs (default runs/)")

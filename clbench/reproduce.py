@@ -54,6 +54,8 @@ class Target:
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4)  # the default budget; --seeds overrides it
     publish: bool = True  # False for selection sweeps: validation runs are not leaderboard rows
     note: str = ""  # printed under the title: how a method's defaults differ from the paper's
+    # the report itself names the sequences a --seq call leaves out, so that call keeps its name
+    names_what_it_leaves_out: bool = False
 
 
 def _fmt(values: list[float], scale: float = 1.0, digits: int = 3) -> str:
@@ -450,6 +452,7 @@ TARGETS: dict[str, Target] = {
         Target(
             "tasks", "Validity of every shipped task: its teacher, its single-task clone and each sequence's multitask bound",
             _validity_groups(), _validity, publish=False,  # its rows are not board rows
+            names_what_it_leaves_out=True,
         ),
         Target(
             "baselines-pendulum", "Every continual method on the 4 pendulum tasks: the papers' methods and the standard baselines",
@@ -537,7 +540,7 @@ def reproduce(
         header += [f"**Not the paper's budget**: run with `--set {' --set '.join(overrides)}`.", ""]
     header += [f"Seeds: {', '.join(map(str, seeds))}. Mean and 90 % bootstrap CI across seeds. Wall time of this call: {seconds:.0f} s (finished runs are reused).",
                "", f"Runs made by clbench commit {_commits(by_group)}. {_phase_seconds(by_group)}", "", ""]
-    report = Path(boards) / report_name(target.name, methods, sequences)
+    report = Path(boards) / report_name(target.name, methods, None if target.names_what_it_leaves_out else sequences)
     atomic_write_text(report, "\n".join(header) + body + "\n")
     readme = Path(boards).resolve().parent / "README.md"  # the checkout's README, when reproducing into it
     if readme.is_file() and summary.BEGIN in readme.read_text():

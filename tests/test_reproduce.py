@@ -125,7 +125,7 @@ def test_the_validity_target_covers_every_shipped_sequence_and_reports_each_task
     report = reproduce("tasks", (0, 1), tmp_path / "runs", tmp_path / "boards", ("epochs=1", "protocol.eval_limit=2"),
                        sequences=("pendulum",))
     text = report.read_text()
-    assert report.name == "tasks.seq-pendulum.md"
+    assert report.name == "tasks.md" and "Not in this report: peg,door, peg4" in text  # it says what it leaves out
     rows = [line for line in text.splitlines() if line.startswith("| pendulum@")]
     assert len(rows) == 4 and "### pendulum" in text and "### peg,door" not in text
     assert all("(1 condition)" in r and "4 [" in r for r in rows)  # the teacher's conditions; 2 seeds x 2 episodes
