@@ -48,6 +48,23 @@ def test_every_paper_task_ships_a_dataset_that_matches_its_manifest(name: str, m
     assert len(manifest["nominal_success_per_condition"]) == len(task.train_conditions())
 
 
+EXTENSION_TASKS = ("mw-peg-insert-side", "mw-door-open", "rs-lift", "rs-door")  # mw-peg-door, rs-lift-door
+
+
+@pytest.mark.parametrize("name", EXTENSION_TASKS)
+def test_the_extension_pairs_ship_their_scripted_experts_data(name: str, monkeypatch):
+    _refuse_generation(monkeypatch)
+    task = make_task(name)
+    manifest = teachers.shipped_manifest(name)
+    assert manifest is not None, f"no shipped dataset for {name}"
+    assert manifest["key"] == teachers.key_for(task, teachers.config_for(task))
+    resolved = teachers.resolve(task, teachers.config_for(task), message=lambda _: None)
+    assert resolved.source == "shipped" and resolved.dataset.states.shape[0] == len(task.train_conditions())
+    threshold, per = task.teacher_gate()
+    assert per == "mean" and float(np.mean(resolved.dataset.success)) >= threshold
+    assert manifest["gate"]["threshold"] == threshold and manifest["made_by"]["clbench"]
+
+
 def test_a_damaged_shipped_dataset_is_an_error(tmp_path: Path, monkeypatch, capsys):
     shipped = tmp_path / "datasets"
     shutil.copytree(teachers.SHIPPED, shipped)
