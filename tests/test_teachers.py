@@ -33,8 +33,9 @@ def _refuse_generation(monkeypatch) -> None:
     monkeypatch.setattr(teachers, "generate", refuse)
 
 
-@pytest.mark.parametrize("name", PAPER_TASKS)
-def test_every_paper_task_ships_a_dataset_that_matches_its_manifest(name: str, monkeypatch):
+def _shipped_default(name: str, monkeypatch) -> tuple:
+    """The task, its shipped manifest and the dataset a default run resolves, with generation
+    refused: the shipped data must be what the default teacher would make."""
     _refuse_generation(monkeypatch)
     task = make_task(name)
     manifest = teachers.shipped_manifest(name)
@@ -42,6 +43,12 @@ def test_every_paper_task_ships_a_dataset_that_matches_its_manifest(name: str, m
     assert manifest["key"] == teachers.key_for(task, teachers.config_for(task))  # the default teacher's data
     resolved = teachers.resolve(task, teachers.config_for(task), message=lambda _: None)
     assert resolved.source == "shipped"
+    return task, manifest, resolved
+
+
+@pytest.mark.parametrize("name", PAPER_TASKS)
+def test_every_paper_task_ships_a_dataset_that_matches_its_manifest(name: str, monkeypatch):
+    task, manifest, resolved = _shipped_default(name, monkeypatch)
     assert min(teachers.success_per_condition(resolved.dataset)) >= 0.9  # the gate's threshold
     assert manifest["success_per_condition"] == teachers.success_per_condition(resolved.dataset)
     assert manifest["made_by"]["blas"]["cpu"] and manifest["made_by"]["clbench"]
@@ -53,13 +60,8 @@ EXTENSION_TASKS = ("mw-peg-insert-side", "mw-door-open", "rs-lift", "rs-door")  
 
 @pytest.mark.parametrize("name", EXTENSION_TASKS)
 def test_the_extension_pairs_ship_their_scripted_experts_data(name: str, monkeypatch):
-    _refuse_generation(monkeypatch)
-    task = make_task(name)
-    manifest = teachers.shipped_manifest(name)
-    assert manifest is not None, f"no shipped dataset for {name}"
-    assert manifest["key"] == teachers.key_for(task, teachers.config_for(task))
-    resolved = teachers.resolve(task, teachers.config_for(task), message=lambda _: None)
-    assert resolved.source == "shipped" and resolved.dataset.states.shape[0] == len(task.train_conditions())
+    task, manifest, resolved = _shipped_default(name, monkeypatch)
+    assert resolved.dataset.states.shape[0] == len(task.train_conditions())
     threshold, per = task.teacher_gate()
     assert per == "mean" and float(np.mean(resolved.dataset.success)) >= threshold
     assert manifest["gate"]["threshold"] == threshold and manifest["made_by"]["clbench"]
