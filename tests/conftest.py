@@ -8,7 +8,11 @@ from pathlib import Path
 import pytest
 
 # A small but real budget: the suite exercises every code path, reproductions use the defaults.
-SMALL = ["epochs=5", "protocol.eval_limit=8"]
+# The pendulum's expert makes 10 rollouts a task in well under a second; the shipped 40 are for
+# the boards, and would make every plumbing run 4x longer.
+SMALL_ROLLOUTS = 10
+SMALL_DATA = [f"teacher.trajectories_per_condition={SMALL_ROLLOUTS}"]
+SMALL = ["epochs=5", "protocol.eval_limit=8", *SMALL_DATA]
 SEQ = "pendulum@0,pendulum@1"
 
 

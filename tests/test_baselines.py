@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from types import SimpleNamespace
@@ -20,9 +21,9 @@ from clbench.registry import make_task
 from clbench.seeding import run_streams, task_streams
 from clbench.teachers import teacher_dataset
 
-from .conftest import SEQ, aware
+from .conftest import SEQ, SMALL_DATA, SMALL_ROLLOUTS, aware
 
-TINY = ["epochs=3", "protocol.eval_limit=4"]
+TINY = ["epochs=3", "protocol.eval_limit=4", *SMALL_DATA]
 
 
 def _after(name: str, tmp_path: Path, extra: list[str]):
@@ -108,7 +109,8 @@ def test_multitask_after_the_last_task_is_one_joint_training_on_every_tasks_data
     # the same training, written out: finetune from the same initial weights, on both tasks' pairs as one task,
     # with the last task's generator
     names = SEQ.split(",")
-    pairs = [teacher_dataset(t, teachers.config_for(t)).pairs() for t in map(make_task, names)]
+    pairs = [teacher_dataset(t, dataclasses.replace(teachers.config_for(t), trajectories_per_condition=SMALL_ROLLOUTS)).pairs()
+             for t in map(make_task, names)]
     x = np.concatenate([p[0] for p in pairs]).astype(np.float64)
     y = np.concatenate([p[1] for p in pairs]).astype(np.float64)
     spec = joint.spec

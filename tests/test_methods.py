@@ -17,9 +17,9 @@ from clbench.nets import mlp
 from clbench.protocol import RunRequest, execute, load_method, resolve, run
 from clbench.seeding import run_streams
 
-from .conftest import SEQ, aware
+from .conftest import SEQ, SMALL_DATA, aware
 
-TINY = ["epochs=3", "protocol.eval_limit=4"]
+TINY = ["epochs=3", "protocol.eval_limit=4", *SMALL_DATA]
 
 
 def _method_after(name: str, tmp_path: Path, extra: list[str] | None = None):

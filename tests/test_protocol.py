@@ -82,7 +82,7 @@ def _cli(args: list[str]) -> subprocess.Popen:
                             preexec_fn=_default_sigint)
 
 
-KILL_ARGS = ["--method", "finetune", "--seq", SEQ, "--seed", "3", "--quiet", "--no-record", "--set", "epochs=60", "--set", "protocol.eval_limit=8"]
+KILL_ARGS = ["--method", "finetune", "--seq", SEQ, "--seed", "3", "--quiet", "--no-record", "--set", "epochs=15", "--set", "protocol.eval_limit=8"]
 
 
 @pytest.mark.slow
@@ -108,7 +108,7 @@ def test_sigkill_mid_task_2_then_resume_is_byte_identical(tmp_path: Path):
     resumed = subprocess.run([sys.executable, "-m", "clbench", "run", *KILL_ARGS, "--out", str(broken), "--resume"], capture_output=True, text=True)
     assert resumed.returncode == 0, resumed.stderr
     assert "resumed after task 0" in (run_dir / "log.txt").read_text()
-    unbroken = execute(resolve(RunRequest(method="finetune", seq=SEQ, seed=3, out=whole, overrides=["epochs=60", "protocol.eval_limit=8"])))
+    unbroken = execute(resolve(RunRequest(method="finetune", seq=SEQ, seed=3, out=whole, overrides=["epochs=15", "protocol.eval_limit=8"])))
     for name in ("metrics.json", "grids.csv", "matrix.csv", "taskid.csv", "curves.csv"):
         assert (run_dir / name).read_bytes() == (unbroken.path / name).read_bytes(), name
 
@@ -117,7 +117,7 @@ def test_sigkill_mid_task_2_then_resume_is_byte_identical(tmp_path: Path):
 @pytest.mark.integration
 def test_ctrl_c_leaves_a_resumable_run_and_says_how(tmp_path: Path):
     # a longer second task than KILL_ARGS', so that on a loaded machine the signal still lands in it
-    args = [a if a != "epochs=60" else "epochs=200" for a in KILL_ARGS]
+    args = [a if a != "epochs=15" else "epochs=50" for a in KILL_ARGS]
     proc = _cli(["run", *args, "--out", str(tmp_path)])
     deadline = time.time() + 300
     while time.time() < deadline and not list(tmp_path.glob("*/*/*/checkpoints/after-task-0.pt")):

@@ -86,7 +86,7 @@ def test_the_baseline_targets_select_on_validation_and_run_every_continual_metho
     monkeypatch.setitem(TARGETS, "baselines-sweep", dataclasses.replace(sweep_target, groups=pendulum_only))
     boards = tmp_path / "boards"
     common = ["--runs", str(tmp_path / "runs"), "--leaderboards", str(boards), "--workers", "1", "--set", "epochs=1",
-              "--set", "protocol.eval_limit=2"]
+              "--set", "retrain_epochs=1", "--set", "protocol.eval_limit=2"]
     assert main(["reproduce", "baselines-sweep", "--methods", "packnet", "--seeds", "0:1", *common]) == 0
     report = (boards / "baselines-sweep.methods-packnet.md").read_text()
     assert report.count("| pendulum | packnet `prune=") == 3 and "Selected for packnet on pendulum:" in report

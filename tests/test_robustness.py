@@ -16,10 +16,10 @@ from clbench.cli import main
 from clbench.protocol import run
 from clbench.robustness import PERTURBATIONS
 
-from .conftest import SEQ
+from .conftest import SEQ, SMALL_DATA
 
 NON_TRIVIAL = {"mass": 1.5, "damping": 5.0, "friction": 0.05, "gain": 1.5, "obs_noise": 0.05, "action_delay": 3}
-TINY = ["epochs=3", "protocol.eval_limit=6"]
+TINY = ["epochs=3", "protocol.eval_limit=6", *SMALL_DATA]
 
 
 @pytest.fixture(scope="module")
