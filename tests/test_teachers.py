@@ -20,7 +20,7 @@ from clbench.control.teacher import most_successful
 from clbench.data import TeacherDataset
 from clbench.errors import ClbenchError
 from clbench.protocol import run
-from clbench.registry import make_task
+from clbench.registry import expand_sequence, make_task
 
 PAPER_TASKS = ("peg", "door", "pendulum@0", "pendulum@1", "pendulum@2", "pendulum@3", "peg@0", "peg@1", "peg@2", "peg@3")
 TINY = ["epochs=2", "protocol.eval_limit=4"]
@@ -55,7 +55,8 @@ def test_every_paper_task_ships_a_dataset_that_matches_its_manifest(name: str, m
     assert len(manifest["nominal_success_per_condition"]) == len(task.train_conditions())
 
 
-EXTENSION_TASKS = ("mw-peg-insert-side", "mw-door-open", "rs-lift", "rs-door")  # mw-peg-door, rs-lift-door
+# mw-peg-door, rs-lift-door and CW10's ten
+EXTENSION_TASKS = ("mw-peg-insert-side", "mw-door-open", "rs-lift", "rs-door", *expand_sequence("cw10", load=False))
 
 
 @pytest.mark.parametrize("name", EXTENSION_TASKS)
