@@ -25,7 +25,7 @@ import numpy as np
 import pandas as pd
 
 from clbench import leaderboard as lb
-from clbench import metrics, summary
+from clbench import metrics, summary, teachers
 from clbench.atomic import atomic_write_text
 from clbench.errors import ClbenchError, did_you_mean
 from clbench.sweep import SweepSpec, jobs, sweep
@@ -294,6 +294,31 @@ def _teacher_success(run_dir: Path) -> tuple[float, int] | None:
     return float(np.mean(rates)), len(rates)
 
 
+def _expert_test_success(task: str, run_dir: Path) -> float | None:
+    """The noise-free teacher's success on the task's test set, where the shipped dataset the run
+    learned from records it (the pendulum's expert and the scripted experts do; GPS controllers
+    are tied to their training conditions and cannot be run at test conditions)."""
+    record = next(iter(json.loads((run_dir / "teachers.json").read_text()).values()), None)
+    manifest = teachers.shipped_manifest(task)
+    if not record or manifest is None or manifest.get("key") != record.get("key"):
+        return None
+    value = manifest.get("expert_test_success", manifest.get("teacher_test_success"))
+    return None if value is None else float(value)
+
+
+def _learnable(diag: list[float], expert: float | None, episodes: int) -> str:
+    """``yes`` at ``LEARNABLE``; where the teacher itself is not shown to reach it (the lower end
+    of its 95 % Wilson interval on the test set is below), ``within the teacher's`` if the clone's
+    mean reaches that lower end: a clone is not asked to beat its teacher."""
+    if np.mean(diag) >= LEARNABLE:
+        return "yes"
+    if expert is not None:
+        lo, _ = metrics.wilson_interval(round(expert * episodes), episodes)
+        if lo < LEARNABLE and np.mean(diag) >= lo:
+            return "within the teacher's"
+    return "**no**"
+
+
 def _validity(target: Target, runs: dict[str, list[Path]], info: dict[str, Any]) -> str:
     """Per sequence: each task's teacher, its single-task clone right after learning it (mean and
     bootstrap CI across seeds, Wilson interval of the pooled test episodes) and whether it reaches
@@ -310,8 +335,9 @@ def _validity(target: Target, runs: dict[str, list[Path]], info: dict[str, Any])
         tasks = [t for t in expand_sequence(seq, load=False) if t in clones]
         if not tasks and seq not in by_seq:
             continue
-        lines += [f"### {seq}", "", "| task | teacher noisy success (training conditions) | clone success right after learning it alone "
-                  "| pooled episodes, 95 % Wilson | learnable (>= 0.90) | multitask bound, final success |", "|---|---|---|---|---|---|"]
+        lines += [f"### {seq}", "", "| task | teacher noisy success (training conditions) | noise-free teacher on the test set "
+                  "| clone success right after learning it alone | pooled episodes, 95 % Wilson | learnable (>= 0.90) "
+                  "| multitask bound, final success |", "|---|---|---|---|---|---|---|"]
         bound = {}
         for g in by_seq.get(seq, []):
             ms = _metrics(runs[g.name])
@@ -326,17 +352,21 @@ def _validity(target: Target, runs: dict[str, list[Path]], info: dict[str, Any])
             lo, hi = metrics.wilson_interval(float(sum(r * k for r, k in zip(diag, n))), int(sum(n)))
             teacher = _teacher_success(dirs[0])
             shown = f"{teacher[0]:.3f} ({teacher[1]} condition{'s' if teacher[1] != 1 else ''})" if teacher else "n/a"
-            ok = "yes" if np.mean(diag) >= LEARNABLE else "**no**"
-            lines.append(f"| {t} | {shown} | {_fmt(diag)} | {int(sum(n))} [{lo:.3f}, {hi:.3f}] | {ok} | {bound.get(t, 'n/a')} |")
+            expert = _expert_test_success(t, dirs[0])
+            ok = _learnable(diag, expert, n[0])
+            lines.append(f"| {t} | {shown} | {'n/a' if expert is None else f'{expert:.3f}'} | {_fmt(diag)} "
+                         f"| {int(sum(n))} [{lo:.3f}, {hi:.3f}] | {ok} | {bound.get(t, 'n/a')} |")
         if "average" in bound:
-            lines.append(f"| average | | | | | {bound['average']} |")
+            lines.append(f"| average | | | | | | {bound['average']} |")
         lines.append("")
     missing = [seq for seq in VALIDITY_SEQUENCES if seq not in by_seq]
     if missing:
         lines += [f"Not in this report: {', '.join(missing)} (run `clbench reproduce tasks --seq SEQ` for them).", ""]
     lines.append("The clone is `finetune` with its defaults, trained on the task alone and evaluated on the task's test set "
-                 "right after; a task below 0.90 there cannot show forgetting. The multitask bound trains one network "
-                 "jointly on the teacher data of every task of the sequence (task-agnostic, like the continual methods).")
+                 "right after; a task below 0.90 there cannot show forgetting, unless its teacher is not shown to reach "
+                 "0.90 either (noise-free, on the same test set, the lower end of its 95 % Wilson interval below 0.90; n/a "
+                 "where the teacher's controllers are tied to the training conditions) and the clone reaches that lower end. The multitask "
+                 "bound trains one network jointly on the teacher data of every task of the sequence (task-agnostic, like the continual methods).")
     return "\n".join(lines)
 
 
@@ -389,6 +419,9 @@ def _smtgps_table3(target: Target, runs: dict[str, list[Path]], info: dict[str, 
     return "\n".join(lines)
 
 
+#: SMT-GPS trains each peg@k at its single offset k (the task's default is its quarter's corners)
+SMTGPS_OFFSETS = ("task.train_offsets=paper",)
+
 TARGETS: dict[str, Target] = {
     t.name: t
     for t in (
@@ -419,9 +452,10 @@ TARGETS: dict[str, Target] = {
         ),
         Target(
             "smtgps-table3", "SMT-GPS paper Table III: SMT-GPS and the batch MDGPS upper bound on peg4, 120 test positions",
-            (RunGroup("smt_gps", "peg4"), RunGroup("mdgps", "peg4")),
+            (RunGroup("smt_gps", "peg4", SMTGPS_OFFSETS), RunGroup("mdgps", "peg4", SMTGPS_OFFSETS)),
             _smtgps_table3, {"smt_gps": ("0.009096", "0.9667"), "mdgps": ("0.007466", "0.9833")},
-            note=("The `mdgps` upper bound runs with clbench's defaults for it, not GPS's: on-policy samples, the "
+            note=("Each task trains at SMT-GPS's single offset (`task.train_offsets=paper`; `peg@k` trains at its "
+                  "quarter's 4 corners by default). The `mdgps` upper bound runs with clbench's defaults for it, not GPS's: on-policy samples, the "
                   "iterate chosen on the tasks' validation offsets (disjoint from these 120 positions), `kl_step` 0.25 "
                   "and S-step weight decay 0.05 (the validation numbers behind them: `docs/methods.md`). GPS's MDGPS: `--set sample_on_policy=false "
                   "--set policy_selection=last --set kl_step=1 --set sstep_weight_decay=0.005`. `smt_gps` runs Algorithm 2 "
@@ -435,9 +469,11 @@ TARGETS: dict[str, Target] = {
         ),
         Target(
             "smtgps-fig4", "SMT-GPS paper Figure 4: SMT-GPS against policy1 (no EWC penalty) on 280 peg positions",
-            (RunGroup("smt_gps", "peg4", ("task.n_test=70",)), RunGroup("smt_gps", "peg4", ("task.n_test=70", "ewc_weight=0"), "policy1")),
+            (RunGroup("smt_gps", "peg4", (*SMTGPS_OFFSETS, "task.n_test=70")),
+             RunGroup("smt_gps", "peg4", (*SMTGPS_OFFSETS, "task.n_test=70", "ewc_weight=0"), "policy1")),
             _smtgps_table3,
-            note=("`smt_gps` with its defaults (`local_update=trajopt`, `fisher=kronecker`, lambda 1, 8000 Adam steps per fit, "
+            note=("Each task trains at SMT-GPS's single offset (`task.train_offsets=paper`). `smt_gps` with its defaults "
+                  "(`local_update=trajopt`, `fisher=kronecker`, lambda 1, 8000 Adam steps per fit, "
                   "a global policy that reads t / T with declared input and torque scales); `policy1` is the "
                   "same with `ewc_weight=0`, no penalty."),
         ),

@@ -90,14 +90,18 @@ def validity_table(boards: Path, links_from: Path = Path(".")) -> str:
     out = [f"Validity ([`{VALIDITY}`]({link})): each task's clone right after learning it alone, and the multitask bound.", "",
            "| sequence | task | clone success (mean [90 % CI] over seeds) | learnable (>= 0.90) | multitask bound |",
            "|---|---|---|---|---|"]
-    sequence = ""
+    sequence, header = "", []
     for line in path.read_text().splitlines():
         if line.startswith("### "):
             sequence = line[4:].strip()
-        elif line.startswith("| ") and not line.startswith(("| task |", "|---")):
-            cells = _cells(line)
-            if len(cells) == 6:
-                out.append(f"| {sequence} | {cells[0]} | {cells[2]} | {cells[4]} | {cells[5]} |")
+        elif line.startswith("| task |"):
+            header = _cells(line)
+        elif line.startswith("| ") and not line.startswith("|---") and header:
+            row = dict(zip(header, _cells(line)))
+            clone = next((v for k, v in row.items() if k.startswith("clone success")), "")
+            learnable = next((v for k, v in row.items() if k.startswith("learnable")), "")
+            bound = next((v for k, v in row.items() if k.startswith("multitask bound")), "")
+            out.append(f"| {sequence} | {row['task']} | {clone} | {learnable} | {bound} |")
     return "\n".join(out) + "\n\n"
 
 

@@ -22,10 +22,15 @@ import sys
 import time
 from pathlib import Path
 
-RUNS = (
-    ("finetune", "peg,door"), ("ewc", "peg,door"), ("imm", "peg,door"), ("pgpl", "peg,door"),
-    ("finetune", "pendulum"), ("ewc", "pendulum"), ("imm", "pendulum"), ("pgpl", "pendulum"),
-    ("ddpg", "pendulum"), ("smt_gps", "pendulum"), ("mdgps", "pendulum"), ("smt_gps", "peg4"), ("mdgps", "peg4"),
+#: (method, sequence, extra arguments): every built-in method, full budgets, except the SB3 agents'
+#: (a million steps each by default; a small budget runs the same code paths)
+RUNS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
+    *((m, "peg,door", ()) for m in ("finetune", "ewc", "imm", "pgpl")),
+    *((m, "pendulum", ()) for m in ("finetune", "ewc", "imm", "pgpl", "l2", "si", "mas", "er", "agem", "multitask")),
+    ("lwf", "pendulum", ("--task-aware",)), ("packnet", "pendulum", ("--task-aware",)),
+    ("lwf", "peg,door", ("--task-aware",)),
+    ("ddpg", "pendulum", ()), ("smt_gps", "pendulum", ()), ("mdgps", "pendulum", ()), ("smt_gps", "peg4", ()), ("mdgps", "peg4", ()),
+    ("sb3:SAC", "pendulum", ("--set", "steps=2000")), ("sb3:PPO", "pendulum", ("--set", "steps=2048")),
 )
 BYTE_EQUAL = ("matrix.csv", "grids.csv")
 
@@ -47,11 +52,11 @@ def run_all(out: Path, only: list[str]) -> None:
     which = subprocess.run([sys.executable, "-c", "import clbench; print(clbench.__file__)"], cwd=out,
                            capture_output=True, text=True, check=True).stdout.strip()
     print(f"clbench used: {which}", flush=True)
-    for method, seq in RUNS:
+    for method, seq, extra in RUNS:
         if only and method not in only:
             continue
         cmd = [sys.executable, "-m", "clbench", "run", "--method", method, "--seq", seq, "--seed", "0",
-               "--out", str(out), "--quiet", "--force", "--no-record"]
+               "--out", str(out), "--quiet", "--force", "--no-record", *extra]
         t0 = time.perf_counter()
         res = subprocess.run(cmd, capture_output=True, text=True, check=False, cwd=out)
         if res.returncode != 0:
@@ -61,7 +66,7 @@ def run_all(out: Path, only: list[str]) -> None:
 
 def compare(before: Path, after: Path, only: list[str]) -> int:
     bad = 0
-    for method, seq in RUNS:
+    for method, seq, _ in RUNS:
         if only and method not in only:
             continue
         a, b = _run_dir(before, method, seq), _run_dir(after, method, seq)

@@ -32,7 +32,7 @@ BAD = [
     (PEG, {"x": 0.0, "y": float("nan")}, "key 'y' wants float, got nan"),
     (PEG, {"x": 0.0, "y": 5.0}, "key 'y' must be <= 1.0, got 5.0"),
     (PEG, {"condition_index": 99}, "key 'condition_index' must be <= 3, got 99 (indices of the training conditions of peg: 0..3)"),
-    (PEG, {"task": "peg@1", "condition_index": 1}, "must be <= 0, got 1 (indices of the training conditions of peg@1: 0..0)"),
+    (PEG, {"task": "peg@1", "condition_index": 4}, "must be <= 3, got 4 (indices of the training conditions of peg@1: 0..3)"),
     (PEG, {"condition_index": True}, "key 'condition_index' wants int, got True"),
     (PEG, {"condition_index": 1.0}, "key 'condition_index' wants int, got 1.0"),
     (PEG, {"horizon": 0}, "key 'horizon' must be >= 1, got 0"),

@@ -22,8 +22,11 @@ from clbench.tasks.peg import (
     X_RANGE,
     Y_RANGE,
     PegConfig,
+    PegOffsetConfig,
     PegTask,
 )
+
+PAPER = PegOffsetConfig(train_offsets="paper")
 
 
 @pytest.fixture(scope="module")
@@ -40,8 +43,7 @@ def test_dims_and_training_conditions(peg):
     np.testing.assert_allclose(_xy(peg.train_conditions()), SQUARE_OFFSETS)  # GPS's MDGPS example
     assert SQUARE_OFFSETS == ((-0.08, -0.08), (-0.08, 0.08), (0.08, 0.08), (0.08, -0.08))
     for k in range(4):
-        tk = make_task(f"peg@{k}")
-        np.testing.assert_allclose(_xy(tk.train_conditions()), [TRAIN_OFFSETS[k]])
+        np.testing.assert_allclose(_xy(make_task(f"peg@{k}", PAPER).train_conditions()), [TRAIN_OFFSETS[k]])
     assert SEQUENCES.get("peg4") == ["peg@0", "peg@1", "peg@2", "peg@3"]
     obs = peg.batch(peg.train_conditions()).reset()
     assert obs.shape == (4, 26)
@@ -102,6 +104,25 @@ def test_validation_conditions_are_off_every_test_set(peg):
         assert np.all((vk[:, 0] >= x0) & (vk[:, 0] <= x1) & (vk[:, 1] >= y0) & (vk[:, 1] <= y1))
 
 
+@pytest.mark.parametrize("k", range(4))
+def test_peg_k_trains_at_the_corners_of_its_quarter_and_the_smtgps_targets_at_its_offset(k: int):
+    from clbench.reproduce import TARGETS
+
+    task = make_task(f"peg@{k}")
+    train = _xy(task.train_conditions())
+    (x0, x1), (y0, y1) = PegTask.quarter(k)
+    assert sorted(map(tuple, train)) == sorted((x, y) for x in (x0, x1) for y in (y0, y1))
+    np.testing.assert_allclose(train[0], TRAIN_OFFSETS[k])  # SMT-GPS's offset first
+    test = _xy(task.test_conditions())  # between the corners: interpolation, as peg's grid
+    assert np.all((test >= train.min(0)) & (test <= train.max(0)))
+    paper = make_task(f"peg@{k}", PAPER)
+    np.testing.assert_array_equal(_xy(paper.test_conditions()), test)
+    np.testing.assert_array_equal(_xy(paper.validation_conditions()), _xy(task.validation_conditions()))
+    assert paper.teacher_defaults() != task.teacher_defaults() and paper.fingerprint() != task.fingerprint()
+    gps = [g for name in ("smtgps-table3", "smtgps-fig4") for g in TARGETS[name].groups]
+    assert gps and all("task.train_offsets=paper" in g.overrides for g in gps)
+
+
 # the SMT-GPS tasks' conditions, as the smt_gps and mdgps defaults were chosen on them: a hash of
 # (train, validation, test) offsets rounded to 1e-12, and one validation offset each
 PEG_K_CONDITIONS = {
@@ -117,7 +138,7 @@ def test_peg_k_conditions_are_pinned(k: int):
     import hashlib
     import json
 
-    task = make_task(f"peg@{k}")
+    task = make_task(f"peg@{k}", PAPER)
     sets = {s: [[round(c.params["x"], 12), round(c.params["y"], 12)] for c in getattr(task, f"{s}_conditions")()]
             for s in ("train", "validation", "test")}
     digest, first_validation = PEG_K_CONDITIONS[k]

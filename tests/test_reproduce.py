@@ -133,6 +133,16 @@ def test_the_validity_target_covers_every_shipped_sequence_and_reports_each_task
     assert "summed over the runs: teacher data " in text and " s, learning " in text and " s, evaluation " in text
 
 
+def test_a_task_whose_teacher_is_below_the_bar_is_judged_against_the_teachers_interval():
+    from clbench.reproduce import _learnable
+
+    assert _learnable([0.95, 0.91], None, 50) == "yes"
+    assert _learnable([0.88, 0.88], 0.90, 50) == "within the teacher's"  # 45 / 50: Wilson [0.786, 0.957]
+    assert _learnable([0.70, 0.74], 0.90, 50) == "**no**"  # below the teacher's interval
+    assert _learnable([0.88], None, 50) == "**no**"  # a teacher that cannot be run on the test set vouches for nothing
+    assert _learnable([0.88], 1.0, 50) == "**no**"  # 50 / 50: Wilson [0.929, 1], the teacher clears the bar
+
+
 def test_a_run_made_by_uncommitted_code_is_not_credited_to_the_commit(tmp_path: Path, monkeypatch):
     from clbench import runs
     from clbench.reproduce import _commits

@@ -16,11 +16,11 @@ is fixed in the world: peg tip at the hole bottom (0, 0.3, -0.5), peg top 0.3 ab
   (``pos_body_offset`` of cbfinn/gps ``experiments/mjc_mdgps_example/hyperparams.py`` at its
   last change, commit 77da902 of 2017-03-07; earlier versions used +-0.1); test set = the
   9 x 9 grid spanning that square (x outer, y inner, both ascending).
-- ``peg@k`` (SMT-GPS): training condition k of the SMT-GPS offsets, whose rectangle is
-  x in [-0.12, 0.12], y in [-0.12, 0.08]; test set = ``n_test`` (30; 70 for SMT-GPS Figure 4)
-  offsets drawn uniformly with a fixed seed from the quarter of the rectangle between
-  condition k and the rectangle's centre.  The draws are prefix-stable: the 30-point set is
-  the first 30 of the 70-point set.
+- ``peg@k`` (SMT-GPS): the quarter of the SMT-GPS rectangle (x in [-0.12, 0.12], y in
+  [-0.12, 0.08]) between its offset k and the centre, trained at the quarter's 4 corners
+  (``train_offsets=paper``: SMT-GPS's offset k alone); test set = ``n_test`` (30; 70 for SMT-GPS
+  Figure 4) offsets drawn uniformly from that quarter with a fixed seed.  The draws are
+  prefix-stable: the 30-point set is the first 30 of the 70-point set.
 - ``peg4``: the sequence peg@0..peg@3 (120 test positions; 280 with n_test = 70).
 - Validation conditions (hyper-parameter sweeps): 3 random offsets per quarter of the task's
   region (fixed seed), at least 5 mm (max-norm) from every point of the region's grid and of
@@ -460,12 +460,58 @@ class PegTask(ArmTask):
         return {"condition_index": self.condition_index}
 
 
+
+@dataclass(frozen=True)
+class PegOffsetConfig(PegConfig):
+    """``peg@k``'s settings: ``peg``'s and which offsets it trains on."""
+
+    train_offsets: str = field(
+        default="quarter",
+        metadata={"choices": ("quarter", "paper"),
+                  "help": "training offsets: the 4 corners of the task's quarter (its test offsets lie between them) "
+                          "or SMT-GPS's single offset k (the paper's; the smtgps-* targets)"},
+    )
+
+
+class PegOffsetTask(PegTask):
+    """``peg@k``: one quarter of the SMT-GPS rectangle, trained at its corners or, as SMT-GPS, at
+    its outer corner alone.
+
+    One offset's demonstrations carry no variation of the base to learn it from, so a clone of
+    them fails on most of the quarter's test offsets; the quarter's 4 corners frame them the way
+    ``peg``'s 4 training offsets frame its grid (docs/tasks.md, "Teacher datasets").
+    """
+
+    Config: ClassVar[type[TaskConfig]] = PegOffsetConfig
+
+    def __init__(self, name: str, config: PegOffsetConfig | None = None, condition_index: int = 0) -> None:
+        super().__init__(name, config, condition_index)
+        self.config: PegOffsetConfig
+
+    def train_conditions(self) -> list[Condition]:
+        k = int(self.condition_index)  # type: ignore[arg-type]
+        if self.config.train_offsets == "paper":
+            return [_cond(*TRAIN_OFFSETS[k])]
+        (x0, x1), (y0, y1) = self.quarter(k)
+        corners = [(x, y) for x in (x0, x1) for y in (y0, y1)]
+        corners.sort(key=lambda p: p != TRAIN_OFFSETS[k])  # SMT-GPS's offset first
+        return [_cond(x, y) for x, y in corners]
+
+    def teacher_defaults(self) -> dict[str, Any]:
+        """SMT-GPS's single offset keeps the algorithm's noise and 10 rollouts; the quarter's
+        corners record at half the controllers' noise as ``peg`` does, 80 rollouts per corner
+        (chosen on the validation offsets with finetune; docs/tasks.md, "Teacher datasets")."""
+        if self.config.train_offsets == "paper":
+            return {"algo": "mdgps"}
+        return {"algo": "mdgps", "gps_sample_noise": 0.5, "trajectories_per_condition": 80}
+
+
 # -- registration ---------------------------------------------------------------------------
 register_task("peg", PegTask, description="peg insertion, 4 base offsets on GPS's +-0.08 m square, 9x9 test grid")
 for _k in range(len(TRAIN_OFFSETS)):
     register_task(
         f"peg@{_k}",
-        PegTask,
+        PegOffsetTask,
         condition_index=_k,
         description=f"peg insertion at base offset {TRAIN_OFFSETS[_k]}; 30 test offsets in its quarter",
     )
@@ -487,7 +533,10 @@ def make_peg_env(
     xy = kw.offset(GYM_ID, x, y)
     normalize_actions = kw.flag(GYM_ID, "normalize_actions", normalize_actions)
     own = ("task", "condition_index", "x", "y", "normalize_actions")
-    t = PegTask(task, kw.task_config(GYM_ID, PegConfig, config, own), condition_index=int(task.split("@")[1]) if "@" in task else None)
+    if "@" in task:
+        t: PegTask = PegOffsetTask(task, kw.task_config(GYM_ID, PegOffsetConfig, config, own), condition_index=int(task.split("@")[1]))
+    else:
+        t = PegTask(task, kw.task_config(GYM_ID, PegConfig, config, own))
     train = t.train_conditions()
     k = kw.index(GYM_ID, "condition_index", condition_index, len(train), f"the training conditions of {task}")
     return normalized(t.make_env(_cond(*xy) if xy is not None else train[k]), normalize_actions)
