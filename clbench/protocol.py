@@ -109,7 +109,6 @@ def _resolve_config(req: RunRequest) -> ResolvedRun:
         per_task = dataclasses.replace(method_cls.Config(), **paper)
         per_task = cfg.apply(per_task, overrides, "method", None, where)
         method_configs.append(cfg.apply(per_task, overrides, "method", n, where))
-        method_cls.check_config(method_configs[-1], n)
     _check_build_keys(method_cls, req.method, names, method_configs)
 
     tasks: list[Task] = []
@@ -130,6 +129,8 @@ def _resolve_config(req: RunRequest) -> ResolvedRun:
         elif any(o.namespace == "teacher" for o in overrides):
             raise ClbenchError(f"--set teacher.*: task {name!r} has no teacher")
         teacher_configs.append(teacher)
+    for method_config, task in zip(method_configs, tasks):  # on the tasks as configured, as the method sees them
+        method_cls.check_config(method_config, TaskView(task))
     protocol = cfg.apply(cfg.ProtocolConfig(), overrides, "protocol", None, "protocol")
     # an empty evaluation set, or probe set (the task-inference probe starts from test
     # conditions), must fail here, before anything is written

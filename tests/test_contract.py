@@ -121,6 +121,42 @@ def test_the_view_hides_the_peg_test_helpers():
         view.name = "door"
 
 
+@pytest.mark.parametrize("name", ["pendulum@0", "peg@1", "peg", "door", "mw-peg-insert-side", "rs-lift"])
+def test_the_view_forwards_the_learning_protocol_only_and_nothing_it_forwards_gives_a_test_condition(name: str):
+    from clbench.tasks.view import LEARNING_MEMBERS
+
+    task = make_task(name)
+    view = TaskView(task)
+    assert set(dir(view)) <= LEARNING_MEMBERS | task.learning_members  # an allow-list: private helpers stay home
+    with pytest.raises(AttributeError, match="learning-time protocol"):
+        view._observe_rows  # noqa: B018
+    # peg's and door's grids hold their 4 training corners: those are not what the view hides
+    train = {tuple(sorted(c.params.items())) for c in task.train_conditions()}
+    test_params = {tuple(sorted(c.params.items())) for c in task.test_conditions()} - train
+    found = []
+    for member in dir(view):
+        value = getattr(view, member)
+        if not callable(value) or member in ("batch", "make_env"):
+            continue
+        for args in ((), ("test",), ("test", 0)):  # what would ask a helper for the test set
+            try:
+                out = value(*args)
+            except Exception:  # noqa: BLE001 - wrong arguments for this member
+                continue
+            items = out if isinstance(out, (list, tuple)) else [out]
+            if any(isinstance(c, Condition) and tuple(sorted(c.params.items())) in test_params for c in items):
+                found.append(f"{member}{args}")
+    assert not found, found
+
+
+def test_check_config_gets_the_task_as_configured(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    seen = []
+    monkeypatch.setattr(Finetune, "check_config", classmethod(lambda cls, config, task: seen.append((task.name, task.config.torque_limit))))
+    resolve(RunRequest(method="finetune", seq="pendulum@0,pendulum@1", out=tmp_path, overrides=["task.torque_limit@pendulum@1=2.5"]))
+    assert seen == [("pendulum@0", 3.0), ("pendulum@1", 2.5)]
+    assert all(not hasattr(TaskView(make_task(n)), "test_conditions") for n, _ in seen)
+
+
 def test_per_task_normalize_is_read_while_learning(tmp_path: Path):
     """``normalize@pendulum@1=none`` keeps task 1's pairs out of the statistics (it used to be
     read from the run-level config and silently ignored)."""

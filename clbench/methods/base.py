@@ -114,10 +114,11 @@ class Method(ABC):
         self.spec = spec
 
     @classmethod
-    def check_config(cls, config: Any, task: str) -> None:
-        """Raise a ClbenchError for a combination of keys the method cannot run (each key alone
-        is already checked against its metadata); called for every task's config before a run
-        starts, so a bad combination never leaves a half-made run dir."""
+    def check_config(cls, config: Any, task: TaskView) -> None:
+        """Raise a ClbenchError for a combination of keys the method cannot run on ``task`` (each
+        key alone is already checked against its metadata); called with every task's config and
+        its learning-time view (the task as configured by ``--set task.KEY``) before a run starts,
+        so a bad combination never leaves a half-made run dir."""
 
     @abstractmethod
     def learn(self, ctx: LearnContext) -> None:

@@ -15,6 +15,7 @@ from clbench.control.lingauss import LinGauss
 from clbench.control.mdgps import MDGPS, GlobalPolicy, MDGPSConfig
 from clbench.errors import ClbenchError
 from clbench.methods.base import MethodConfig, SequenceSpec, pad_to
+from clbench.tasks.view import TaskView
 
 
 @dataclass(frozen=True)
@@ -76,18 +77,16 @@ def start_mdgps(task: Any, cfg: GPSMethodConfig, iterations: int, conditions: li
     return alg
 
 
-def check_declared_scales(config: GPSMethodConfig, method: str, task: str) -> None:
-    """``declared`` input or output scales need the task to declare them: a one-line error
-    before the run starts, not a failure inside the first S-step."""
-    from clbench.registry import make_task
-
+def check_declared_scales(config: GPSMethodConfig, method: str, task: TaskView) -> None:
+    """``declared`` input or output scales need the task, as configured, to declare them: a
+    one-line error before the run starts, not a failure inside the first S-step."""
     if "declared" not in (config.sstep_inputs, config.sstep_output):
         return
-    t = make_task(task)
-    for key, mode, hook, declared in (("sstep_inputs", config.sstep_inputs, "observation_scale", t.observation_scale),
-                                      ("sstep_output", config.sstep_output, "action_scale", t.action_scale)):
+    for key, mode, hook, declared in (("sstep_inputs", config.sstep_inputs, "observation_scale", task.observation_scale),
+                                      ("sstep_output", config.sstep_output, "action_scale", task.action_scale)):
         if mode == "declared" and declared() is None:
-            raise ClbenchError(f"method {method} ({task}): {key}=declared needs the task's {hook}(), which {task!r} does not declare")
+            raise ClbenchError(f"method {method} ({task.name}): {key}=declared needs the task's {hook}(), "
+                               f"which {task.name!r} does not declare")
 
 
 def check_uniform_dims(spec: SequenceSpec, name: str) -> None:

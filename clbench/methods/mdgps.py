@@ -49,6 +49,7 @@ from clbench.methods.gps import (
 )
 from clbench.registry import register_method
 from clbench.seeding import Streams
+from clbench.tasks.view import TaskView
 
 
 @dataclass(frozen=True)
@@ -79,7 +80,7 @@ class MDGPSBatch(Method):
     build_keys = tuple(f.name for f in dataclasses.fields(MDGPSMethodConfig))
 
     @classmethod
-    def check_config(cls, config: MDGPSMethodConfig, task: str) -> None:
+    def check_config(cls, config: MDGPSMethodConfig, task: TaskView) -> None:
         check_declared_scales(config, "mdgps", task)
 
     def __init__(self, config: MDGPSMethodConfig, spec: SequenceSpec, streams: Streams) -> None:

@@ -27,6 +27,7 @@ from clbench.methods.base import LearnContext
 from clbench.methods.learner import LearnerConfig, TeacherLearner, act_standardised
 from clbench.registry import register_method
 from clbench.seeding import Streams
+from clbench.tasks.view import TaskView
 
 FREE = 0  # owner of a weight no task holds; task k owns with k + 1
 
@@ -45,9 +46,9 @@ class PackNet(TeacherLearner):
     needs_task_identity: ClassVar[bool] = True
 
     @classmethod
-    def check_config(cls, config: PackNetConfig, task: str) -> None:
+    def check_config(cls, config: PackNetConfig, task: TaskView) -> None:
         if config.weight_decay != 0.0:
-            raise ClbenchError(f"method packnet ({task}): weight_decay would move the weights earlier tasks own (keep it 0)")
+            raise ClbenchError(f"method packnet ({task.name}): weight_decay would move the weights earlier tasks own (keep it 0)")
 
     def __init__(self, config: PackNetConfig, spec: Any, streams: Streams) -> None:
         super().__init__(config, spec, streams)

@@ -37,6 +37,7 @@ from clbench.errors import ClbenchError
 from clbench.methods.base import LearnContext, Method, MethodConfig, SequenceSpec, pad_to
 from clbench.registry import register_method
 from clbench.seeding import Streams, global_seed
+from clbench.tasks.view import TaskView
 
 ALGORITHMS = ("A2C", "DDPG", "PPO", "SAC", "TD3")  # SB3's algorithms for continuous actions
 OFF_POLICY = frozenset({"DDPG", "SAC", "TD3"})
@@ -165,11 +166,11 @@ class SB3Method(Method):
         self._keep_buffer = False  # the last task's reset_buffer=false: its buffer goes into checkpoints
 
     @classmethod
-    def check_config(cls, config: Any, task: str) -> None:
+    def check_config(cls, config: Any, task: TaskView) -> None:
         for name in ("ent_coef", "target_entropy"):  # SAC's words: "auto", "auto_<initial value>" or a number
             value = getattr(config, name, None)
             if isinstance(value, str) and not _auto_or_number(value):
-                raise ClbenchError(f"method {cls.name} ({task}) key {name!r} must be auto, auto_<number> or a number, got {value!r}")
+                raise ClbenchError(f"method {cls.name} ({task.name}) key {name!r} must be auto, auto_<number> or a number, got {value!r}")
 
     # -- the agent -------------------------------------------------------------------------
     def _kwargs(self, cfg: Any) -> dict[str, Any]:

@@ -85,6 +85,7 @@ from clbench.methods.gps import (
 )
 from clbench.registry import register_method
 from clbench.seeding import Streams
+from clbench.tasks.view import TaskView
 
 
 @dataclass(frozen=True)
@@ -137,10 +138,10 @@ class SMTGPS(Method):
         self.anchors: list[EWCTerm] = []
 
     @classmethod
-    def check_config(cls, config: SMTGPSConfig, task: str) -> None:
+    def check_config(cls, config: SMTGPSConfig, task: TaskView) -> None:
         check_declared_scales(config, "smt_gps", task)
         if config.local_update == "trajopt" and config.sample_on_policy:
-            raise ClbenchError(f"method smt_gps ({task}): local_update=trajopt optimises the local controllers alone; "
+            raise ClbenchError(f"method smt_gps ({task.name}): local_update=trajopt optimises the local controllers alone; "
                                "it cannot sample_on_policy (add local_update=mdgps)")
 
     def learn(self, ctx: LearnContext) -> None:

@@ -142,6 +142,8 @@ class Task(ABC):
     provides: ClassVar[frozenset[str]] = frozenset({"env"})
     # Members that make test conditions: hidden from learning methods (``tasks.view``)
     test_only: ClassVar[frozenset[str]] = frozenset({"test_conditions"})
+    # Members of the task's own that its learners may read, beyond ``tasks.view.LEARNING_MEMBERS``
+    learning_members: ClassVar[frozenset[str]] = frozenset()
     # Whether the batch exposes MuJoCo ``models`` and ``datas`` whose geom poses a recording logs
     geom_recording: ClassVar[bool] = False
     # Axis label, with its unit, of each condition parameter (the figures' success grids)
