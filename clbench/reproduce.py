@@ -285,20 +285,23 @@ def _validity_groups() -> tuple[RunGroup, ...]:
     return tuple(groups)
 
 
-def _teacher_success(run_dir: Path) -> tuple[float, int] | None:
+def _teacher_record(run_dir: Path) -> dict[str, Any] | None:
+    """The run's (first) task's teacher record in ``teachers.json``."""
+    return next(iter(json.loads((run_dir / "teachers.json").read_text()).values()), None)
+
+
+def _teacher_success(record: dict[str, Any] | None) -> tuple[float, int] | None:
     """The noisy success of a task's teacher rollouts (training conditions) and their number."""
-    record = next(iter(json.loads((run_dir / "teachers.json").read_text()).values()), None)
     if not record or not record.get("success_per_condition"):
         return None
     rates = record["success_per_condition"]
     return float(np.mean(rates)), len(rates)
 
 
-def _expert_test_success(task: str, run_dir: Path) -> float | None:
+def _expert_test_success(task: str, record: dict[str, Any] | None) -> float | None:
     """The noise-free teacher's success on the task's test set, where the shipped dataset the run
     learned from records it (the pendulum's expert and the scripted experts do; GPS controllers
     are tied to their training conditions and cannot be run at test conditions)."""
-    record = next(iter(json.loads((run_dir / "teachers.json").read_text()).values()), None)
     manifest = teachers.shipped_manifest(task)
     if not record or manifest is None or manifest.get("key") != record.get("key"):
         return None
@@ -350,9 +353,10 @@ def _validity(target: Target, runs: dict[str, list[Path]], info: dict[str, Any])
             diag = [m["R"][1][0] for m in ms]  # after learning it, on its own test set
             n = [m["episodes_per_task"][0] for m in ms]
             lo, hi = metrics.wilson_interval(float(sum(r * k for r, k in zip(diag, n))), int(sum(n)))
-            teacher = _teacher_success(dirs[0])
+            record = _teacher_record(dirs[0])
+            teacher = _teacher_success(record)
             shown = f"{teacher[0]:.3f} ({teacher[1]} condition{'s' if teacher[1] != 1 else ''})" if teacher else "n/a"
-            expert = _expert_test_success(t, dirs[0])
+            expert = _expert_test_success(t, record)
             ok = _learnable(diag, expert, n[0])
             lines.append(f"| {t} | {shown} | {'n/a' if expert is None else f'{expert:.3f}'} | {_fmt(diag)} "
                          f"| {int(sum(n))} [{lo:.3f}, {hi:.3f}] | {ok} | {bound.get(t, 'n/a')} |")

@@ -98,10 +98,9 @@ def validity_table(boards: Path, links_from: Path = Path(".")) -> str:
             header = _cells(line)
         elif line.startswith("| ") and not line.startswith("|---") and header:
             row = dict(zip(header, _cells(line)))
-            clone = next((v for k, v in row.items() if k.startswith("clone success")), "")
-            learnable = next((v for k, v in row.items() if k.startswith("learnable")), "")
-            bound = next((v for k, v in row.items() if k.startswith("multitask bound")), "")
-            out.append(f"| {sequence} | {row['task']} | {clone} | {learnable} | {bound} |")
+            shown = [next((v for k, v in row.items() if k.startswith(prefix)), "")
+                     for prefix in ("task", "clone success", "learnable", "multitask bound")]
+            out.append(f"| {sequence} | " + " | ".join(shown) + " |")
     return "\n".join(out) + "\n\n"
 
 

@@ -59,10 +59,9 @@ class TaskView:
         hidden = frozenset(task.test_only)
         shown = None if everything else (LEARNING_MEMBERS | frozenset(task.learning_members)) - hidden
         cls = type(task)
-        inner = self if everything else None
+        inner = self if everything else TaskView(task, everything=True)
 
         def attribute(name: str) -> Any:
-            nonlocal inner
             if name in hidden or name.startswith("__"):
                 raise AttributeError(f"task {task.name}: {name!r} belongs to the evaluation; "
                                      "a learning method sees the training and validation conditions only")
@@ -70,8 +69,6 @@ class TaskView:
                 raise AttributeError(f"task {task.name}: {name!r} is not in the learning-time protocol "
                                      "(clbench.tasks.view.LEARNING_MEMBERS, or the task's learning_members)")
             if name in _FACTORIES:
-                if inner is None:
-                    inner = TaskView(task, everything=True)
                 return types.MethodType(getattr(cls, name), inner)
             value = getattr(task, name)
             return _forwarding(value) if inspect.ismethod(value) else value
